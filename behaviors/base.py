@@ -1,0 +1,167 @@
+"""The base class of racetree leaves: declared parameters, declared blackboard keys, injected services.
+
+A leaf declares what it needs as class attributes, so the YAML loader can validate a tree before it
+builds a single node (unknown or mistyped parameters, keys to remap) and the docs can list them:
+
+    class ObstacleAhead(RaceBehaviour):
+        '''SUCCESS while something is in the corridor ahead.'''
+        PARAMS = {"distance": Param(float, 1.0, "how far ahead to look, m")}
+        KEYS = {"scan": Key("/sensors/scan")}
+
+Infrastructure (clock, arbiter, event sink, car profile) arrives through py_trees' own
+``setup(**kwargs)``, so a behaviour has no globals and a test can set it up with fakes of its own.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Any, ClassVar
+
+import py_trees
+from py_trees.common import Access
+
+REQUIRED = object()
+
+
+@dataclass(frozen=True)
+class Param:
+    """A typed leaf parameter. ``kind`` is float, int, bool, str, or "point" / "points" / "names"."""
+
+    kind: Any
+    default: Any = REQUIRED
+    doc: str = ""
+    minimum: float | None = None
+    maximum: float | None = None
+    choices: tuple[str, ...] | None = None
+
+    @property
+    def required(self) -> bool:
+        return self.default is REQUIRED
+
+    @property
+    def type_name(self) -> str:
+        names = {float: "a number", int: "an integer", bool: "true or false", str: "a string",
+                 "point": "a point [x, y]", "points": "a list of points [[x, y], ...]", "names": "a list of names"}
+        if self.choices:
+            return "one of " + ", ".join(self.choices)
+        return names[self.kind]
+
+    def check(self, value: Any) -> str | None:
+        """None if ``value`` fits, else why not (for the loader's message)."""
+        if not _is_kind(value, self.kind):
+            return f"must be {self.type_name}, got {value!r}"
+        if self.choices and value not in self.choices:
+            return f"must be {self.type_name}, got {value!r}"
+        if self.kind in (float, int):
+            if not math.isfinite(value):
+                return f"must be finite, got {value!r}"
+            if self.minimum is not None and value < self.minimum:
+                return f"must be >= {self.minimum}, got {value!r}"
+            if self.maximum is not None and value > self.maximum:
+                return f"must be <= {self.maximum}, got {value!r}"
+        return None
+
+    def convert(self, value: Any) -> Any:
+        if self.kind is float:
+            return float(value)
+        if self.kind == "point":
+            return (float(value[0]), float(value[1]))
+        if self.kind == "points":
+            return [(float(p[0]), float(p[1])) for p in value]
+        return value
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _is_kind(value: Any, kind: Any) -> bool:
+    if kind is float:
+        return _is_number(value)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind is bool:
+        return isinstance(value, bool)
+    if kind is str:
+        return isinstance(value, str)
+    if kind == "point":
+        return isinstance(value, list | tuple) and len(value) == 2 and all(_is_number(c) for c in value)
+    if kind == "points":
+        return isinstance(value, list | tuple) and all(_is_kind(p, "point") for p in value)
+    if kind == "names":
+        return isinstance(value, list | tuple) and all(isinstance(n, str) for n in value)
+    raise TypeError(f"unknown parameter kind {kind!r}")
+
+
+@dataclass(frozen=True)
+class Key:
+    """A blackboard key a leaf uses, by its default absolute name; trees may remap it."""
+
+    default: str
+    access: Access = Access.READ
+    doc: str = ""
+
+
+class RaceBehaviour(py_trees.behaviour.Behaviour):
+    """A leaf with declared ``PARAMS`` and ``KEYS`` and the service's infrastructure from setup().
+
+    ``self.p`` holds the parameters (defaults applied); ``self.bb`` is the blackboard client with
+    every declared key registered under its short name (``self.bb.scan``), remapped as the tree says.
+    """
+
+    PARAMS: ClassVar[dict[str, Param]] = {}
+    KEYS: ClassVar[dict[str, Key]] = {}
+
+    def __init__(self, name: str, remap: dict[str, str] | None = None, **params: Any):
+        super().__init__(name=name)
+        self.p = SimpleNamespace(**self.resolve_params(params))
+        remap = remap or {}
+        self.bb = self.attach_blackboard_client(name=name)
+        for short, key in self.KEYS.items():
+            self.bb.register_key(key=short, access=key.access, remap_to=remap.get(key.default, key.default))
+        self.clock = None
+        self.arbiter = None
+        self.events = None
+        self.profile = None
+
+    @classmethod
+    def resolve_params(cls, params: dict[str, Any]) -> dict[str, Any]:
+        unknown = set(params) - set(cls.PARAMS)
+        if unknown:
+            raise TypeError(f"{cls.__name__} has no parameter(s) {sorted(unknown)}")
+        out = {}
+        for pname, spec in cls.PARAMS.items():
+            if pname in params:
+                problem = spec.check(params[pname])
+                if problem:
+                    raise TypeError(f"{cls.__name__}.{pname} {problem}")
+                out[pname] = spec.convert(params[pname])
+            elif spec.required:
+                raise TypeError(f"{cls.__name__} needs parameter '{pname}'")
+            else:
+                out[pname] = spec.default
+        return out
+
+    def setup(self, **kwargs: Any) -> None:
+        self.clock = kwargs.get("clock")
+        self.arbiter = kwargs.get("arbiter")
+        self.events = kwargs.get("events")
+        self.profile = kwargs.get("profile")
+
+    def now(self) -> float:
+        return self.clock.now()
+
+    def read(self, short: str, default: Any = None) -> Any:
+        """A key's value, or ``default`` while nothing has written it yet."""
+        return self.bb.get(short) if self.bb.exists(short) else default
+
+    def propose(self, speed: float, steering_angle: float, priority: int, reason: str) -> None:
+        from behaviors.proposals import Proposal
+
+        self.arbiter.propose(Proposal(float(speed), float(steering_angle), int(priority), reason, self.name))
+
+    def emit(self, kind: str, **fields: Any) -> None:
+        if self.events is not None:
+            self.events.emit(kind, source=self.name, **fields)

@@ -1,0 +1,5 @@
+import sys
+
+from racetree.cli import main
+
+sys.exit(main())

@@ -1,0 +1,168 @@
+"""The service's one Zenoh session: sensors in, commands out, JSON for people and tools.
+
+Everything that crosses Zenoh goes through here, keyed by the profile's channels, with ROS 2
+payloads through ``bridges`` (the profile's key style decides the key form and attachments). Sensor
+callbacks run on Zenoh's threads, so they only decode and store the latest value in a
+:class:`SensorInbox`; the runner copies that into the blackboard at the start of a tick, which keeps
+py_trees single-threaded and a tick's inputs consistent.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from bridges import cdr
+from bridges.keystyle import make_style
+from racetree.profile import Profile
+
+CODECS = {codec.typename: codec for codec in (cdr.SCAN, cdr.IMAGE, cdr.ODOMETRY, cdr.DRIVE, cdr.POSE_ARRAY, cdr.CLOCK)}
+
+
+def zenoh_config(profile: Profile, connect: list[str] | None = None, listen: list[str] | None = None,
+                 mode: str | None = None) -> zenoh.Config:
+    """The session config: the profile's Zenoh file (TLS, ACL, ...) first, then its settings on top."""
+    z = profile.zenoh
+    conf = zenoh.Config.from_file(z.config_file) if z.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode or z.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
+    endpoints = connect if connect is not None else z.connect
+    if endpoints:
+        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
+    endpoints = listen if listen is not None else z.listen
+    if endpoints:
+        conf.insert_json5("listen/endpoints", json.dumps(endpoints))
+    if z.namespace:
+        conf.insert_json5("namespace", json.dumps(z.namespace))
+    return conf
+
+
+@dataclass
+class ChannelStats:
+    received: int = 0
+    dropped: int = 0
+    last_error: str = ""
+
+
+class SensorInbox:
+    """Latest decoded value per channel with its receive time; counts what was dropped and why."""
+
+    def __init__(self, clock):
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._latest: dict[str, tuple[Any, float]] = {}
+        self.stats: dict[str, ChannelStats] = {}
+
+    def put(self, channel: str, value: Any) -> None:
+        with self._lock:
+            self._latest[channel] = (value, self._clock.now())
+            self.stats.setdefault(channel, ChannelStats()).received += 1
+
+    def drop(self, channel: str, reason: str) -> int:
+        with self._lock:
+            st = self.stats.setdefault(channel, ChannelStats())
+            st.dropped += 1
+            st.last_error = reason
+            return st.dropped
+
+    def take(self) -> dict[str, tuple[Any, float]]:
+        """Everything received since the last take (one value per channel: the newest)."""
+        with self._lock:
+            latest, self._latest = self._latest, {}
+            return latest
+
+    def summary(self) -> dict[str, dict[str, Any]]:
+        with self._lock:
+            return {c: {"received": s.received, "dropped": s.dropped, **({"last_error": s.last_error} if s.last_error else {})}
+                    for c, s in self.stats.items()}
+
+
+class Bus:
+    """Opens the session and hands out typed subscriptions and publishers by channel name."""
+
+    def __init__(self, profile: Profile, connect: list[str] | None = None, listen: list[str] | None = None,
+                 mode: str | None = None):
+        self.profile = profile
+        self.style = make_style(profile.key_style, domain=profile.ros_domain)
+        self.session = zenoh.open(zenoh_config(profile, connect, listen, mode))
+        self._handles: list[Any] = []  # keep declarations (and the liveliness token) alive
+
+    def subscribe_ros(self, channel: str, on_value: Callable[[Any], None], on_error: Callable[[str], None]) -> None:
+        """Decode each sample of a ROS channel; a malformed one goes to ``on_error``, never raises."""
+        typename = self.profile.typename(channel)
+        codec = CODECS[typename]
+
+        def handle(payload: bytes) -> None:
+            try:
+                value = codec.decode(payload)
+            except cdr.DecodeError as exc:
+                on_error(str(exc))
+                return
+            on_value(value)
+
+        self._handles.append(self.style.subscriber(self.session, self.profile.key(channel), typename, handle))
+
+    def ros_publisher(self, channel: str) -> Callable[[Any], None]:
+        typename = self.profile.typename(channel)
+        codec = CODECS[typename]
+        pub = self.style.publisher(self.session, self.profile.key(channel), typename)
+        self._handles.append(pub)
+        return lambda value: pub.put(codec.encode(value))
+
+    def subscribe_raw(self, channel: str, on_payload: Callable[[bytes], None]) -> None:
+        sub = self.session.declare_subscriber(self.profile.key(channel), lambda s: on_payload(s.payload.to_bytes()))
+        self._handles.append(sub)
+
+    def json_publisher(self, channel: str) -> Callable[[dict], None]:
+        pub = self.session.declare_publisher(self.profile.key(channel), encoding=zenoh.Encoding.APPLICATION_JSON)
+        self._handles.append(pub)
+        return lambda obj: pub.put(json.dumps(obj, separators=(",", ":")))
+
+    def json_queryable(self, channel: str, answer: Callable[[], dict]) -> None:
+        key = self.profile.key(channel)
+
+        def reply(query: zenoh.Query) -> None:
+            query.reply(key, json.dumps(answer(), separators=(",", ":")), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+        self._handles.append(self.session.declare_queryable(key, reply))
+
+    def declare_alive(self, name: str) -> str:
+        key = f"{self.profile.key('alive')}/{name}"
+        self._handles.append(self.session.liveliness().declare_token(key))
+        return key
+
+    def close(self) -> None:
+        for handle in reversed(self._handles):
+            undeclare = getattr(handle, "undeclare", None)
+            if undeclare is not None:
+                with contextlib.suppress(Exception):  # already gone with a closing session
+                    undeclare()
+        self._handles.clear()
+        self.session.close()
+
+
+class Events:
+    """JSON events on ``racetree/events`` (one object per sample), also kept in memory for status."""
+
+    def __init__(self, publish: Callable[[dict], None] | None, clock, keep: int = 50):
+        self._publish = publish
+        self._clock = clock
+        self._lock = threading.Lock()
+        self.recent: list[dict] = []
+        self._keep = keep
+
+    def emit(self, kind: str, **fields: Any) -> dict:
+        event = {"t": round(self._clock.now(), 4), "wall": round(time.time(), 3), "type": kind, **fields}
+        with self._lock:
+            self.recent.append(event)
+            del self.recent[:-self._keep]
+        if self._publish is not None:
+            self._publish(event)
+        return event

@@ -1,0 +1,385 @@
+"""Tree files: parse and validate everything first, then build py_trees objects.
+
+A tree file is YAML with a ``root`` node (and optionally ``name`` and ``doc``). A node is a mapping
+with ``type`` and, optionally, ``name``, ``doc``, ``remap`` and the type's own fields; composites
+take ``children``, decorators ``child`` (and EternalGuard a ``condition`` subtree); any node may be
+replaced by ``{include: other.yaml}`` (path relative to the including file) with optional ``name``
+and ``remap``. See docs/trees.md.
+
+:func:`load` returns a validated :class:`TreeSpec` or raises one :class:`InputError` listing every
+problem; :meth:`TreeSpec.build` then makes the tree. Nothing is built before every check passed,
+so a bad file never leaves a half-made tree (or half-registered blackboard clients) behind.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import py_trees
+import yaml
+
+from behaviors.base import RaceBehaviour
+from racetree.diagnostics import Diagnostic, InputError, compose_yaml, mapping_items, to_python
+from racetree.loader.kinds import COMPOSITE, DECORATOR, LEAF, Kind, all_kinds
+
+RESERVED = {"type", "name", "doc", "remap", "children", "child", "condition", "include"}
+TOP_LEVEL = {"root", "name", "doc"}
+
+
+@dataclass
+class NodeSpec:
+    kind: Kind
+    name: str
+    params: dict[str, Any]
+    children: list[NodeSpec] = field(default_factory=list)
+    condition: NodeSpec | None = None
+    remap: dict[str, str] = field(default_factory=dict)  # effective, outer remaps applied
+    where: Diagnostic | None = None  # position of the node (message empty)
+
+    def iterate(self):
+        yield self
+        if self.condition is not None:
+            yield from self.condition.iterate()
+        for child in self.children:
+            yield from child.iterate()
+
+
+@dataclass
+class TreeSpec:
+    name: str
+    root: NodeSpec
+    files: list[str]
+
+    def build(self) -> py_trees.behaviour.Behaviour:
+        """The py_trees root. Errors raised by a behaviour's own constructor are reported with the
+        node's position, and nothing built so far is kept."""
+        try:
+            return _build(self.root)
+        except _BuildError as exc:
+            raise InputError([exc.diagnostic]) from None
+
+    def node_count(self) -> int:
+        return sum(1 for _ in self.root.iterate())
+
+
+class _BuildError(Exception):
+    def __init__(self, diagnostic: Diagnostic):
+        self.diagnostic = diagnostic
+
+
+def _build(spec: NodeSpec) -> py_trees.behaviour.Behaviour:
+    kind = spec.kind
+    if kind.category == LEAF and kind.leaf_class is not None:
+        try:
+            return kind.leaf_class(name=spec.name, remap=spec.remap, **spec.params)
+        except (TypeError, ValueError) as exc:
+            w = spec.where
+            raise _BuildError(Diagnostic(w.file, w.line, w.col, f"{kind.name} '{spec.name}': {exc}")) from exc
+    children = [_build(c) for c in spec.children]
+    if spec.condition is not None:
+        children.append(_build(spec.condition))
+    return kind.build(spec.name, spec.params, children)
+
+
+def load(path: str | Path, registry: dict[str, type[RaceBehaviour]] | None = None) -> TreeSpec:
+    """Parse and validate a tree file and everything it includes."""
+    if registry is None:
+        from behaviors.registry import default_registry
+
+        registry = default_registry()
+    checker = _Checker(all_kinds(registry))
+    path = Path(path)
+    root, name = checker.load_file(path, include_stack=(), where=None)
+    if not checker.problems and root is not None:
+        checker.check_names(root)
+        checker.check_selected(root)
+    if checker.problems:
+        raise InputError(checker.problems)
+    assert root is not None
+    return TreeSpec(name or path.stem, root, checker.files)
+
+
+def check(path: str | Path, registry: dict[str, type[RaceBehaviour]] | None = None) -> list[Diagnostic]:
+    """Every problem in a tree file, building it too so constructor checks run; [] when it is fine."""
+    try:
+        load(path, registry).build()
+    except InputError as exc:
+        return exc.diagnostics
+    return []
+
+
+def _suggest(word: str, options) -> str:
+    close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+class _Checker:
+    def __init__(self, kinds: dict[str, Kind]):
+        self.kinds = kinds
+        self.problems: list[Diagnostic] = []
+        self.files: list[str] = []
+
+    def error(self, file: str, node: yaml.Node | None, message: str) -> None:
+        self.problems.append(Diagnostic.at(file, node, message))
+
+    # --- files --------------------------------------------------------------------------------
+    def load_file(self, path: Path, include_stack: tuple[Path, ...], where: tuple[str, yaml.Node] | None):
+        resolved = path.resolve()
+        if resolved in include_stack:
+            cycle = " -> ".join(p.name for p in (*include_stack, resolved))
+            self.error(where[0], where[1], f"include cycle: {cycle}")
+            return None, None
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            if where is None:
+                self.problems.append(Diagnostic(str(path), 1, 1, f"cannot read tree file: {exc.strerror or exc}"))
+            else:
+                self.error(where[0], where[1], f"cannot read included file {path}: {exc.strerror or exc}")
+            return None, None
+        file = str(path)
+        self.files.append(file)
+        try:
+            doc = compose_yaml(file, text)
+        except InputError as exc:
+            self.problems.extend(exc.diagnostics)
+            return None, None
+        if not isinstance(doc, yaml.MappingNode):
+            self.error(file, doc, "a tree file must be a mapping with a 'root' node")
+            return None, None
+        fields = {}
+        for key, key_node, value in mapping_items(file, doc, self.problems):
+            if key not in TOP_LEVEL:
+                self.error(file, key_node, f"unknown top-level key '{key}'{_suggest(key, TOP_LEVEL)}; expected root, name, doc")
+                continue
+            fields[key] = (key_node, value)
+        if "root" not in fields:
+            self.error(file, doc, "missing 'root': the tree's top node")
+            return None, None
+        name = None
+        if "name" in fields:
+            name = to_python(fields["name"][1])
+            if not isinstance(name, str):
+                self.error(file, fields["name"][1], "'name' must be a string")
+                name = None
+        stack = (*include_stack, resolved)
+        return self.node(file, fields["root"][1], stack, outer_remap={}), name
+
+    # --- nodes --------------------------------------------------------------------------------
+    def node(self, file: str, node: yaml.Node, stack: tuple[Path, ...], outer_remap: dict[str, str]) -> NodeSpec | None:
+        if not isinstance(node, yaml.MappingNode):
+            self.error(file, node, "a node must be a mapping with a 'type' (or an 'include')")
+            return None
+        fields: dict[str, tuple[yaml.Node, yaml.Node]] = {
+            key: (key_node, value) for key, key_node, value in mapping_items(file, node, self.problems)}
+        remap = self.remap(file, fields.get("remap"), outer_remap)
+        if "include" in fields:
+            return self.include(file, node, fields, stack, remap)
+        if "type" not in fields:
+            self.error(file, node, "node has no 'type'")
+            return None
+        type_node = fields["type"][1]
+        type_name = to_python(type_node)
+        kind = self.kinds.get(type_name) if isinstance(type_name, str) else None
+        if kind is None:
+            self.error(file, type_node, f"unknown node type '{type_name}'{_suggest(str(type_name), self.kinds)}")
+            self.check_orphans(file, fields, stack, remap)
+            return None
+        name = type_name
+        if "name" in fields:
+            name = to_python(fields["name"][1])
+            if not isinstance(name, str) or not name:
+                self.error(file, fields["name"][1], "'name' must be a non-empty string")
+                name = type_name
+        explicit_name = "name" in fields
+        params = self.params(file, kind, name, fields)
+        spec = NodeSpec(kind, name, params, remap=remap, where=Diagnostic.at(file, node, ""))
+        spec.explicit_name = explicit_name  # type: ignore[attr-defined]
+        allowed = {"children"} if kind.category == COMPOSITE else {"child"} if kind.category == DECORATOR else set()
+        if kind.name == "EternalGuard":
+            allowed = {"child", "condition"}
+        for field_name in ("children", "child", "condition"):
+            if field_name in fields and field_name not in allowed:
+                self.error(file, fields[field_name][0], f"{kind.category} '{name}' ({kind.name}) takes no '{field_name}'")
+        if kind.category == COMPOSITE:
+            spec.children = self.children(file, node, fields, name, kind, stack, remap)
+        elif kind.category == DECORATOR:
+            child = self.single(file, node, fields, "child", name, kind, stack, remap)
+            spec.children = [child] if child else []
+            if kind.name == "EternalGuard":
+                spec.condition = self.single(file, node, fields, "condition", name, kind, stack, remap)
+        if kind.category == LEAF and kind.leaf_class is not None:
+            used = {k.default for k in kind.leaf_class.KEYS.values()}
+            spec.keys_used = used  # type: ignore[attr-defined]
+        self.check_remap_used(file, fields.get("remap"), spec)
+        return spec
+
+    def check_orphans(self, file, fields, stack, remap) -> None:
+        """Still validate the subtrees of a node that cannot be built, so all errors show at once."""
+        for field_name in ("children", "child", "condition"):
+            value = fields.get(field_name, (None, None))[1]
+            nodes = value.value if isinstance(value, yaml.SequenceNode) else [value] if value is not None else []
+            for child in nodes:
+                self.node(file, child, stack, remap)
+
+    def include(self, file, node, fields, stack, remap) -> NodeSpec | None:
+        for key in fields:
+            if key not in ("include", "name", "remap", "doc"):
+                self.error(file, fields[key][0], f"an include takes only name, remap and doc, not '{key}'")
+        target = to_python(fields["include"][1])
+        if not isinstance(target, str):
+            self.error(file, fields["include"][1], "'include' must be a file path")
+            return None
+        path = Path(file).parent / target
+        sub, _ = self.load_file(path, stack, where=(file, fields["include"][1]))
+        if sub is None:
+            return None
+        _apply_remap(sub, remap)
+        if "name" in fields:
+            name = to_python(fields["name"][1])
+            if isinstance(name, str) and name:
+                sub.name = name
+                sub.where = Diagnostic.at(file, node, "")
+                sub.explicit_name = True  # type: ignore[attr-defined]
+        self.check_remap_used(file, fields.get("remap"), sub)
+        return sub
+
+    def params(self, file, kind: Kind, name: str, fields) -> dict[str, Any]:
+        out = {}
+        for key, (key_node, value_node) in fields.items():
+            if key in RESERVED:
+                continue
+            spec = kind.params.get(key)
+            if spec is None:
+                known = ", ".join(sorted(kind.params)) or "none"
+                self.error(file, key_node, f"{kind.name} '{name}' has no parameter '{key}'"
+                           f"{_suggest(key, list(kind.params) + list(RESERVED))} (parameters: {known})")
+                continue
+            value = to_python(value_node)
+            problem = spec.check(value)
+            if problem:
+                self.error(file, value_node, f"{kind.name} '{name}': parameter '{key}' {problem}")
+                continue
+            out[key] = spec.convert(value)
+        for pname, spec in kind.params.items():
+            if pname not in fields:
+                if spec.required:
+                    self.error(file, fields["type"][1], f"{kind.name} '{name}' needs parameter '{pname}' ({spec.type_name})"
+                               + (f": {spec.doc}" if spec.doc else ""))
+                else:
+                    out[pname] = spec.default
+        return out
+
+    def children(self, file, node, fields, name, kind, stack, remap) -> list[NodeSpec]:
+        if "children" not in fields:
+            self.error(file, node, f"{kind.name} '{name}' needs 'children' (a list of nodes)")
+            return []
+        seq = fields["children"][1]
+        if not isinstance(seq, yaml.SequenceNode):
+            self.error(file, seq, f"{kind.name} '{name}': 'children' must be a list of nodes")
+            return []
+        if not seq.value:
+            self.error(file, seq, f"{kind.name} '{name}' has no children")
+            return []
+        kids = [self.node(file, child, stack, remap) for child in seq.value]
+        return [k for k in kids if k is not None]
+
+    def single(self, file, node, fields, field_name, name, kind, stack, remap) -> NodeSpec | None:
+        if field_name not in fields:
+            self.error(file, node, f"{kind.name} '{name}' needs '{field_name}' (one node)")
+            return None
+        value = fields[field_name][1]
+        if isinstance(value, yaml.SequenceNode):
+            self.error(file, value, f"{kind.name} '{name}': '{field_name}' is one node, not a list")
+            return None
+        return self.node(file, value, stack, remap)
+
+    # --- remapping ------------------------------------------------------------------------------
+    def remap(self, file, entry, outer: dict[str, str]) -> dict[str, str]:
+        """This node's remaps composed with its ancestors': a key goes through the inner map first."""
+        if entry is None:
+            return dict(outer)
+        key_node, value = entry
+        if not isinstance(value, yaml.MappingNode):
+            self.error(file, value, "'remap' must map blackboard keys to keys, e.g. {/mission/goal: /mission/goal_2}")
+            return dict(outer)
+        inner = {}
+        for src, _src_node, dst_node in mapping_items(file, value, self.problems):
+            dst = to_python(dst_node)
+            if not isinstance(dst, str) or not dst.strip("/"):
+                self.error(file, dst_node, f"remap of '{src}' must name a blackboard key")
+                continue
+            inner[_absolute(src)] = _absolute(dst)
+        return _compose(inner, outer)
+
+    def check_remap_used(self, file, entry, spec: NodeSpec) -> None:
+        if entry is None or not isinstance(entry[1], yaml.MappingNode):
+            return
+        used = set()
+        for node in spec.iterate():
+            used |= getattr(node, "keys_used", set())
+        for src, src_node, _ in mapping_items(file, entry[1], []):
+            if _absolute(src) not in used:
+                self.error(file, src_node, f"remap of '{_absolute(src)}' matches no key used below"
+                           f"{_suggest(_absolute(src), used)}")
+
+    # --- whole-tree checks -------------------------------------------------------------------
+    def check_names(self, root: NodeSpec) -> None:
+        """Names identify nodes in status, events and the viewer, so they must be unique. Unnamed
+        nodes take their type's name, numbered when it repeats; explicit duplicates are errors."""
+        first: dict[str, NodeSpec] = {}
+        counts: dict[str, int] = {}
+        for spec in root.iterate():
+            if getattr(spec, "explicit_name", False):
+                if spec.name in first:
+                    f = first[spec.name].where
+                    w = spec.where
+                    self.problems.append(Diagnostic(w.file, w.line, w.col,
+                                                    f"duplicate name '{spec.name}' (first at {f.file}:{f.line}:{f.col})"))
+                else:
+                    first[spec.name] = spec
+        for spec in root.iterate():
+            if not getattr(spec, "explicit_name", False):
+                base = spec.name
+                counts[base] = counts.get(base, 0) + 1
+                candidate = base if counts[base] == 1 and base not in first else f"{base} #{counts[base]}"
+                while candidate in first:
+                    counts[base] += 1
+                    candidate = f"{base} #{counts[base]}"
+                spec.name = candidate
+                first[candidate] = spec
+
+    def check_selected(self, root: NodeSpec) -> None:
+        for spec in root.iterate():
+            if spec.kind.name != "Parallel":
+                continue
+            names = {c.name for c in spec.children}
+            w = spec.where
+            if spec.params["policy"] == "SuccessOnSelected" and not spec.params["selected"]:
+                self.problems.append(Diagnostic(w.file, w.line, w.col, f"Parallel '{spec.name}': SuccessOnSelected needs 'selected'"))
+            for sel in spec.params["selected"]:
+                if sel not in names:
+                    self.problems.append(Diagnostic(w.file, w.line, w.col,
+                                                    f"Parallel '{spec.name}': selected '{sel}' is not a child{_suggest(sel, names)}"))
+
+
+def _absolute(key: str) -> str:
+    return "/" + str(key).strip("/")
+
+
+def _compose(inner: dict[str, str], outer: dict[str, str]) -> dict[str, str]:
+    out = dict(outer)
+    for src, dst in inner.items():
+        out[src] = outer.get(dst, dst)
+    return out
+
+
+def _apply_remap(spec: NodeSpec, remap: dict[str, str]) -> None:
+    """Push an include's remaps into the included subtree (which was loaded without them)."""
+    if not remap:
+        return
+    for node in spec.iterate():
+        node.remap = _compose(node.remap, remap)

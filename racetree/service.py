@@ -1,0 +1,231 @@
+"""The racetree service: a loaded tree ticking against Zenoh input, one drive command per tick.
+
+Per tick: move the sensor values and goal messages that arrived since the last tick onto the
+blackboard, tick the tree (behaviours propose drive commands), let the arbiter pick one, publish it
+stamped with the tick's clock time, and publish the status if its summary changed.
+
+The same class runs on the car (wall clock, ROS 2 bridge keys) and against the simulator (``clock``
+key, lockstep): only the profile differs.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import traceback
+from typing import Any
+
+import py_trees
+from py_trees.common import Access, Status
+
+from bridges.types import Drive
+from racetree import goals as goal_msgs
+from racetree.arbiter import Arbiter, Decision
+from racetree.bus import Bus, Events, SensorInbox
+from racetree.clock import SimClock, WallClock
+from racetree.loader import TreeSpec
+from racetree.profile import Profile
+from racetree.runner import Runner
+
+log = logging.getLogger("racetree")
+
+SENSOR_CHANNELS = ("scan", "image", "odom", "pose")
+
+
+class Service:
+    def __init__(self, spec: TreeSpec, profile: Profile, name: str = "racetree",
+                 connect: list[str] | None = None, listen: list[str] | None = None, mode: str | None = None):
+        self.spec = spec
+        self.profile = profile
+        self.name = name
+        self.clock = SimClock() if profile.clock == "sim" else WallClock()
+        self.arbiter = Arbiter(self.clock, profile.limits.proposal_timeout_s, profile.limits.max_speed,
+                               profile.limits.max_steering)
+        self.inbox = SensorInbox(self.clock)
+        self._goal_queue: queue.SimpleQueue[goal_msgs.GoalCommand] = queue.SimpleQueue()
+        self.goals: list[tuple[float, float]] = []
+        self.goals_version = 0
+        self.goals_rejected = 0
+        self.faults = 0
+        self.state = "starting"
+        self.decision = Decision(0.0, 0.0, 0, "starting", "arbiter")
+        self._last_summary: Any = None
+        self._stop = threading.Event()
+        self._started_wall = time.monotonic()
+
+        py_trees.blackboard.Blackboard.clear()  # one service per process owns the blackboard
+        self.tree = py_trees.trees.BehaviourTree(spec.build())
+        self.writer = py_trees.blackboard.Client(name="racetree.service")
+        for ch in SENSOR_CHANNELS:
+            for key in (f"/sensors/{ch}", f"/sensors/{ch}_received"):
+                self.writer.register_key(key=key, access=Access.WRITE)
+                self.writer.set(key, None)
+        for key, value in (("/mission/goals", []), ("/mission/goals_version", 0), ("/mission/state", "")):
+            self.writer.register_key(key=key, access=Access.WRITE)
+            self.writer.set(key, value)
+
+        self.bus = Bus(profile, connect, listen, mode)
+        self.events = Events(self.bus.json_publisher("events"), self.clock)
+        self.runner = Runner(self._tick, self.clock, 1.0 / profile.tick_hz)
+        self._publish_drive = self.bus.ros_publisher("drive")
+        self._publish_safety = self.bus.ros_publisher("safety")
+        self._publish_status = self.bus.json_publisher("status")
+        for ch in SENSOR_CHANNELS:
+            self.bus.subscribe_ros(ch, lambda v, ch=ch: self.inbox.put(ch, v),
+                                   lambda reason, ch=ch: self._sensor_dropped(ch, reason))
+        self.bus.subscribe_raw("goals", self._on_goal_message)
+        self.bus.subscribe_ros("clicked_goals", self._on_clicked_goals,
+                               lambda reason: self._reject_goal(f"bad PoseArray on {profile.key('clicked_goals')}: {reason}"))
+        if isinstance(self.clock, SimClock):
+            self.bus.subscribe_ros("clock", self.clock.set, lambda reason: self._sensor_dropped("clock", reason))
+        self.bus.json_queryable("status", self.status)
+        self.tree.setup(timeout=15.0, clock=self.clock, arbiter=self.arbiter, events=self.events, profile=profile)
+        self.alive_key = self.bus.declare_alive(name)
+
+    # --- input callbacks (Zenoh threads): decode, validate, enqueue; never touch the tree -------
+    def _sensor_dropped(self, channel: str, reason: str) -> None:
+        dropped = self.inbox.drop(channel, reason)
+        if dropped == 1 or dropped % 100 == 0:  # say it once, then every hundredth
+            self.events.emit("sensor_dropped", channel=channel, dropped=dropped, reason=reason)
+
+    def _reject_goal(self, reason: str) -> None:
+        self.goals_rejected += 1
+        self.events.emit("goal_rejected", reason=reason)
+
+    def _on_goal_message(self, payload: bytes) -> None:
+        try:
+            command = goal_msgs.parse_goal_message(payload, self.profile.limits.max_goals)
+        except goal_msgs.GoalError as exc:
+            self._reject_goal(str(exc))
+            return
+        self._goal_queue.put(command)
+
+    def _on_clicked_goals(self, poses) -> None:
+        points = tuple((x, y) for x, y, _ in poses.poses)
+        if not points or len(points) > self.profile.limits.max_goals:
+            self._reject_goal(f"clicked goals: {len(points)} poses (need 1 to {self.profile.limits.max_goals})")
+            return
+        self._goal_queue.put(goal_msgs.GoalCommand("replace", points))
+
+    # --- the tick --------------------------------------------------------------------------------
+    def _apply_inputs(self) -> None:
+        for channel, (value, received) in self.inbox.take().items():
+            self.writer.set(f"/sensors/{channel}", value)
+            self.writer.set(f"/sensors/{channel}_received", received)
+        while True:
+            try:
+                command = self._goal_queue.get_nowait()
+            except queue.Empty:
+                break
+            if command.mode == "cancel":
+                self.goals = []
+            elif command.mode == "append":
+                self.goals = self.goals + list(command.goals)
+            else:
+                self.goals = list(command.goals)
+            self.goals_version += 1
+            self.writer.set("/mission/goals", list(self.goals))
+            self.writer.set("/mission/goals_version", self.goals_version)
+            self.events.emit("goals_cancelled" if command.mode == "cancel" else "goal_accepted",
+                             mode=command.mode, count=len(command.goals), goals=[list(g) for g in command.goals],
+                             version=self.goals_version)
+
+    def _tick(self) -> None:
+        self._apply_inputs()
+        try:
+            self.tree.tick()
+        except Exception as exc:  # a broken behaviour must not take the car's stop command with it
+            self.faults += 1
+            if self.faults == 1 or self.faults % 100 == 0:
+                self.events.emit("fault", error=f"{type(exc).__name__}: {exc}", count=self.faults,
+                                 where=traceback.format_exc(limit=-1).strip().splitlines()[-2:])
+            self.arbiter.clear()
+        decision = self.arbiter.decide()
+        self._send(decision)
+        self._note_change(decision)
+        self.decision = decision
+        summary = self._summary()
+        if summary != self._last_summary:
+            self._last_summary = summary
+            self._publish_status(self.status())
+
+    def _send(self, decision: Decision) -> None:
+        drive = Drive(self.clock.now(), decision.speed, decision.steering_angle)
+        self._publish_drive(drive)
+        if decision.is_safety:
+            self._publish_safety(drive)
+
+    def _note_change(self, decision: Decision) -> None:
+        old = self.decision
+        if (old.source, old.reason) == (decision.source, decision.reason):
+            return
+        kind = "preempted" if decision.priority > old.priority else "drive_source"
+        self.events.emit(kind, source=decision.source, reason=decision.reason, priority=decision.priority,
+                         previous=old.source, previous_reason=old.reason)
+
+    # --- status -----------------------------------------------------------------------------------
+    def _mission_state(self) -> str:
+        return self.writer.get("/mission/state") or ""
+
+    def _summary(self) -> tuple:
+        root = self.tree.root
+        tip = self.tree.tip()
+        return (self.state, root.status.value, tip.name if tip else None, self.goals_version,
+                self._mission_state(), self.decision.source, self.decision.reason)
+
+    def status(self) -> dict:
+        tip = self.tree.tip()
+        d = self.decision
+        return {
+            "name": self.name,
+            "tree": self.spec.name,
+            "state": self.state,
+            "clock": "sim" if self.clock.sim else "wall",
+            "time": round(self.clock.now(), 4),
+            "uptime_s": round(time.monotonic() - self._started_wall, 2),
+            "root_status": self.tree.root.status.value,
+            "tip": tip.name if tip else None,
+            "mission": self._mission_state(),
+            "goals": [list(g) for g in self.goals],
+            "goals_version": self.goals_version,
+            "goals_rejected": self.goals_rejected,
+            "drive": {"speed": round(d.speed, 4), "steering_angle": round(d.steering_angle, 4),
+                      "priority": d.priority, "source": d.source, "reason": d.reason},
+            "ticks": self.runner.stats.summary(),
+            "faults": self.faults,
+            "sensors": self.inbox.summary(),
+            "recent_events": self.events.recent[-10:],
+        }
+
+    # --- life cycle -------------------------------------------------------------------------------
+    def run(self, max_ticks: int | None = None, duration: float | None = None) -> None:
+        self.state = "running"
+        self.events.emit("started", tree=self.spec.name, profile=self.profile.name, alive=self.alive_key)
+        try:
+            self.runner.run(self._stop, max_ticks=max_ticks, duration=duration)
+        finally:
+            self.shutdown()
+
+    def stop(self) -> None:
+        """Ask a running service to stop (thread- and signal-safe)."""
+        self._stop.set()
+
+    def shutdown(self) -> None:
+        """Halt the tree, command a stop on both drive keys, say so, and close the session."""
+        if self.state == "stopped":
+            return
+        self.state = "stopped"
+        if self.tree.root.status == Status.RUNNING:
+            self.tree.interrupt()
+        self.arbiter.clear()
+        stop = Decision(0.0, 0.0, 0, "shutdown", "service")
+        drive = Drive(self.clock.now(), 0.0, 0.0)
+        self._publish_drive(drive)
+        self._publish_safety(drive)
+        self.decision = stop
+        self.events.emit("stopped", ticks=self.runner.stats.count)
+        self._publish_status(self.status())
+        self.tree.shutdown()
+        self.bus.close()
