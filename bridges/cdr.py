@@ -12,10 +12,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
-from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from bridges.types import Drive, Image, Odometry, PoseList, Scan
+from bridges.types import Drive, Image, Odometry, Pose, PoseList, Scan
 
 ACKERMANN_DRIVE_MSG = """\
 float32 steering_angle
@@ -114,15 +115,27 @@ def image_to_ros(image: Image):
     )
 
 
+# Encodings a car's camera driver may publish (the ZED wrapper publishes bgra8) -> channels.
+# bgr8 stays a zero-copy view on the payload; others need one copy to become contiguous BGR.
+_IMAGE_ENCODINGS = {"bgr8": 3, "rgb8": 3, "bgra8": 4, "rgba8": 4}
+_TO_BGR = {"rgb8": cv2.COLOR_RGB2BGR, "bgra8": cv2.COLOR_BGRA2BGR, "rgba8": cv2.COLOR_RGBA2BGR}
+
+
 def image_from_ros(m) -> Image:
-    if m.encoding not in ("bgr8", "rgb8"):
-        raise DecodeError(f"image encoding {m.encoding!r} is not supported (bgr8 or rgb8)")
+    enc = m.encoding.lower()
+    channels = _IMAGE_ENCODINGS.get(enc)
+    if channels is None:
+        raise DecodeError(f"image encoding {m.encoding!r} is not supported (bgr8, rgb8, bgra8, rgba8)")
     h, w, step = int(m.height), int(m.width), int(m.step)
-    if step < w * 3 or len(m.data) != h * step:
-        raise DecodeError(f"image data is {len(m.data)} bytes, expected {h}x{step} for {w}x{h} bgr8")
-    pixels = np.asarray(m.data).reshape(h, step)[:, : w * 3].reshape(h, w, 3)
-    if m.encoding == "rgb8":
-        pixels = pixels[..., ::-1]
+    if step < w * channels or len(m.data) != h * step:
+        raise DecodeError(f"image data is {len(m.data)} bytes, expected {h}x{step} for {w}x{h} {enc}")
+    rows = np.asarray(m.data).reshape(h, step)
+    pixels = rows[:, : w * channels].reshape(h, w, channels)
+    if enc == "bgr8":
+        if step != w * 3:  # padded rows: make it contiguous once, skills expect C order
+            pixels = np.ascontiguousarray(pixels)
+    else:  # OpenCV converts 40x faster than a numpy channel shuffle + copy (25 us vs 1 ms at 672x376)
+        pixels = cv2.cvtColor(pixels if step == w * channels else np.ascontiguousarray(pixels), _TO_BGR[enc])
     return Image(_seconds(m.header.stamp), pixels, m.header.frame_id)
 
 
@@ -183,6 +196,44 @@ def clock_from_ros(m) -> float:
     return _seconds(m.clock)
 
 
+def _pose_to_ros(x: float, y: float, yaw: float):
+    T = _T
+    return T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=0.0),
+                                       orientation=_quat_from_yaw(yaw))
+
+
+def pose_stamped_to_ros(p: Pose):
+    return _T["geometry_msgs/msg/PoseStamped"](header=_header(p.stamp, p.frame_id), pose=_pose_to_ros(p.x, p.y, p.yaw))
+
+
+def pose_stamped_from_ros(m) -> Pose:
+    q = m.pose
+    return Pose(_seconds(m.header.stamp), float(q.position.x), float(q.position.y), yaw_from_quaternion(q.orientation),
+                m.header.frame_id)
+
+
+def pose_cov_to_ros(p: Pose):
+    cov = np.zeros(36) if p.covariance is None else np.asarray(p.covariance, dtype=np.float64).reshape(36)
+    pwc = _T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose_to_ros(p.x, p.y, p.yaw), covariance=cov)
+    return _T["geometry_msgs/msg/PoseWithCovarianceStamped"](header=_header(p.stamp, p.frame_id), pose=pwc)
+
+
+def pose_cov_from_ros(m) -> Pose:
+    q = m.pose.pose
+    return Pose(_seconds(m.header.stamp), float(q.position.x), float(q.position.y), yaw_from_quaternion(q.orientation),
+                m.header.frame_id, np.asarray(m.pose.covariance))
+
+
+def _scalar(typename: str, kind: type):
+    def to_ros(value):
+        return _T[typename](data=kind(value))
+
+    def from_ros(m):
+        return kind(m.data)
+
+    return to_ros, from_ros
+
+
 @dataclass(frozen=True)
 class Codec:
     """Bytes <-> plain value for one ROS 2 message type."""
@@ -217,6 +268,8 @@ def _check_finite(value: Any, typename: str) -> None:
         numbers = [value.angle_min, value.angle_increment]
     elif isinstance(value, PoseList):
         numbers = [c for pose in value.poses for c in pose]
+    elif isinstance(value, Pose):
+        numbers = [value.x, value.y, value.yaw]
     if not all(math.isfinite(v) for v in numbers):
         raise DecodeError(f"{typename} carries a non-finite value")
 
@@ -227,3 +280,38 @@ ODOMETRY = Codec("nav_msgs/msg/Odometry", odometry_to_ros, odometry_from_ros)
 DRIVE = Codec("ackermann_msgs/msg/AckermannDriveStamped", drive_to_ros, drive_from_ros)
 POSE_ARRAY = Codec("geometry_msgs/msg/PoseArray", pose_list_to_ros, pose_list_from_ros)
 CLOCK = Codec("rosgraph_msgs/msg/Clock", clock_to_ros, clock_from_ros)
+POSE_STAMPED = Codec("geometry_msgs/msg/PoseStamped", pose_stamped_to_ros, pose_stamped_from_ros)
+POSE_COV = Codec("geometry_msgs/msg/PoseWithCovarianceStamped", pose_cov_to_ros, pose_cov_from_ros)
+STRING = Codec("std_msgs/msg/String", *_scalar("std_msgs/msg/String", str))
+FLOAT32 = Codec("std_msgs/msg/Float32", *_scalar("std_msgs/msg/Float32", float))
+BOOL = Codec("std_msgs/msg/Bool", *_scalar("std_msgs/msg/Bool", bool))
+
+CODECS: dict[str, Codec] = {c.typename: c for c in (SCAN, IMAGE, ODOMETRY, DRIVE, POSE_ARRAY, CLOCK, POSE_STAMPED,
+                                                     POSE_COV, STRING, FLOAT32, BOOL)}
+"""Every codec by ROS type name (``sensor_msgs/msg/LaserScan``)."""
+
+
+def codec_for(typename: str) -> Codec:
+    """The codec of a ROS type name, with the list of known ones when there is none."""
+    try:
+        return CODECS[typename]
+    except KeyError:
+        raise KeyError(f"no codec for {typename!r}; known: {', '.join(sorted(CODECS))}") from None
+
+
+def dds_typename(typename: str) -> str:
+    """``sensor_msgs/msg/LaserScan`` -> ``sensor_msgs::msg::dds_::LaserScan_``, the name on DDS and rmw_zenoh."""
+    pkg, kind, name = _split_typename(typename)
+    return f"{pkg}::{kind}::dds_::{name}_"
+
+
+def _split_typename(typename: str) -> tuple[str, str, str]:
+    parts = typename.split("/")
+    if len(parts) != 3 or not all(parts):
+        raise ValueError(f"not a ROS type name (pkg/msg/Name): {typename!r}")
+    return parts[0], parts[1], parts[2]
+
+
+def type_hash(typename: str) -> str:
+    """The RIHS01 type hash (REP 2016) rmw_zenoh puts in keys on Iron and later."""
+    return TYPESTORE.hash_rihs01(typename)

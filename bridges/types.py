@@ -73,3 +73,19 @@ class PoseList:
     stamp: float
     poses: list[tuple[float, float, float]]
     frame_id: str = "map"
+
+
+@dataclass(slots=True)
+class Pose:
+    """One planar pose (PoseStamped, or PoseWithCovarianceStamped with its 6x6 covariance).
+
+    Kept apart from :class:`Odometry` because a pose estimate has no twist and no child frame; a
+    consumer that gets a Pose knows nothing claimed the car's velocity.
+    """
+
+    stamp: float
+    x: float
+    y: float
+    yaw: float
+    frame_id: str = "map"
+    covariance: np.ndarray | None = None  # (36,) float64, row-major 6x6; None for PoseStamped
