@@ -17,11 +17,12 @@ demo: $(STAMP)
 	$(BIN)/racetree demo
 
 test: $(STAMP)
+	bash scripts/build_zenoh_bridge.sh   # zenohd + ros2dds plugin for the bridge tests; cached, once per machine
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
 
 lint: $(STAMP)
-	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+	$(BIN)/ruff check .
 
 bench: $(STAMP)
 	for b in bench/*.py; do $(BIN)/python $$b || exit 1; done

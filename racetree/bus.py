@@ -23,9 +23,6 @@ from bridges import cdr
 from bridges.keystyle import make_style
 from racetree.profile import Profile
 
-CODECS = {codec.typename: codec for codec in (cdr.SCAN, cdr.IMAGE, cdr.ODOMETRY, cdr.DRIVE, cdr.POSE_ARRAY, cdr.CLOCK)}
-
-
 def zenoh_config(profile: Profile, connect: list[str] | None = None, listen: list[str] | None = None,
                  mode: str | None = None) -> zenoh.Config:
     """The session config: the profile's Zenoh file (TLS, ACL, ...) first, then its settings on top."""
@@ -39,7 +36,10 @@ def zenoh_config(profile: Profile, connect: list[str] | None = None, listen: lis
     endpoints = listen if listen is not None else z.listen
     if endpoints:
         conf.insert_json5("listen/endpoints", json.dumps(endpoints))
-    if z.namespace:
+    if z.namespace and profile.key_style == "ros2dds":
+        # ros2dds keys are plain names, so Zenoh's own namespace prefixes them (as the bridge's
+        # `namespace` option does); rmw_zenoh keys start with the domain, so its style places the
+        # namespace inside the key and the JSON keys get the prefix from the Bus.
         conf.insert_json5("namespace", json.dumps(z.namespace))
     return conf
 
@@ -90,14 +90,21 @@ class Bus:
     def __init__(self, profile: Profile, connect: list[str] | None = None, listen: list[str] | None = None,
                  mode: str | None = None):
         self.profile = profile
-        self.style = make_style(profile.key_style, domain=profile.ros_domain)
+        namespace = profile.zenoh.namespace
+        if profile.key_style == "rmw_zenoh":
+            self.style = make_style("rmw_zenoh", domain=profile.ros_domain, namespace=namespace,
+                                    distro=profile.ros_distro, node=profile.name)
+            self._json_prefix = f"{namespace.strip('/')}/" if namespace else ""
+        else:
+            self.style = make_style("ros2dds")
+            self._json_prefix = ""
         self.session = zenoh.open(zenoh_config(profile, connect, listen, mode))
         self._handles: list[Any] = []  # keep declarations (and the liveliness token) alive
 
     def subscribe_ros(self, channel: str, on_value: Callable[[Any], None], on_error: Callable[[str], None]) -> None:
         """Decode each sample of a ROS channel; a malformed one goes to ``on_error``, never raises."""
         typename = self.profile.typename(channel)
-        codec = CODECS[typename]
+        codec = cdr.codec_for(typename)
 
         def handle(payload: bytes) -> None:
             try:
@@ -111,22 +118,26 @@ class Bus:
 
     def ros_publisher(self, channel: str) -> Callable[[Any], None]:
         typename = self.profile.typename(channel)
-        codec = CODECS[typename]
+        codec = cdr.codec_for(typename)
         pub = self.style.publisher(self.session, self.profile.key(channel), typename)
         self._handles.append(pub)
         return lambda value: pub.put(codec.encode(value))
 
+    def json_key(self, channel: str) -> str:
+        """Key of a racetree channel (goals, status, events, ...), namespaced in either style."""
+        return self._json_prefix + self.profile.key(channel)
+
     def subscribe_raw(self, channel: str, on_payload: Callable[[bytes], None]) -> None:
-        sub = self.session.declare_subscriber(self.profile.key(channel), lambda s: on_payload(s.payload.to_bytes()))
+        sub = self.session.declare_subscriber(self.json_key(channel), lambda s: on_payload(s.payload.to_bytes()))
         self._handles.append(sub)
 
     def json_publisher(self, channel: str) -> Callable[[dict], None]:
-        pub = self.session.declare_publisher(self.profile.key(channel), encoding=zenoh.Encoding.APPLICATION_JSON)
+        pub = self.session.declare_publisher(self.json_key(channel), encoding=zenoh.Encoding.APPLICATION_JSON)
         self._handles.append(pub)
         return lambda obj: pub.put(json.dumps(obj, separators=(",", ":")))
 
     def json_queryable(self, channel: str, answer: Callable[[], dict]) -> None:
-        key = self.profile.key(channel)
+        key = self.json_key(channel)
 
         def reply(query: zenoh.Query) -> None:
             query.reply(key, json.dumps(answer(), separators=(",", ":")), encoding=zenoh.Encoding.APPLICATION_JSON)
@@ -134,7 +145,7 @@ class Bus:
         self._handles.append(self.session.declare_queryable(key, reply))
 
     def declare_alive(self, name: str) -> str:
-        key = f"{self.profile.key('alive')}/{name}"
+        key = f"{self.json_key('alive')}/{name}"
         self._handles.append(self.session.liveliness().declare_token(key))
         return key
 

@@ -59,6 +59,7 @@ class Profile:
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     key_style: str = "ros2dds"
     ros_domain: int = 0
+    ros_distro: str = "jazzy"  # rmw_zenoh only: humble keys carry TypeHashNotSupported
     keys: dict[str, str] = field(default_factory=lambda: {c: k for c, (k, _) in CHANNELS.items()})
     clock: str = "wall"
     tick_hz: float = 50.0
@@ -80,9 +81,9 @@ _SECTIONS: dict[str, dict[str, type | tuple]] = {
                "sensor_timeout_s": float, "max_goals": int},
     "rates": {"tick_hz": float},
 }
-_TOP: dict[str, type | tuple] = {"name": str, "key_style": str, "ros_domain": int, "clock": str,
+_TOP: dict[str, type | tuple] = {"name": str, "key_style": str, "ros_domain": int, "ros_distro": str, "clock": str,
                                  "zenoh": dict, "limits": dict, "rates": dict, "keys": dict}
-_CHOICES = {"key_style": ("ros2dds", "rmw_zenoh"), "clock": ("wall", "sim"), "mode": ("peer", "client", "router")}
+_CHOICES = {"key_style": ("ros2dds", "rmw_zenoh"), "ros_distro": ("humble", "iron", "jazzy", "kilted", "rolling"), "clock": ("wall", "sim"), "mode": ("peer", "client", "router")}
 
 
 def resolve(name_or_path: str) -> Path:

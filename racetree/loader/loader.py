@@ -56,13 +56,27 @@ class TreeSpec:
     def build(self) -> py_trees.behaviour.Behaviour:
         """The py_trees root. Errors raised by a behaviour's own constructor are reported with the
         node's position, and nothing built so far is kept."""
+        before = set(py_trees.blackboard.Blackboard.clients)
         try:
-            return _build(self.root)
+            return _build(self.root, [])
         except _BuildError as exc:
+            _forget_clients(set(py_trees.blackboard.Blackboard.clients) - before)
             raise InputError([exc.diagnostic]) from None
 
     def node_count(self) -> int:
         return sum(1 for _ in self.root.iterate())
+
+
+def _forget_clients(ids: set) -> None:
+    """Drop the blackboard clients a failed build registered, including one whose constructor
+    raised half-way, so a tree that does not exist leaves nothing on the blackboard."""
+    board = py_trees.blackboard.Blackboard
+    for uid in ids:
+        board.clients.pop(uid, None)
+    for meta in board.metadata.values():
+        meta.read -= ids
+        meta.write -= ids
+        meta.exclusive -= ids
 
 
 class _BuildError(Exception):
@@ -70,7 +84,13 @@ class _BuildError(Exception):
         self.diagnostic = diagnostic
 
 
-def _build(spec: NodeSpec) -> py_trees.behaviour.Behaviour:
+def _build(spec: NodeSpec, built: list) -> py_trees.behaviour.Behaviour:
+    node = _build_one(spec, built)
+    built.append(node)
+    return node
+
+
+def _build_one(spec: NodeSpec, built: list) -> py_trees.behaviour.Behaviour:
     kind = spec.kind
     if kind.category == LEAF and kind.leaf_class is not None:
         try:
@@ -78,9 +98,9 @@ def _build(spec: NodeSpec) -> py_trees.behaviour.Behaviour:
         except (TypeError, ValueError) as exc:
             w = spec.where
             raise _BuildError(Diagnostic(w.file, w.line, w.col, f"{kind.name} '{spec.name}': {exc}")) from exc
-    children = [_build(c) for c in spec.children]
+    children = [_build(c, built) for c in spec.children]
     if spec.condition is not None:
-        children.append(_build(spec.condition))
+        children.append(_build(spec.condition, built))
     return kind.build(spec.name, spec.params, children)
 
 
@@ -96,6 +116,7 @@ def load(path: str | Path, registry: dict[str, type[RaceBehaviour]] | None = Non
     if not checker.problems and root is not None:
         checker.check_names(root)
         checker.check_selected(root)
+        checker.check_remaps(root)
     if checker.problems:
         raise InputError(checker.problems)
     assert root is not None
@@ -175,9 +196,10 @@ class _Checker:
             return None
         fields: dict[str, tuple[yaml.Node, yaml.Node]] = {
             key: (key_node, value) for key, key_node, value in mapping_items(file, node, self.problems)}
-        remap = self.remap(file, fields.get("remap"), outer_remap)
+        local = self.local_remap(file, fields.get("remap"))
+        remap = _compose(local, outer_remap)
         if "include" in fields:
-            return self.include(file, node, fields, stack, remap)
+            return self.include(file, node, fields, stack, remap, local)
         if "type" not in fields:
             self.error(file, node, "node has no 'type'")
             return None
@@ -197,6 +219,7 @@ class _Checker:
         explicit_name = "name" in fields
         params = self.params(file, kind, name, fields)
         spec = NodeSpec(kind, name, params, remap=remap, where=Diagnostic.at(file, node, ""))
+        spec.local_remaps = [(local, file, fields.get("remap"))]  # type: ignore[attr-defined]
         spec.explicit_name = explicit_name  # type: ignore[attr-defined]
         allowed = {"children"} if kind.category == COMPOSITE else {"child"} if kind.category == DECORATOR else set()
         if kind.name == "EternalGuard":
@@ -211,10 +234,6 @@ class _Checker:
             spec.children = [child] if child else []
             if kind.name == "EternalGuard":
                 spec.condition = self.single(file, node, fields, "condition", name, kind, stack, remap)
-        if kind.category == LEAF and kind.leaf_class is not None:
-            used = {k.default for k in kind.leaf_class.KEYS.values()}
-            spec.keys_used = used  # type: ignore[attr-defined]
-        self.check_remap_used(file, fields.get("remap"), spec)
         return spec
 
     def check_orphans(self, file, fields, stack, remap) -> None:
@@ -225,7 +244,7 @@ class _Checker:
             for child in nodes:
                 self.node(file, child, stack, remap)
 
-    def include(self, file, node, fields, stack, remap) -> NodeSpec | None:
+    def include(self, file, node, fields, stack, remap, local) -> NodeSpec | None:
         for key in fields:
             if key not in ("include", "name", "remap", "doc"):
                 self.error(file, fields[key][0], f"an include takes only name, remap and doc, not '{key}'")
@@ -244,7 +263,7 @@ class _Checker:
                 sub.name = name
                 sub.where = Diagnostic.at(file, node, "")
                 sub.explicit_name = True  # type: ignore[attr-defined]
-        self.check_remap_used(file, fields.get("remap"), sub)
+        sub.local_remaps.append((local, file, fields.get("remap")))  # type: ignore[attr-defined]
         return sub
 
     def params(self, file, kind: Kind, name: str, fields) -> dict[str, Any]:
@@ -298,33 +317,40 @@ class _Checker:
         return self.node(file, value, stack, remap)
 
     # --- remapping ------------------------------------------------------------------------------
-    def remap(self, file, entry, outer: dict[str, str]) -> dict[str, str]:
-        """This node's remaps composed with its ancestors': a key goes through the inner map first."""
+    def local_remap(self, file, entry) -> dict[str, str]:
+        """This node's own remaps (absolute keys); descendants see them composed with ancestors'."""
         if entry is None:
-            return dict(outer)
+            return {}
         key_node, value = entry
         if not isinstance(value, yaml.MappingNode):
             self.error(file, value, "'remap' must map blackboard keys to keys, e.g. {/mission/goal: /mission/goal_2}")
-            return dict(outer)
-        inner = {}
+            return {}
+        local = {}
         for src, _src_node, dst_node in mapping_items(file, value, self.problems):
             dst = to_python(dst_node)
             if not isinstance(dst, str) or not dst.strip("/"):
                 self.error(file, dst_node, f"remap of '{src}' must name a blackboard key")
                 continue
-            inner[_absolute(src)] = _absolute(dst)
-        return _compose(inner, outer)
+            local[_absolute(src)] = _absolute(dst)
+        return local
 
-    def check_remap_used(self, file, entry, spec: NodeSpec) -> None:
-        if entry is None or not isinstance(entry[1], yaml.MappingNode):
-            return
-        used = set()
-        for node in spec.iterate():
-            used |= getattr(node, "keys_used", set())
-        for src, src_node, _ in mapping_items(file, entry[1], []):
-            if _absolute(src) not in used:
-                self.error(file, src_node, f"remap of '{_absolute(src)}' matches no key used below"
-                           f"{_suggest(_absolute(src), used)}")
+    def check_remaps(self, spec: NodeSpec) -> set[str]:
+        """The keys a subtree uses as seen from above it; reports remaps that match none of them,
+        which are almost always typos that would silently leave a behaviour reading the wrong key."""
+        if spec.kind.leaf_class is not None:
+            keys = {k.default for k in spec.kind.leaf_class.KEYS.values()}
+        else:
+            keys = set()
+            for child in ([spec.condition] if spec.condition else []) + spec.children:
+                keys |= self.check_remaps(child)
+        for local, file, entry in getattr(spec, "local_remaps", []):
+            if entry is not None and isinstance(entry[1], yaml.MappingNode):
+                for src, src_node, _ in mapping_items(file, entry[1], []):
+                    if _absolute(src) not in keys:
+                        self.error(file, src_node, f"remap of '{_absolute(src)}' matches no key used below"
+                                   f"{_suggest(_absolute(src), keys)}")
+            keys = {local.get(k, k) for k in keys}
+        return keys
 
     # --- whole-tree checks -------------------------------------------------------------------
     def check_names(self, root: NodeSpec) -> None:
