@@ -27,7 +27,10 @@ REQUIRED = object()
 
 @dataclass(frozen=True)
 class Param:
-    """A typed leaf parameter. ``kind`` is float, int, bool, str, or "point" / "points" / "names"."""
+    """A typed leaf parameter. ``kind`` is float, int, bool, str, or "point" / "points" / "names" / "path".
+
+    A "path" is resolved against the directory of the tree file that sets it, and must exist, so a
+    tree and the maps it names move together and a typo is caught by ``racetree check``."""
 
     kind: Any
     default: Any = REQUIRED
@@ -43,7 +46,8 @@ class Param:
     @property
     def type_name(self) -> str:
         names = {float: "a number", int: "an integer", bool: "true or false", str: "a string",
-                 "point": "a point [x, y]", "points": "a list of points [[x, y], ...]", "names": "a list of names"}
+                 "point": "a point [x, y]", "points": "a list of points [[x, y], ...]", "names": "a list of names",
+                 "path": "a file path (relative to the tree file)"}
         if self.choices:
             return "one of " + ", ".join(self.choices)
         return names[self.kind]
@@ -92,6 +96,8 @@ def _is_kind(value: Any, kind: Any) -> bool:
         return isinstance(value, list | tuple) and all(_is_kind(p, "point") for p in value)
     if kind == "names":
         return isinstance(value, list | tuple) and all(isinstance(n, str) for n in value)
+    if kind == "path":
+        return isinstance(value, str) and bool(value)
     raise TypeError(f"unknown parameter kind {kind!r}")
 
 

@@ -23,6 +23,7 @@ from bridges import cdr
 from bridges.keystyle import make_style
 from racetree.profile import Profile
 
+
 def zenoh_config(profile: Profile, connect: list[str] | None = None, listen: list[str] | None = None,
                  mode: str | None = None) -> zenoh.Config:
     """The session config: the profile's Zenoh file (TLS, ACL, ...) first, then its settings on top."""

@@ -379,3 +379,24 @@ def test_eternal_guard_condition_subtree(tmp_path):
     writer.set("/mission/goals", [])
     tree.tick()
     assert root.status == Status.FAILURE and root.children[0].status == Status.INVALID
+
+
+def test_path_parameters_resolve_against_the_tree_file(tmp_path):
+    from behaviors.base import Param as P
+
+    class UsesMap(RaceBehaviour):
+        PARAMS = {"map": P("path")}
+
+        def update(self):
+            return Status.SUCCESS
+
+    registry = {**default_registry(), "UsesMap": UsesMap}
+    (tmp_path / "trees").mkdir()
+    (tmp_path / "maps").mkdir()
+    (tmp_path / "maps" / "m.yaml").write_text("image: m.png\n")
+    path = write(tmp_path, "trees/t.yaml", "root:\n  type: UsesMap\n  map: ../maps/m.yaml\n")
+    leaf = load(path, registry).build()
+    assert leaf.p.map == str((tmp_path / "maps" / "m.yaml").resolve())
+    path.write_text("root:\n  type: UsesMap\n  map: ../maps/nope.yaml\n")
+    (d,) = check(path, registry)
+    assert (d.line, d.col) == (3, 8) and "no such file" in d.message

@@ -282,6 +282,12 @@ class _Checker:
             if problem:
                 self.error(file, value_node, f"{kind.name} '{name}': parameter '{key}' {problem}")
                 continue
+            if spec.kind == "path":
+                resolved = (Path(file).parent / value).resolve()
+                if not resolved.exists():
+                    self.error(file, value_node, f"{kind.name} '{name}': parameter '{key}': no such file {resolved}")
+                    continue
+                value = str(resolved)
             out[key] = spec.convert(value)
         for pname, spec in kind.params.items():
             if pname not in fields:
