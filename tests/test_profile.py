@@ -1,0 +1,63 @@
+"""Car profiles: built-ins load, errors are positioned, and a Zenoh config file is honoured."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from racetree.bus import Bus
+from racetree.diagnostics import InputError
+from racetree.profile import CHANNELS, available, load_profile
+from tests.conftest import free_port, zenoh_session
+
+
+def test_builtin_profiles_load():
+    assert {"sim", "local", "course_car"} <= set(available())
+    sim = load_profile("sim")
+    assert (sim.clock, sim.tick_hz, sim.key_style, sim.key("drive")) == ("sim", 50.0, "ros2dds", "drive")
+    car = load_profile("course_car")
+    assert car.key("drive") == "vesc/input/navigation" and car.key("odom") == "vesc/odom"
+    assert car.key("goals") == "racetree/goals"  # unnamed channels keep their defaults
+    assert set(car.keys) == set(CHANNELS)
+
+
+def test_profile_errors_are_all_reported(tmp_path):
+    path = tmp_path / "p.yaml"
+    path.write_text("key_style: dds\nclock: sim\nlimits:\n  max_sped: 2\n  max_speed: fast\nkeys:\n  drive: '/a/*'\n")
+    with pytest.raises(InputError) as exc:
+        load_profile(str(path))
+    assert [f"{d.line}:{d.col}: {d.message}" for d in exc.value.diagnostics] == [
+        "1:12: 'key_style' must be one of ros2dds, rmw_zenoh, got 'dds'",
+        "4:3: unknown field 'limits.max_sped' (known: max_speed, max_steering, proposal_timeout_s, "
+        "sensor_timeout_s, max_goals)",
+        "5:14: 'max_speed' must be float, got 'fast'",
+        "7:10: key for 'drive' must be a plain Zenoh key, got '/a/*'",
+    ]
+
+
+def test_missing_profile_names_the_builtins(tmp_path):
+    with pytest.raises(InputError) as exc:
+        load_profile(str(tmp_path / "nope.yaml"))
+    assert "built-in profiles: " in str(exc.value) and "course_car" in str(exc.value)
+
+
+def test_zenoh_config_file_is_applied_under_the_profile(tmp_path):
+    """A user's Zenoh JSON5 file (TLS, ACL, ... in practice) is the base; here it sets the listen
+    endpoint, and a client reaching the service there proves the file was used."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = tmp_path / "zenoh.json5"
+    conf.write_text(json.dumps({"listen": {"endpoints": [endpoint]}}))
+    profile_path = tmp_path / "p.yaml"
+    profile_path.write_text(f"zenoh:\n  mode: router\n  config_file: {conf}\n")
+    bus = Bus(load_profile(str(profile_path)))
+    try:
+        bus.json_queryable("status", lambda: {"ok": True})
+        client = zenoh_session("client", connect=[endpoint])
+        try:
+            replies = [r for r in client.get("racetree/status", timeout=2.0) if r.ok]
+            assert json.loads(replies[0].ok.payload.to_bytes()) == {"ok": True}
+        finally:
+            client.close()
+    finally:
+        bus.close()
