@@ -55,9 +55,12 @@ def cmd_check(args) -> int:
                 load_profile(str(path))
                 print(f"{path}: ok (profile)")
             elif kind == "world":
-                from sim.world import load_world
+                from sim.world import WorldError, load_world
 
-                load_world(path)
+                try:
+                    load_world(path)
+                except WorldError as exc:  # the simulator keeps its own error type (it never imports racetree)
+                    raise InputError([]) from exc
                 print(f"{path}: ok (world)")
             else:
                 spec = load(path)
@@ -65,7 +68,7 @@ def cmd_check(args) -> int:
                 print(f"{path}: ok ({spec.node_count()} nodes)")
         except InputError as exc:
             failed = True
-            print(exc, file=sys.stderr)
+            print(exc.__cause__ if exc.__cause__ is not None else exc, file=sys.stderr)
     return EXIT_INPUT if failed else EXIT_OK
 
 

@@ -133,3 +133,13 @@ def test_help_lists_commands():
     for command in ("check", "render", "run", "goal", "status"):
         assert command in res.stdout
     assert os.path.exists(REPO / "racetree" / "profiles" / "sim.yaml")
+
+
+def test_check_worlds(tmp_path):
+    ok = run("check", "maps/city/world.yaml", "maps/track/world.yaml")
+    assert ok.returncode == 0, ok.stderr
+    assert ok.stdout.count("ok (world)") == 2
+    bad = tmp_path / "world.yaml"
+    bad.write_text("map: nothere.yaml\nstart: {x: 1}\n")
+    res = run("check", str(bad))
+    assert res.returncode == 2 and res.stderr.startswith(f"{bad}:1:1: ") and "Traceback" not in res.stderr
