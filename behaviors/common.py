@@ -15,11 +15,13 @@ SENSORS = ("scan", "image", "odom", "pose")
 PRIORITY_NAMES = tuple(p.name.lower() for p in Priority)
 
 
-def _priority(name: str) -> int:
+def priority_value(name: str) -> int:
+    """The arbiter priority a tree names (idle, mission, traffic, safety)."""
     return int(Priority[name.upper()])
 
 
-_PRIORITY = Param(str, "mission", "arbiter priority of the proposal", choices=PRIORITY_NAMES)
+#: the ``priority`` parameter every proposing leaf takes
+PRIORITY_PARAM = Param(str, "mission", "arbiter priority of the proposal", choices=PRIORITY_NAMES)
 
 
 @register
@@ -29,10 +31,10 @@ class Stop(RaceBehaviour):
     Reads nothing. Proposes speed 0 at ``priority`` with ``reason``.
     """
 
-    PARAMS = {"priority": _PRIORITY, "reason": Param(str, "stop", "why, for status and events")}
+    PARAMS = {"priority": PRIORITY_PARAM, "reason": Param(str, "stop", "why, for status and events")}
 
     def update(self) -> Status:
-        self.propose(0.0, 0.0, _priority(self.p.priority), self.p.reason)
+        self.propose(0.0, 0.0, priority_value(self.p.priority), self.p.reason)
         self.feedback_message = self.p.reason
         return Status.RUNNING
 
@@ -44,12 +46,12 @@ class ConstantDrive(RaceBehaviour):
     PARAMS = {
         "speed": Param(float, 0.5, "m/s", minimum=-4.0, maximum=4.0),
         "steering_angle": Param(float, 0.0, "rad, left positive", minimum=-0.5, maximum=0.5),
-        "priority": _PRIORITY,
+        "priority": PRIORITY_PARAM,
         "reason": Param(str, "constant drive"),
     }
 
     def update(self) -> Status:
-        self.propose(self.p.speed, self.p.steering_angle, _priority(self.p.priority), self.p.reason)
+        self.propose(self.p.speed, self.p.steering_angle, priority_value(self.p.priority), self.p.reason)
         return Status.RUNNING
 
 

@@ -47,6 +47,7 @@ class ObstacleAhead(RaceBehaviour):
     def initialise(self) -> None:
         if not hasattr(self, "blocked_until"):
             self.blocked_until = -math.inf
+            self.held_reach = 0.0
 
     def update(self) -> Status:
         now = self.now()
@@ -58,9 +59,14 @@ class ObstacleAhead(RaceBehaviour):
         odom = self.read("odom")
         speed = odom.speed if odom is not None else 0.0
         reach = max(self.p.distance, stopping_distance(speed, self.p.decel, self.p.latency) + self.p.margin)
+        # While triggered, keep the reach the trigger had: braking shrinks the stopping distance, and
+        # a corridor that shrank with it would release the car towards the obstacle in small creeps.
+        reach = max(reach, self.held_reach) if now < self.blocked_until else reach
         x = corridor_returns(scan.ranges, scan.angles, self.p.half_width, scan.range_min, self.p.lidar_x)
         hits = int(np.count_nonzero(x <= reach))
         if hits >= self.p.min_points:
+            if now >= self.blocked_until:
+                self.held_reach = reach
             self.blocked_until = now + self.p.clear_s
             self.feedback_message = f"{hits} returns within {reach:.2f} m (nearest {x.min():.2f} m)"
             return Status.SUCCESS

@@ -104,3 +104,18 @@ def test_blind_is_unsafe_unless_configured(leaf):
     assert tick(node) == Status.FAILURE
     clock.set(101.0)  # the scan is now 1 s old
     assert tick(node) == Status.SUCCESS and node.feedback_message == "no fresh scan"
+
+
+def test_reach_is_held_while_stopped_so_the_car_does_not_creep(leaf):
+    node, writer, clock = leaf
+    step = float(ANGLES[1] - ANGLES[0])
+    writer.set("/sensors/scan", Scan(100.0, float(ANGLES[0]), step, 0.02, 30.0, wall_scan(1.4)))
+    writer.set("/sensors/scan_received", 100.0)
+    writer.set("/sensors/odom", Odometry(100.0, 0, 0, 0, speed=3.0))
+    assert tick(node) == Status.SUCCESS  # reach at 3 m/s: 0.3 + 0.75 + 0.4 = 1.45 m
+    for k in range(1, 20):  # stopped now (reach alone would shrink to 1.0 m); the post is 1.4 m ahead
+        t = 100.0 + 0.1 * k
+        clock.set(t)
+        writer.set("/sensors/scan_received", t)
+        writer.set("/sensors/odom", Odometry(t, 0, 0, 0, speed=0.0))
+        assert tick(node) == Status.SUCCESS

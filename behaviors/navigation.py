@@ -1,0 +1,388 @@
+"""City navigation leaves: pick the next goal, plan the three-part route to it, drive it, mark it done.
+
+They share the mission's progress through the blackboard, not through themselves, so a safety
+preemption (which stops and later restarts the mission branch) loses nothing:
+
+* ``/mission/leg`` (int) is the index of the goal being driven to, and ``/mission/leg_version`` the
+  ``/mission/goals_version`` it counts in. ``SelectGoal`` resets it when the goals change;
+  ``MarkGoalDone`` advances it.
+* ``/mission/goal`` is that goal, ``/mission/path`` the route to it (N x 2 array, metres, map frame).
+* ``/mission/reached`` is the ``(version, leg)`` that ``FollowPath`` last arrived at, so a goal is
+  marked done only if it is still the goal when the wait at it ends.
+
+The usual arrangement (trees/city_driving.yaml) is a reactive ``Sequence[SelectGoal, PlanPath,
+Leg]`` with ``Leg = Sequence(memory)[FollowPath, Wait, MarkGoalDone]``: goal selection and planning
+are checked every tick (planning only runs when the goal changed), so new goals take effect on the
+next tick, mid-leg or not.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from py_trees.common import Access, Status
+
+from behaviors.base import Key, Param, RaceBehaviour
+from behaviors.proposals import Priority
+from behaviors.registry import register
+from skills.maps import MapError, load_centerline, load_map
+from skills.planning import Planner, PlanningError
+from skills.pure_pursuit import PurePursuit
+from skills.three_part import three_part_path
+from skills.trajectory import arc_lengths, clean_polyline, nearest_point, slice_by_arc
+
+LANE_OFFSET = 0.3175  # m right of the centerline, the original team's city lane (1/2 ft + tape)
+SIM_GOAL_TOLERANCE = 0.5  # sim/scoring.py: a leg counts when base_link is within 0.5 m of its goal
+
+
+def _fmt(p) -> str:
+    return f"({p[0]:.2f}, {p[1]:.2f})"
+
+
+@register
+class SelectGoal(RaceBehaviour):
+    """Choose the goal of the current leg; SUCCESS while one remains, FAILURE when all are done.
+
+    Reads ``/mission/goals`` and ``/mission/goals_version``; reads and writes ``/mission/leg`` and
+    ``/mission/leg_version``; writes ``/mission/goal`` (the ``(x, y)``, or None) and
+    ``/mission/state`` (``leg 2/4``, ``mission complete (4 goals)``, ``no goals``).
+
+    A new goals version restarts at the first goal, except when the old goals are a prefix of the
+    new ones (an ``append``): then the goals already reached stay done. Emits
+    ``mission_complete`` once per goals version. FAILURE without goals or after the last one lets
+    the tree's Idle branch hold the car.
+    """
+
+    KEYS = {
+        "goals": Key("/mission/goals"),
+        "goals_version": Key("/mission/goals_version"),
+        "leg": Key("/mission/leg", Access.WRITE, "index of the goal being driven to"),
+        "leg_version": Key("/mission/leg_version", Access.WRITE, "goals version the leg index counts in"),
+        "goal": Key("/mission/goal", Access.WRITE, "(x, y) of the current leg, or None"),
+        "state": Key("/mission/state", Access.WRITE),
+    }
+
+    def setup(self, **kwargs) -> None:
+        super().setup(**kwargs)
+        self.known_goals: list = []
+        self.completed_version = None
+
+    def update(self) -> Status:
+        goals = list(self.read("goals") or [])
+        version = self.read("goals_version", 0)
+        leg = self.read("leg", 0)
+        if self.read("leg_version") != version:
+            old = self.known_goals
+            keep = 0 < len(old) <= len(goals) and [tuple(g) for g in goals[: len(old)]] == [tuple(g) for g in old]
+            leg = min(leg, len(old)) if keep else 0
+            self.bb.leg_version = version
+        self.known_goals = goals
+        self.bb.leg = leg
+        if not goals:
+            self.bb.goal = None
+            self.bb.state = self.feedback_message = "no goals"
+            return Status.FAILURE
+        if leg >= len(goals):
+            self.bb.goal = None
+            self.bb.state = self.feedback_message = f"mission complete ({len(goals)} goals)"
+            if self.completed_version != version:
+                self.completed_version = version
+                self.emit("mission_complete", goals=len(goals), version=version)
+            return Status.FAILURE
+        goal = (float(goals[leg][0]), float(goals[leg][1]))
+        self.bb.goal = goal
+        self.bb.state = f"leg {leg + 1}/{len(goals)}"
+        self.feedback_message = f"leg {leg + 1}/{len(goals)} to {_fmt(goal)}"
+        return Status.SUCCESS
+
+
+def _degenerate(pts: np.ndarray) -> bool:
+    """Fewer than two distinct points (a slice of zero length)."""
+    return not bool((np.abs(np.diff(pts, axis=0)) > 1e-9).any())
+
+
+def _closed(line: np.ndarray, tol: float = 1e-3) -> bool:
+    return len(line) > 3 and float(np.hypot(*(line[-1] - line[0]))) <= tol
+
+
+def loop_from(line: np.ndarray, point, behind: float = 0.05) -> np.ndarray:
+    """A closed centerline re-cut to begin ``behind`` metres before ``point``'s projection.
+
+    The three-part route picks its travel direction by comparing arc lengths, which on a loop
+    would drive it backwards whenever the goal lies past the seam (the last leg back to the start).
+    Starting the loop at the car makes every goal lie ahead: a loop is driven the way it is drawn,
+    which is the way its right-hand lane runs. The small step back keeps the car's own projection
+    off the seam.
+    """
+    total = float(arc_lengths(line)[-1])
+    s0 = (nearest_point(line, point).arc_length - behind) % total
+    head = slice_by_arc(line, s0, total)
+    tail = slice_by_arc(line, 0.0, s0)
+    return clean_polyline(np.vstack([head, tail[1:]]))
+
+
+@register
+class PlanPath(RaceBehaviour):
+    """Plan the original team's three-part route to ``/mission/goal``; SUCCESS once a route exists.
+
+    Part A is an any-angle grid plan (skills.planning.Planner, the map inflated by ``car_radius``)
+    from the localized pose to the lane, part B follows the centerline ``lane_offset`` metres to the
+    right of travel, part C plans from the lane to the goal (skills.three_part). A closed
+    centerline is driven the way it is drawn (see :func:`loop_from`); an open one either way.
+
+    The map is loaded, inflated and prepared for search in ``setup()``; a tick plans only when the
+    goal, its leg or the goals version changed since the last route, and is otherwise a look-up.
+
+    Reads ``/sensors/pose`` (bridges.types.Odometry), ``/mission/goal``, ``/mission/leg`` and
+    ``/mission/goals_version``; writes ``/mission/path`` (N x 2 float array, metres, map frame;
+    None when planning failed) and, on failure, ``/mission/state``. FAILURE, with the planner's
+    reason as feedback and a ``no_path`` event, when no route exists (retried every ``retry_s``)
+    or there is no goal or no pose yet. Emits ``path_planned`` with the route's length.
+    """
+
+    PARAMS = {
+        "map": Param("path", doc="ROS map_server YAML of the map to plan on"),
+        "centerline": Param("path", doc="LineTrajectory JSON of the centerline"),
+        "lane_offset": Param(float, LANE_OFFSET, "m right of the centerline the lane runs", minimum=0.0, maximum=2.0),
+        "car_radius": Param(float, 0.3, "m of clearance kept from walls by the grid plans", minimum=0.0, maximum=2.0),
+        "min_lane_length": Param(float, 1.0, "m of lane below which part B is skipped", minimum=0.0),
+        "retry_s": Param(float, 1.0, "s between attempts when no route exists", minimum=0.0),
+    }
+    KEYS = {
+        "pose": Key("/sensors/pose", doc="bridges.types.Odometry in the map frame"),
+        "goal": Key("/mission/goal"),
+        "leg": Key("/mission/leg"),
+        "goals_version": Key("/mission/goals_version"),
+        "path": Key("/mission/path", Access.WRITE, "route to the goal, N x 2 array (m, map frame)"),
+        "state": Key("/mission/state", Access.WRITE),
+    }
+
+    def setup(self, **kwargs) -> None:
+        super().setup(**kwargs)
+        try:
+            occ = load_map(self.p.map)
+            self.centerline = clean_polyline(load_centerline(self.p.centerline))
+        except MapError as exc:
+            raise MapError(f"{self.name}: {exc}") from exc
+        self.planner = Planner(occ, self.p.car_radius)
+        self.closed = _closed(self.centerline)
+        self.planned_for = None  # (version, leg, goal) of the route on the blackboard
+        self.failed_for = None
+        self.failed_at = -math.inf
+        self.failure = ""
+        self.plans = 0
+        self.bb.path = None
+
+    def _free(self, xy) -> bool:
+        m = self.planner.map
+        r, c = m.world_to_cell(float(xy[0]), float(xy[1]))
+        return bool(m.in_bounds(r, c) and self.planner.free[r, c])
+
+    def route(self, start, yaw: float, goal) -> np.ndarray:
+        """The three-part route from ``start`` (heading ``yaw``) to ``goal``; raises PlanningError.
+
+        A start inside the inflated margin (after a stop close to a wall) is planned from the
+        nearest free point, with the car's own position kept as the first vertex.
+        """
+        start = (float(start[0]), float(start[1]))
+        lead = None
+        if not self._free(start):
+            try:
+                self.planner.plan(start, start)  # raises for the start, naming its nearest free point
+            except PlanningError as exc:
+                if exc.nearest_free is None:
+                    raise
+                lead, start = start, (float(exc.nearest_free[0]), float(exc.nearest_free[1]))
+        line = loop_from(self.centerline, start) if self.closed else self.centerline
+        route = three_part_path(line, start, goal, self.planner.plan, offset=self.p.lane_offset,
+                                start_heading=yaw, min_lane_length=self.p.min_lane_length).combined()
+        if lead is not None:
+            route = np.vstack([lead, route])
+        return clean_polyline(route) if len(route) > 1 else np.array([start, goal], dtype=float)
+
+    def update(self) -> Status:
+        goal = self.read("goal")
+        if goal is None:
+            self.feedback_message = "no goal"
+            return Status.FAILURE
+        token = (self.read("goals_version", 0), self.read("leg", 0), tuple(goal))
+        if token == self.planned_for and self.read("path") is not None:
+            self.feedback_message = f"route {self.length:.1f} m to {_fmt(goal)}"
+            return Status.SUCCESS
+        now = self.now()
+        if token == self.failed_for and now - self.failed_at < self.p.retry_s:
+            self.bb.state = f"no route to {_fmt(goal)}"
+            self.feedback_message = self.failure
+            return Status.FAILURE
+        pose = self.read("pose")
+        if pose is None or not (math.isfinite(pose.x) and math.isfinite(pose.y) and math.isfinite(pose.yaw)):
+            self.feedback_message = "no localized pose yet"
+            return Status.FAILURE
+        try:
+            route = self.route((pose.x, pose.y), pose.yaw, goal)
+        except (PlanningError, ValueError) as exc:
+            self.bb.path = None
+            self.planned_for = None
+            self.failed_for, self.failed_at = token, now
+            self.failure = f"no route from {_fmt((pose.x, pose.y))} to {_fmt(goal)}: {exc}"
+            self.bb.state = f"no route to {_fmt(goal)}"
+            self.feedback_message = self.failure
+            self.emit("no_path", goal=list(goal), start=[pose.x, pose.y], reason=str(exc))
+            return Status.FAILURE
+        self.plans += 1
+        self.length = float(arc_lengths(route)[-1])
+        self.bb.path = route
+        self.planned_for, self.failed_for = token, None
+        self.feedback_message = f"route {self.length:.1f} m to {_fmt(goal)}"
+        self.emit("path_planned", goal=list(goal), length_m=round(self.length, 2), vertices=len(route))
+        return Status.SUCCESS
+
+
+@register
+class FollowPath(RaceBehaviour):
+    """Drive ``/mission/path`` with pure pursuit; RUNNING while driving, SUCCESS at its end.
+
+    Speed is the least of ``speed``; a corner limit that falls from ``speed`` to
+    ``corner_speed`` as the path ahead (within ``preview`` m plus a second of travel) turns by up
+    to 90 degrees, so the car has slowed before it steers; and a braking limit
+    sqrt(2 ``decel`` d) on the distance d left, so it arrives slowly enough to stop on the goal.
+
+    The goal is reached when the localized pose is within ``goal_tolerance`` of the path's end,
+    measured both straight and along the path. It must stay below the simulator's 0.5 m
+    (sim/scoring.py) by more than the pose noise, so the car never thinks it arrived where the
+    scorer does not: 0.3 m by default.
+
+    Progress along the path is tracked (the car's arc position only moves within a few metres of
+    where it was), and pure pursuit sees only the stretch just ahead, so a route that passes near
+    itself (a full loop) is never short-cut.
+
+    Reads ``/mission/path``, ``/sensors/pose`` and ``/sensors/pose_received``, ``/mission/leg`` and
+    ``/mission/leg_version``; writes ``/mission/reached`` = (version, leg) on arrival. Proposes at
+    MISSION priority: the pursuit command, or a stop while the pose is missing or older than
+    ``max_age`` (then RUNNING: the route is still valid). FAILURE without a path.
+    """
+
+    PARAMS = {
+        "speed": Param(float, 2.0, "top speed on straights, m/s", minimum=0.0, maximum=4.0),
+        "corner_speed": Param(float, 1.0, "speed through a 90 degree corner, m/s", minimum=0.1, maximum=4.0),
+        "min_speed": Param(float, 0.3, "slowest speed while still short of the goal, m/s", minimum=0.05, maximum=2.0),
+        "decel": Param(float, 1.5, "m/s^2 the approach to the goal is planned with", minimum=0.1, maximum=6.0),
+        "preview": Param(float, 1.0, "m of path ahead checked for corners (plus 1 s of travel)", minimum=0.0),
+        "lookahead": Param(float, 0.9, "pure pursuit lookahead at standstill, m", minimum=0.1),
+        "speed_gain": Param(float, 0.2, "extra lookahead per m/s, s", minimum=0.0),
+        "max_lookahead": Param(float, 2.0, "m", minimum=0.1),
+        "goal_tolerance": Param(float, 0.3, "m; below the scorer's 0.5 m", minimum=0.05, maximum=SIM_GOAL_TOLERANCE),
+        "wheelbase": Param(float, 0.325, "m", minimum=0.05),
+        "max_steering": Param(float, 0.34, "rad", minimum=0.01, maximum=1.0),
+        "max_age": Param(float, 0.5, "s after which the pose is stale", minimum=0.0),
+    }
+    KEYS = {
+        "path": Key("/mission/path"),
+        "pose": Key("/sensors/pose"),
+        "pose_received": Key("/sensors/pose_received"),
+        "leg": Key("/mission/leg"),
+        "leg_version": Key("/mission/leg_version"),
+        "reached": Key("/mission/reached", Access.WRITE, "(goals version, leg) of the last arrival"),
+    }
+
+    def setup(self, **kwargs) -> None:
+        super().setup(**kwargs)
+        self.pursuit = PurePursuit(self.p.wheelbase, self.p.lookahead, self.p.speed_gain, self.p.max_lookahead,
+                                   self.p.max_steering, self.p.goal_tolerance)
+        self.path = None
+        self.cum = None
+        self.progress = 0.0
+        self.speed_cmd = 0.0
+
+    def _track(self, path: np.ndarray, x: float, y: float) -> float:
+        """Arc position of the car on ``path``, searched near the last one."""
+        if path is not self.path:
+            self.path = path
+            self.cum = arc_lengths(path)
+            self.progress = 0.0
+            self.speed_cmd = 0.0
+        lo = max(0.0, self.progress - 1.0)
+        window = slice_by_arc(path, lo, min(float(self.cum[-1]), self.progress + 3.0))
+        if _degenerate(window):
+            return self.progress
+        self.progress = lo + nearest_point(clean_polyline(window), (x, y)).arc_length
+        return self.progress
+
+    def _turn_ahead(self, s: float, reach: float) -> float:
+        """The largest heading change (rad) between the path at ``s`` and any point up to ``reach`` on."""
+        ahead = slice_by_arc(self.path, s, min(self.cum[-1], s + reach))
+        d = np.diff(ahead, axis=0)
+        d = d[np.hypot(d[:, 0], d[:, 1]) > 1e-6]
+        if len(d) < 2:
+            return 0.0
+        h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        return float(np.max(np.abs(h - h[0])))
+
+    def speed_for(self, s: float, remaining: float) -> float:
+        p = self.p
+        turn = self._turn_ahead(s, p.preview + self.speed_cmd * 1.0)
+        v = p.speed - (p.speed - min(p.corner_speed, p.speed)) * min(1.0, turn / (math.pi / 2))
+        v = min(v, math.sqrt(2.0 * p.decel * max(0.0, remaining)))
+        return max(v, min(p.min_speed, p.speed))
+
+    def update(self) -> Status:
+        path = self.read("path")
+        if path is None or len(path) < 2:
+            self.feedback_message = "no path"
+            return Status.FAILURE
+        pose = self.read("pose")
+        received = self.read("pose_received")
+        if pose is None or received is None or self.now() - received > self.p.max_age:
+            self.feedback_message = "no fresh pose: holding"
+            self.propose(0.0, 0.0, Priority.MISSION, "no fresh pose")
+            return Status.RUNNING
+        s = self._track(path, pose.x, pose.y)
+        remaining = float(self.cum[-1]) - s
+        to_end = float(np.hypot(path[-1][0] - pose.x, path[-1][1] - pose.y))
+        if to_end <= self.p.goal_tolerance and remaining <= self.p.goal_tolerance:
+            self.bb.reached = (self.read("leg_version"), self.read("leg", 0))
+            self.feedback_message = f"goal reached ({to_end:.2f} m)"
+            return Status.SUCCESS
+        window = slice_by_arc(path, max(0.0, s - 0.5), min(float(self.cum[-1]), s + self.p.max_lookahead + 2.0))
+        if _degenerate(window):
+            window = clean_polyline(path)[-2:]
+        cmd = self.pursuit.step(clean_polyline(window), pose.x, pose.y, pose.yaw, pose.speed)
+        self.speed_cmd = self.speed_for(s, remaining)
+        self.feedback_message = (f"{self.speed_cmd:.1f} m/s steer {cmd.steering:+.2f} cte {cmd.cross_track_error:+.2f} m, "
+                                 f"{remaining:.1f} m to go")
+        self.propose(self.speed_cmd, cmd.steering, Priority.MISSION, "following route")
+        return Status.RUNNING
+
+
+@register
+class MarkGoalDone(RaceBehaviour):
+    """Count the current leg as done and emit ``goal_reached``; SUCCESS.
+
+    Put it after the wait at the goal. FAILURE (nothing marked) when ``FollowPath`` did not arrive
+    at this very leg, e.g. the goals were replaced during the wait: the next tick starts the new
+    leg instead of skipping it.
+
+    Reads ``/mission/reached``, ``/mission/leg_version``, ``/mission/goal`` and ``/mission/goals``;
+    writes ``/mission/leg``.
+    """
+
+    KEYS = {
+        "reached": Key("/mission/reached"),
+        "leg_version": Key("/mission/leg_version"),
+        "leg": Key("/mission/leg", Access.WRITE),
+        "goal": Key("/mission/goal"),
+        "goals": Key("/mission/goals"),
+    }
+
+    def update(self) -> Status:
+        leg = self.read("leg", 0)
+        if self.read("reached") != (self.read("leg_version"), leg):
+            self.feedback_message = "goals changed before the leg was done"
+            return Status.FAILURE
+        goal = self.read("goal")
+        self.bb.leg = leg + 1
+        total = len(self.read("goals") or [])
+        self.feedback_message = f"goal {leg + 1}/{total} done"
+        self.emit("goal_reached", leg=leg + 1, legs=total, goal=None if goal is None else list(goal))
+        return Status.SUCCESS
