@@ -1,0 +1,348 @@
+"""Monte Carlo localization (particle filter) on an occupancy map.
+
+* Motion: the odometry delta in the car frame, perturbed per particle with noise that grows with
+  the distance and turn driven (plus a small floor, so a parked car's cloud does not collapse).
+* Sensor: the beam model's hit/short/max/rand mixture, precomputed once as a table indexed by
+  (measured, expected) range bins, so an update is one ray cast and one table look-up per beam.
+  Per-beam likelihoods are multiplied in log space and squashed (raised to ``1/squash``): 100
+  beams are not independent, and without the squash one good particle takes all the weight.
+* Resampling: low-variance (systematic) when the effective sample size drops. The same algorithm
+  as filterpy's ``systematic_resample``, but drawing from the filter's own generator: filterpy's
+  uses numpy's global one, which would make seeded simulator runs unrepeatable.
+* Recovery: when the likelihood collapses, random particles are injected (half near the current
+  estimate, since a few metres off is the common failure, half anywhere on free space), each the
+  best of several random candidates scored against the current scan. Collapse
+  is judged two ways. Mostly by how many beams of the best hypotheses pass *through* a mapped
+  wall (measured range well beyond the expected one): unmapped clutter (people, boxes, other
+  cars) only ever shortens beams, so it cannot trigger this, whereas a likelihood-ratio trigger
+  (augmented MCL's w_fast / w_slow) fires on clutter and scatters a good cloud. A wrong pose in
+  open space sees only "short" beams, though, so a short-term average of the per-beam likelihood
+  falling far below what a correct pose scores (``collapse_fraction``) also counts.
+* Annealing while lost: when no hypothesis matches the scan, particles are weighted with a
+  second, much wider beam model (``sigma_hit_lost``) computed from the same ray casts. With the
+  sharp model a pose 0.5 m or 10 degrees off scores no better than a wrong corridor, so freshly
+  injected particles near the truth would not be told apart; the wide one pulls the cloud
+  towards them, and the sharp one takes over once the scans match again.
+* Estimate: the weighted mean of the particles around the heaviest one, not of the whole cloud,
+  which while recovering is spread over several hypotheses and averages to a pose in a wall.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from skills.maps import OccupancyMap
+from skills.raycast import RayCaster, _cast_one
+
+
+@dataclass(frozen=True)
+class MCLConfig:
+    n_particles: int = 2000
+    n_beams: int = 100  # beams used per update, evenly picked from the scan
+    max_range: float = 10.0
+    # odometry noise: std of (forward, lateral, turn) = a * |distance| + b * |turn| + floor
+    trans_noise: float = 0.05  # per metre driven
+    lateral_noise: float = 0.02
+    rot_noise: float = 0.05  # radians of turn noise per radian turned
+    rot_per_metre: float = 0.02  # radians of turn noise per metre driven
+    floor_xy: float = 0.003
+    floor_theta: float = 0.002
+    # beam model mixture (the course's defaults)
+    z_hit: float = 0.74
+    z_short: float = 0.07
+    z_max: float = 0.07
+    z_rand: float = 0.12
+    sigma_hit: float = 0.08  # metres
+    sigma_hit_lost: float = 0.5  # metres, the wide model used while lost
+    table_resolution: float = 0.05  # metres per range bin
+    squash: float = 2.2
+    # resampling and recovery
+    resample_ess: float = 0.5  # resample when the effective sample size < this x N
+    alpha_fast: float = 0.3  # smoothing of the per-beam likelihood average
+    recovery_radius: float = 8.0
+    max_injection: float = 0.3  # this fraction of particles is redrawn per update while lost
+    recovery_candidates: float = 8.0  # random poses scored per injected particle
+    recovery_beams: int = 30  # beams they are scored on
+    collapse_fraction: float = 0.12  # lost below this x the per-beam likelihood of a perfect match
+    through_tolerance: float = 0.3  # metres beyond the expected range that count as through a wall
+    lost_fraction: float = 0.15  # lost when this fraction of the best hypotheses' beams go through walls
+    cluster_radius: float = 1.0  # metres around the heaviest particle that make the estimate
+    laser_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # laser pose in the car frame
+
+
+def beam_table(cfg: MCLConfig, sigma_hit: float | None = None) -> np.ndarray:
+    """log p(measured bin | expected bin) as an (n, n) float32 table, rows = measured."""
+    sigma = cfg.sigma_hit if sigma_hit is None else sigma_hit
+    n = int(round(cfg.max_range / cfg.table_resolution)) + 1
+    z = np.arange(n) * cfg.table_resolution  # measured
+    zs = z[None, :]  # expected, one column each
+    zm = z[:, None]
+    hit = np.exp(-0.5 * ((zm - zs) / sigma) ** 2)
+    hit /= hit.sum(axis=0, keepdims=True)  # normalised over measured ranges, per expected range
+    with np.errstate(divide="ignore", invalid="ignore"):
+        short = np.where((zm <= zs) & (zs > 0), 2.0 / zs * (1.0 - zm / zs), 0.0)
+    short_sum = short.sum(axis=0, keepdims=True)
+    short = np.divide(short, short_sum, out=np.zeros_like(short), where=short_sum > 0)
+    maxed = np.zeros_like(hit)
+    maxed[-1, :] = 1.0
+    rand = np.full_like(hit, 1.0 / n)
+    p = cfg.z_hit * hit + cfg.z_short * short + cfg.z_max * maxed + cfg.z_rand * rand
+    p /= p.sum(axis=0, keepdims=True)
+    return np.log(p).astype(np.float32)
+
+
+@njit(cache=True)
+def _log_likelihood(blocked, dist, px, py, pth, beam_angles, meas_bins, table, table2, max_cells,
+                    cell_per_bin, res, lx, ly, lth, ox, oy, oyaw, through_bins, out, out2, out3):
+    """Per particle: sum over beams of log p(measured | ray cast from the particle), for two
+    tables at once (the sharp and the wide model share the ray casts), and the number of beams
+    that went through a mapped wall."""
+    n_bins = table.shape[0]
+    co = math.cos(oyaw)
+    so = math.sin(oyaw)
+    for i in range(px.size):
+        c = math.cos(pth[i])
+        s = math.sin(pth[i])
+        # laser position in the world, then in the grid's local frame (cells)
+        wx = px[i] + c * lx - s * ly
+        wy = py[i] + s * lx + c * ly
+        dx = wx - ox
+        dy = wy - oy
+        gx = (co * dx + so * dy) / res
+        gy = (-so * dx + co * dy) / res
+        base = pth[i] + lth - oyaw
+        total = 0.0
+        total2 = 0.0
+        through = 0
+        for b in range(beam_angles.size):
+            a = base + beam_angles[b]
+            r = _cast_one(blocked, dist, gx, gy, math.cos(a), math.sin(a), max_cells)
+            e = int(r / cell_per_bin + 0.5)
+            if e >= n_bins:
+                e = n_bins - 1
+            total += table[meas_bins[b], e]
+            total2 += table2[meas_bins[b], e]
+            mb = meas_bins[b]
+            if mb < n_bins - 1 and mb > e + through_bins:
+                through += 1
+        out[i] = total
+        out2[i] = total2
+        out3[i] = through
+
+
+def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Low-variance resampling: indexes drawn with one random offset and n evenly spaced pointers."""
+    n = len(weights)
+    positions = (rng.random() + np.arange(n)) / n
+    cumulative = np.cumsum(weights)
+    cumulative[-1] = 1.0  # guard against rounding
+    return np.searchsorted(cumulative, positions)
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+class MCL:
+    """Particle filter localization. Poses are (x, y, yaw) in the map frame."""
+
+    def __init__(self, occ_map: OccupancyMap, config: MCLConfig | None = None,
+                 rng: np.random.Generator | None = None, raycaster: RayCaster | None = None):
+        self.cfg = config or MCLConfig()
+        self.map = occ_map
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self.caster = raycaster or RayCaster(occ_map, self.cfg.max_range)
+        self.table = beam_table(self.cfg)
+        self.table_lost = beam_table(self.cfg, self.cfg.sigma_hit_lost)
+        self.lost = False  # whether the last update judged the filter lost (and injected)
+        self.wide = False  # whether the last update weighted with the wide model
+        self.contradiction = 0.0  # fraction of the best hypotheses' beams through walls
+        free_r, free_c = np.nonzero(occ_map.free)
+        if len(free_r) == 0:
+            raise ValueError(f"{occ_map.source}: the map has no free cell to localize on")
+        self._free_cells = np.column_stack([free_r, free_c])
+        n = self.cfg.n_particles
+        self.particles = np.zeros((n, 3))
+        self.weights = np.full(n, 1.0 / n)
+        # per-beam likelihood of a perfect match (measured bin == expected bin), on average
+        self.w_perfect = float(np.exp(np.mean(np.diag(self.table))))
+        self.w_fast = self.w_perfect
+        self.injected = 0  # particles redrawn in the last update (for diagnostics)
+        self._estimate: tuple[np.ndarray, np.ndarray] | None = None
+
+    # --- initialisation ------------------------------------------------------------------------
+    def initialize(self, pose, std=(0.3, 0.3, 0.1)) -> None:
+        """Particles around a pose (e.g. from an RViz initial-pose click)."""
+        n = self.cfg.n_particles
+        self.particles = np.asarray(pose, dtype=float) + self.rng.normal(size=(n, 3)) * np.asarray(std, float)
+        self.particles[:, 2] = _wrap(self.particles[:, 2])
+        self.weights = np.full(n, 1.0 / n)
+        self.w_fast = self.w_perfect
+        self._estimate = None
+
+    def initialize_global(self) -> None:
+        self.particles = self._random_poses(self.cfg.n_particles)
+        self.weights = np.full(self.cfg.n_particles, 1.0 / self.cfg.n_particles)
+        self.w_fast = self.w_perfect
+        self._estimate = None
+
+    def _random_poses(self, n: int, near: np.ndarray | None = None, radius: float = 0.0) -> np.ndarray:
+        cells = self._free_cells
+        if near is not None:
+            cx, cy = self.map.cell_to_world(cells[:, 0], cells[:, 1])
+            close = (cx - near[0]) ** 2 + (cy - near[1]) ** 2 <= radius * radius
+            if close.any():
+                cells = cells[close]
+        pick = cells[self.rng.integers(0, len(cells), n)]
+        jitter = self.rng.uniform(-0.5, 0.5, size=(n, 2))
+        x, y = self.map.cell_to_world(pick[:, 0] + jitter[:, 0], pick[:, 1] + jitter[:, 1])
+        return np.column_stack([x, y, self.rng.uniform(-np.pi, np.pi, n)])
+
+    # --- the filter ----------------------------------------------------------------------------
+    def motion_update(self, delta) -> None:
+        """Apply an odometry delta (dx, dy, dyaw) measured in the car's frame."""
+        dx, dy, dth = (float(v) for v in delta)
+        cfg = self.cfg
+        dist = math.hypot(dx, dy)
+        n = len(self.particles)
+        sx = cfg.trans_noise * dist + cfg.floor_xy
+        sy = cfg.lateral_noise * dist + cfg.floor_xy
+        st = cfg.rot_noise * abs(dth) + cfg.rot_per_metre * dist + cfg.floor_theta
+        noise = self.rng.normal(size=(n, 3)) * (sx, sy, st)
+        ddx = dx + noise[:, 0]
+        ddy = dy + noise[:, 1]
+        th = self.particles[:, 2]
+        c, s = np.cos(th), np.sin(th)
+        self.particles[:, 0] += c * ddx - s * ddy
+        self.particles[:, 1] += s * ddx + c * ddy
+        self.particles[:, 2] = _wrap(th + dth + noise[:, 2])
+        if self._estimate is not None:  # move the last estimate with the odometry too
+            est, cov = self._estimate
+            c0, s0 = math.cos(est[2]), math.sin(est[2])
+            moved = np.array([est[0] + c0 * dx - s0 * dy, est[1] + s0 * dx + c0 * dy, _wrap(est[2] + dth)])
+            self._estimate = (moved, cov)
+
+    def beam_indices(self, n_ranges: int) -> np.ndarray:
+        return np.unique(np.linspace(0, n_ranges - 1, min(self.cfg.n_beams, n_ranges)).round().astype(int))
+
+    def log_likelihood(self, ranges: np.ndarray, angles: np.ndarray, poses: np.ndarray | None = None):
+        """Sum of per-beam log likelihoods for every particle (or for ``poses``; ranges/angles
+        already downsampled), with the sharp and with the wide beam model, and the fraction of
+        beams through walls."""
+        cfg = self.cfg
+        ranges = np.asarray(ranges, dtype=float)
+        bad = ~np.isfinite(ranges) | (ranges <= 0)  # no return: the driver's inf or 0
+        r = np.where(bad, cfg.max_range, np.minimum(ranges, cfg.max_range))
+        meas = np.minimum((r / cfg.table_resolution + 0.5).astype(np.int64), self.table.shape[0] - 1)
+        p = self.particles if poses is None else poses
+        out = np.empty(len(p))
+        out2 = np.empty(len(p))
+        out3 = np.empty(len(p), dtype=np.int64)
+        m = self.map
+        res = m.resolution
+        _log_likelihood(self.caster.blocked, self.caster.distance_cells, p[:, 0].copy(), p[:, 1].copy(),
+                        p[:, 2].copy(), np.ascontiguousarray(angles, dtype=np.float64), meas, self.table,
+                        self.table_lost, cfg.max_range / res, cfg.table_resolution / res, res,
+                        cfg.laser_offset[0], cfg.laser_offset[1], cfg.laser_offset[2],
+                        m.origin[0], m.origin[1], m.origin[2],
+                        int(round(cfg.through_tolerance / cfg.table_resolution)), out, out2, out3)
+        return out, out2, out3 / max(len(angles), 1)
+
+    def sensor_update(self, ranges, angle_min: float, angle_increment: float) -> None:
+        """Weight particles by a LaserScan (all its ranges; beams are picked here)."""
+        ranges = np.asarray(ranges, dtype=float)
+        if ranges.ndim != 1 or len(ranges) == 0:
+            raise ValueError(f"a scan must be a non-empty 1-D range array, got shape {ranges.shape}")
+        idx = self.beam_indices(len(ranges))
+        angles = angle_min + idx * angle_increment
+        ll, ll_wide, through = self.log_likelihood(ranges[idx], angles)
+        # outside the map or inside a wall: impossible poses
+        rows, cols = self.map.world_to_cell(self.particles[:, 0], self.particles[:, 1])
+        inside = self.map.in_bounds(rows, cols)
+        ok = np.zeros(len(ll), dtype=bool)
+        ok[inside] = self.map.grid[rows[inside], cols[inside]] == 0
+        ll = np.where(ok, ll, -np.inf)
+        ll_wide = np.where(ok, ll_wide, -np.inf)
+        # per-beam likelihood of the best hypothesis, smoothed over a few scans
+        cfg = self.cfg
+        w_best = float(np.exp(np.max(ll) / len(idx))) if np.isfinite(ll).any() else 0.0
+        self.w_fast += cfg.alpha_fast * (w_best - self.w_fast)
+        # how much the best hypotheses contradict the map (weights from the sharp model)
+        if np.isfinite(ll).any():
+            w_sharp = np.exp(ll / cfg.squash - np.max(ll / cfg.squash))
+            frac = float(np.dot(w_sharp, through) / w_sharp.sum())
+        else:
+            frac = 1.0
+        self.contradiction = frac
+        collapse = cfg.collapse_fraction * self.w_perfect
+        self.lost = frac > cfg.lost_fraction or self.w_fast < collapse
+        # the model for this scan: sharp as soon as one hypothesis matches this scan sharply,
+        # even while the smoothed evidence still says lost (else the wide model would keep the
+        # cloud from ever concentrating on it)
+        self.wide = frac > cfg.lost_fraction or w_best < collapse
+        used = ll_wide if self.wide else ll
+        if not np.isfinite(used).any():
+            logw = np.zeros(len(used))
+        else:
+            logw = used / cfg.squash + np.log(self.weights + 1e-300)
+        logw -= logw.max()
+        w = np.exp(logw)
+        self.weights = w / w.sum()
+        self._estimate = self._cluster_estimate()
+        self._resample_and_inject(ranges[idx], angles)
+
+    def _resample_and_inject(self, ranges: np.ndarray, angles: np.ndarray) -> None:
+        cfg = self.cfg
+        n = len(self.particles)
+        ess = 1.0 / np.sum(self.weights ** 2)
+        k = int(cfg.max_injection * n) if self.lost else 0
+        if ess < cfg.resample_ess * n or k > 0:
+            idx = systematic_resample(self.weights, self.rng)
+            self.particles = self.particles[idx]
+            self.weights = np.full(n, 1.0 / n)
+        if k > 0:
+            est = self.estimate()[0]
+            slots = self.rng.choice(n, k, replace=False)
+            self.particles[slots] = self._recovery_poses(k, est, ranges, angles)
+        self.injected = k
+
+    def _recovery_poses(self, k: int, est: np.ndarray, ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
+        """k new particles: the best of ``recovery_candidates`` x k random poses (half near the
+        estimate, half anywhere) scored on a few beams of the current scan with the wide model.
+        Scoring is cheap next to the hopelessness of blind guesses: with random headings, only
+        about one pose in several thousand lands within 0.3 m and 10 degrees of the truth."""
+        cfg = self.cfg
+        n = max(k, int(cfg.recovery_candidates * k))
+        half = n // 2
+        cand = np.vstack([self._random_poses(half, est, cfg.recovery_radius), self._random_poses(n - half)])
+        pick = np.linspace(0, len(angles) - 1, min(cfg.recovery_beams, len(angles))).round().astype(int)
+        _, wide, _ = self.log_likelihood(ranges[pick], angles[pick], cand)
+        return cand[np.argsort(wide)[-k:]]
+
+    def estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """Pose (x, y, yaw) and its 3x3 covariance, from the last sensor update (moved by the
+        odometry since), or from the whole cloud before the first one."""
+        if self._estimate is not None:
+            return self._estimate[0].copy(), self._estimate[1].copy()
+        return self._mean(self.particles, self.weights)
+
+    def _cluster_estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        p = self.particles
+        best = p[int(np.argmax(self.weights))]
+        near = (p[:, 0] - best[0]) ** 2 + (p[:, 1] - best[1]) ** 2 <= self.cfg.cluster_radius ** 2
+        near &= np.abs(_wrap(p[:, 2] - best[2])) < 0.5
+        w = self.weights[near]
+        return self._mean(p[near], w / w.sum())
+
+    @staticmethod
+    def _mean(p: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = float(np.dot(w, p[:, 0]))
+        y = float(np.dot(w, p[:, 1]))
+        yaw = math.atan2(float(np.dot(w, np.sin(p[:, 2]))), float(np.dot(w, np.cos(p[:, 2]))))
+        d = np.column_stack([p[:, 0] - x, p[:, 1] - y, _wrap(p[:, 2] - yaw)])
+        cov = (d * w[:, None]).T @ d
+        return np.array([x, y, yaw]), cov

@@ -1,0 +1,117 @@
+"""Ray casting on an occupancy grid, for the simulated LiDAR and the particle filter's sensor model.
+
+Both callers cast hundreds of thousands of rays per second on one core, so the march is compiled
+and uses two kinds of step. Far from walls it *sphere-traces*: the Euclidean distance transform
+(precomputed once) says how far the ray can jump without touching a blocking cell. Near walls,
+where those jumps become tiny, it switches to an exact cell-by-cell grid walk (Amanatides-Woo
+DDA), so the range is the distance to the boundary of the first blocking cell the ray enters, not an
+approximation that creeps towards it.
+
+Cells outside the grid do not block: a ray that leaves the map returns ``max_range``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from scipy import ndimage
+
+from skills.maps import OccupancyMap
+
+_SQRT2 = math.sqrt(2.0)
+
+
+@njit(cache=True, fastmath=False)
+def _cast_one(blocked, dist, ox, oy, ct, st, max_cells):
+    """March one ray in cell units (x along columns, y along rows) and return its range in cells."""
+    rows, cols = blocked.shape
+    t = 0.0
+    inv_x = math.inf if ct == 0.0 else 1.0 / abs(ct)
+    inv_y = math.inf if st == 0.0 else 1.0 / abs(st)
+    sx = 1 if ct > 0.0 else -1
+    sy = 1 if st > 0.0 else -1
+    ci = int(math.floor(ox))
+    ri = int(math.floor(oy))
+    while t < max_cells:
+        if ri < 0 or ri >= rows or ci < 0 or ci >= cols:
+            return max_cells
+        if blocked[ri, ci]:
+            return t
+        # From anywhere in this cell, the blocked region is at least dist - sqrt(2) cells away
+        # (dist is measured between cell centres; both cells are unit squares).
+        safe = dist[ri, ci] - _SQRT2
+        if safe > 1.0:
+            t += safe
+            ci = int(math.floor(ox + t * ct))
+            ri = int(math.floor(oy + t * st))
+        else:
+            # Exact step into the next cell the ray enters; the cell index moves by an integer,
+            # so rounding can never leave the walk stuck on a boundary.
+            fx = min(max(ox + t * ct - ci, 0.0), 1.0)
+            fy = min(max(oy + t * st - ri, 0.0), 1.0)
+            tx = math.inf if ct == 0.0 else ((1.0 - fx) if sx > 0 else fx) * inv_x
+            ty = math.inf if st == 0.0 else ((1.0 - fy) if sy > 0 else fy) * inv_y
+            if tx < ty:
+                t += tx
+                ci += sx
+            else:
+                t += ty
+                ri += sy
+    return max_cells
+
+
+@njit(cache=True)
+def _cast_many(blocked, dist, lx, ly, th, max_cells, out):
+    for k in range(lx.size):
+        out[k] = _cast_one(blocked, dist, lx[k], ly[k], math.cos(th[k]), math.sin(th[k]), max_cells)
+
+
+class RayCaster:
+    """Ray casting on an OccupancyMap (occupied or unknown cells block)."""
+
+    def __init__(self, occ_map: OccupancyMap, max_range: float, blocked: np.ndarray | None = None):
+        if not (max_range > 0 and math.isfinite(max_range)):
+            raise ValueError(f"max_range must be a positive finite number of metres, got {max_range}")
+        if blocked is None:
+            blocked = occ_map.occupied
+        blocked = np.ascontiguousarray(blocked, dtype=np.bool_)
+        if blocked.shape != occ_map.shape:
+            raise ValueError(f"blocked has shape {blocked.shape}, the map {occ_map.shape}")
+        self.map = occ_map
+        self.max_range = float(max_range)
+        self._blocked = blocked
+        if blocked.any():
+            dist = ndimage.distance_transform_edt(~blocked)
+        else:  # nothing to hit anywhere: every ray may jump to max range at once
+            dist = np.full(blocked.shape, 1e9)
+        self._dist = np.ascontiguousarray(dist, dtype=np.float64)
+        self._max_cells = self.max_range / occ_map.resolution
+
+    @property
+    def blocked(self) -> np.ndarray:
+        """The blocking cells [row, col] (for compiled callers that fuse casting with scoring)."""
+        return self._blocked
+
+    @property
+    def distance_cells(self) -> np.ndarray:
+        """Distance (in cells) from each cell centre to the nearest blocking cell centre."""
+        return self._dist
+
+    def cast(self, x, y, theta) -> np.ndarray:
+        """x, y (metres, map frame) and theta (radians, map frame) broadcastable float arrays;
+        returns float32 ranges of the same broadcast shape, max_range where nothing is hit."""
+        x, y, theta = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64),
+                                          np.asarray(theta, dtype=np.float64))
+        shape = x.shape
+        lx, ly = self.map.world_to_local(x.ravel(), y.ravel())
+        res = self.map.resolution
+        lx = np.ascontiguousarray(lx / res)
+        ly = np.ascontiguousarray(ly / res)
+        th = np.ascontiguousarray(theta.ravel() - self.map.origin[2])
+        out = np.empty(lx.size, dtype=np.float64)
+        _cast_many(self._blocked, self._dist, lx, ly, th, self._max_cells, out)
+        out *= res
+        np.minimum(out, self.max_range, out=out)
+        return out.astype(np.float32).reshape(shape)
