@@ -41,6 +41,17 @@ class KeyStyle(Protocol):
                    callback: Callable[[bytes], None]) -> object: ...
 
 
+def in_order(on_payload: Callable[[bytes], None]) -> zenoh.handlers.Callback:
+    """A subscriber handler that runs on Zenoh's receive thread, in arrival order.
+
+    zenoh-python hands each subscriber's samples to a thread of its own by default, so samples of
+    two keys can be handled in another order than they were published in. Lockstep with the
+    simulator needs "every sample published before clock t is seen by the tick at t", so every
+    subscriber here is direct; callbacks only decode and store, which keeps the receive thread fast.
+    """
+    return zenoh.handlers.Callback(lambda sample: on_payload(sample.payload.to_bytes()), indirect=False)
+
+
 def ros_name(topic: str) -> str:
     """``/vesc/odom`` or ``vesc/odom`` -> ``vesc/odom`` (a Zenoh key never starts with a slash)."""
     name = topic.strip("/")
@@ -73,8 +84,7 @@ class Ros2ddsStyle:
 
     def subscriber(self, session: zenoh.Session, topic: str, typename: str,
                    callback: Callable[[bytes], None]) -> object:
-        return session.declare_subscriber(self.key(topic, typename),
-                                          lambda sample: callback(sample.payload.to_bytes()))
+        return session.declare_subscriber(self.key(topic, typename), in_order(callback))
 
 
 # --- rmw_zenoh ----------------------------------------------------------------------------------
@@ -225,7 +235,7 @@ class RmwZenohStyle:
         token_key = self._token_key(zid, eid, "MS", topic, typename, SUBSCRIBER_QOS)
         token = session.liveliness().declare_token(token_key)
         key = self.subscribe_key(topic, typename)
-        sub = session.declare_subscriber(key, lambda sample: callback(sample.payload.to_bytes()))
+        sub = session.declare_subscriber(key, in_order(callback))
         return _RmwSubscriber(sub, token, key, token_key)
 
 

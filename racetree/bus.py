@@ -20,7 +20,7 @@ from typing import Any
 import zenoh
 
 from bridges import cdr
-from bridges.keystyle import make_style
+from bridges.keystyle import in_order, make_style
 from racetree.profile import Profile
 
 
@@ -129,7 +129,7 @@ class Bus:
         return self._json_prefix + self.profile.key(channel)
 
     def subscribe_raw(self, channel: str, on_payload: Callable[[bytes], None]) -> None:
-        sub = self.session.declare_subscriber(self.json_key(channel), lambda s: on_payload(s.payload.to_bytes()))
+        sub = self.session.declare_subscriber(self.json_key(channel), in_order(on_payload))
         self._handles.append(sub)
 
     def json_publisher(self, channel: str) -> Callable[[dict], None]:

@@ -1,0 +1,332 @@
+"""The front camera: the floor through the course homography, upright billboards on top.
+
+The course's four calibration pairs fit no plausible pinhole (FACTS.md), and the car's software
+maps pixels to the ground through that homography. So the floor is rendered through the very same
+homography: one 3x3 matrix takes an output pixel to the ground (car frame), the car pose takes it to
+the map frame, and a top-down texture of the floor (lines, numbers, tape, crosswalks, walls) is
+sampled there with ``cv2.warpPerspective``. A ground point therefore lands exactly where the
+homography says, by construction. Upright objects (traffic lights, stop signs, pedestrians) have
+their base placed through the homography too; only their size in pixels comes from a fitted
+pinhole's focal length.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from sim.world import World
+from skills.homography import Homography, fit_pinhole
+from skills.raycast import RayCaster
+
+WIDTH, HEIGHT = 672, 376
+WALL_BGR = (70, 72, 75)
+SKY_BGR = (200, 200, 195)
+WALL_FACE_BGR = (175, 180, 182)  # upright walls, shaded darker with distance
+
+
+@dataclass(frozen=True)
+class CameraParams:
+    rate_hz: float = 30.0
+    texture_res: float = 0.02  # metres per texture pixel
+    max_view: float = 12.0  # metres of floor rendered ahead; beyond is "wall"
+    wall_range: float = 30.0  # metres to which upright walls are drawn (the engine's ray range)
+    noise_std: float = 3.0  # grey levels of per-pixel sensor noise
+    gain_std: float = 0.06  # relative std of the per-frame exposure
+    bias_std: float = 4.0  # grey levels of per-frame brightness offset
+    blur_sigma: float = 0.0  # Gaussian blur in pixels (0: off)
+
+
+@dataclass(frozen=True)
+class Billboard:
+    """An upright object in the map frame. ``kind``: light_red, light_green, stop_sign, pedestrian;
+    ``yaw`` the way its face points (signs and lights show their back from behind)."""
+
+    kind: str
+    x: float
+    y: float
+    yaw: float = 0.0
+
+
+class Camera:
+    def __init__(self, world: World, params: CameraParams | None = None, homography: Homography | None = None,
+                 caster: RayCaster | None = None, seed: int = 0):
+        self.p = params or CameraParams()
+        self.h = homography or Homography.course()
+        self.focal = fit_pinhole().f
+        self.caster = caster
+        self.world = world
+        self._build_texture(world)
+        self._build_mask()
+        self._build_wall_rays()
+        rng = np.random.default_rng(seed)
+        # A small bank of noise frames, each split into its positive and negative part so that
+        # adding it is two saturating uint8 operations (mixed-type cv2.add is 4x slower).
+        self._noise = []
+        for _ in range(6 if self.p.noise_std > 0 else 0):
+            n = np.rint(rng.normal(0, self.p.noise_std, (HEIGHT, WIDTH, 3)))
+            self._noise.append((np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8)))
+
+    # --- the floor texture ---------------------------------------------------------------------
+    def _build_texture(self, world: World) -> None:
+        r = self.p.texture_res
+        xmin, ymin, xmax, ymax = world.map.bounds_world()
+        self._x0, self._y1 = xmin, ymax
+        cols, rows = int(math.ceil((xmax - xmin) / r)), int(math.ceil((ymax - ymin) / r))
+        tex = np.empty((rows, cols, 3), dtype=np.uint8)
+        tex[:] = world.floor_bgr
+        # Walls: sample the occupancy grid at every texture pixel (nearest cell).
+        m = world.map
+        c, s = math.cos(m.origin[2]), math.sin(m.origin[2])
+        # texture (j, i) -> world (xmin + (j + .5) r, ymax - (i + .5) r) -> grid (col, row) - .5, row flipped
+        # because grid row 0 is the bottom: we sample an up-down flipped copy of the grid.
+        wx = np.array([r, 0.0, xmin + 0.5 * r])
+        wy = np.array([0.0, -r, ymax - 0.5 * r])
+        lx = (c * wx + s * wy) - np.array([0, 0, c * m.origin[0] + s * m.origin[1]])
+        ly = (-s * wx + c * wy) - np.array([0, 0, -s * m.origin[0] + c * m.origin[1]])
+        gcol = lx / m.resolution - np.array([0, 0, 0.5])
+        grow = ly / m.resolution - np.array([0, 0, 0.5])
+        nrows = m.grid.shape[0]
+        flipped_row = -grow + np.array([0, 0, nrows - 1])
+        affine = np.vstack([gcol, flipped_row]).astype(np.float64)
+        blocked = np.flipud((m.grid != 0).astype(np.uint8) * 255)
+        walls = cv2.warpAffine(blocked, affine, (cols, rows), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=255)
+        tex[walls > 0] = WALL_BGR
+        width_px = max(1, int(round(world.line_width / r)))
+        lines = world.lane_lines if world.lane_lines else [world.lane]
+        for line in lines:
+            pts = np.round(self.world_to_texture(line[:, 0], line[:, 1]) * 16).astype(np.int32)
+            cv2.polylines(tex, [pts.reshape(-1, 1, 2)], False, world.line_bgr, width_px, cv2.LINE_AA, shift=4)
+        for cw in world.crosswalks:
+            self._paint_crosswalk(tex, cw)
+        for mk in world.markings:
+            self._paint_text(tex, mk)
+        self.texture = tex
+
+    def world_to_texture(self, x, y) -> np.ndarray:
+        """Map-frame metres -> texture pixel coordinates (col, row), pixel centres at integers."""
+        r = self.p.texture_res
+        return np.column_stack([(np.asarray(x) - self._x0) / r - 0.5, (self._y1 - np.asarray(y)) / r - 0.5])
+
+    def _paint_crosswalk(self, tex: np.ndarray, cw) -> None:
+        along = np.array([math.cos(cw.yaw), math.sin(cw.yaw)])  # walking direction
+        across = np.array([-along[1], along[0]])  # road direction
+        stripe = 0.3
+        n = int(cw.length / (2 * stripe))
+        for k in range(n + 1):
+            a = -cw.length / 2 + k * 2 * stripe
+            b = min(a + stripe, cw.length / 2)
+            quad = [np.array([cw.x, cw.y]) + along * u + across * v for u, v in
+                    [(a, -cw.width / 2), (b, -cw.width / 2), (b, cw.width / 2), (a, cw.width / 2)]]
+            q = np.array(quad)
+            pts = np.round(self.world_to_texture(q[:, 0], q[:, 1]) * 16).astype(np.int32)
+            cv2.fillPoly(tex, [pts.reshape(-1, 1, 2)], (240, 240, 240), cv2.LINE_AA, shift=4)
+
+    def _paint_text(self, tex: np.ndarray, mk) -> None:
+        r = self.p.texture_res
+        size_px = mk.size / r
+        scale = size_px / 22.0  # FONT_HERSHEY_SIMPLEX is about 22 px tall at scale 1
+        thick = max(1, int(size_px / 8))
+        (tw, th), _ = cv2.getTextSize(mk.text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
+        side = int(math.hypot(tw, th) + 4 * thick)
+        patch = np.zeros((side, side), dtype=np.uint8)
+        cv2.putText(patch, mk.text, ((side - tw) // 2, (side + th) // 2), cv2.FONT_HERSHEY_SIMPLEX, scale, 255,
+                    thick, cv2.LINE_AA)
+        rot = cv2.getRotationMatrix2D((side / 2, side / 2), math.degrees(mk.yaw - math.pi / 2), 1.0)
+        patch = cv2.warpAffine(patch, rot, (side, side))
+        cx, cy = self.world_to_texture(mk.x, mk.y)[0]
+        c0, r0 = int(cx - side / 2), int(cy - side / 2)
+        if c0 < 0 or r0 < 0 or c0 + side > tex.shape[1] or r0 + side > tex.shape[0]:
+            return
+        region = tex[r0:r0 + side, c0:c0 + side]
+        alpha = (patch.astype(np.float32) / 255.0)[..., None]
+        region[:] = (region * (1 - alpha) + np.array(self.world.line_bgr) * alpha).astype(np.uint8)
+
+    # --- what the camera sees of the floor -------------------------------------------------------
+    def _build_mask(self) -> None:
+        u, v = np.meshgrid(np.arange(WIDTH, dtype=np.float64), np.arange(HEIGHT, dtype=np.float64))
+        m = self.h.matrix
+        w = m[2, 0] * u + m[2, 1] * v + m[2, 2]
+        w_ref = m[2, 0] * (WIDTH / 2) + m[2, 1] * (HEIGHT - 1) + m[2, 2]  # bottom centre sees the floor
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gx = (m[0, 0] * u + m[0, 1] * v + m[0, 2]) / w
+            gy = (m[1, 0] * u + m[1, 1] * v + m[1, 2]) / w
+        floor = (np.sign(w) == np.sign(w_ref)) & (gx > 0) & (np.hypot(gx, gy) < self.p.max_view)
+        rows = np.flatnonzero(floor.any(axis=1))
+        self._v0 = int(rows[0]) if len(rows) else HEIGHT  # rows above never show the floor
+        self._not_floor = (~floor).astype(np.uint8)[self._v0:]
+        bg = np.empty((HEIGHT, WIDTH, 3), dtype=np.uint8)
+        horizon = np.array([self.h.horizon_v(x) for x in range(WIDTH)])
+        above = v < horizon[None, :] - 25
+        bg[:] = WALL_BGR
+        bg[above] = SKY_BGR
+        self._background = bg
+
+    def _build_wall_rays(self) -> None:
+        """Each image column sees a line on the floor (the homography's preimage of the column). A
+        ray along it from the column's bottom pixel finds the wall that column sees; the wall's base
+        maps back onto the same column, so walls stand exactly where the floor meets them."""
+        u = np.arange(WIDTH, dtype=np.float64)
+        near = self.h.to_ground(np.column_stack([u, np.full(WIDTH, HEIGHT - 1.0)]))
+        v_far = np.array([self.h.horizon_v(c) for c in u]) + 6.0
+        far = self.h.to_ground(np.column_stack([u, np.maximum(v_far, self._v0 + 1.0)]))
+        d = far - near
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        self._col_near, self._col_dir = near, d
+        self._wall_mask = np.empty((HEIGHT, WIDTH), dtype=np.uint8)
+
+    def _draw_walls(self, img: np.ndarray, x: float, y: float, yaw: float) -> None:
+        if self.caster is None:
+            return
+        c, s = math.cos(yaw), math.sin(yaw)
+        n, d = self._col_near, self._col_dir
+        ox, oy = x + c * n[:, 0] - s * n[:, 1], y + s * n[:, 0] + c * n[:, 1]
+        theta = yaw + np.arctan2(d[:, 1], d[:, 0])
+        limit = self.caster.max_range - 1e-3
+        dist = self.caster.cast(ox, oy, theta).astype(np.float64)
+        hit = dist < limit
+        if not hit.any():
+            return
+        base = n + dist[:, None] * d  # car frame
+        v_base = self.h.to_image(base)[:, 1]
+        depth = np.maximum(base[:, 0], 0.05)
+        v_top = v_base - self.focal * self.world.wall_height / depth
+        v_base = np.where(hit & np.isfinite(v_base), v_base, -1.0)
+        # One polygon per run of columns that see a wall: along the tops, back along the bases.
+        wall = self._wall_mask
+        wall[:] = 0
+        ok = v_base >= 0
+        edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(np.int8), 0]))
+        polys = []
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            u = np.arange(a, b + 1, dtype=np.float64)  # column a spans [a - .5, a + .5]: close at b + .5
+            top = np.clip(np.r_[v_top[a:b], v_top[b - 1]], -1.0, HEIGHT)
+            bot = np.clip(np.r_[v_base[a:b], v_base[b - 1]], -1.0, HEIGHT)
+            outline = np.r_[np.column_stack([u - 0.5, top]), np.column_stack([u - 0.5, bot])[::-1]]
+            polys.append(np.round(outline * 16).astype(np.int32).reshape(-1, 1, 2))
+        cv2.fillPoly(wall, polys, 1, cv2.LINE_8, shift=4)
+        shade = np.clip(1.0 - 0.045 * dist, 0.45, 1.0)
+        colors = (np.array(WALL_FACE_BGR, dtype=np.float64)[None, :] * shade[:, None]).astype(np.uint8)
+        faces = cv2.repeat(colors[None, :, :], HEIGHT, 1)
+        cv2.copyTo(faces, wall, img)
+        base_rows = np.clip(np.round(v_base).astype(int), 0, HEIGHT - 1)
+        cols = np.flatnonzero(hit & (v_base >= 0))
+        img[base_rows[cols], cols] = (40, 40, 42)  # the skirting line where wall meets floor
+
+    def render(self, x: float, y: float, yaw: float, billboards: list[Billboard] = (),
+               rng: np.random.Generator | None = None) -> np.ndarray:
+        """A bgr8 frame for the car's base_link at (x, y, yaw)."""
+        c, s = math.cos(yaw), math.sin(yaw)
+        r = self.p.texture_res
+        car_to_world = np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+        world_to_tex = np.array([[1 / r, 0.0, -self._x0 / r - 0.5], [0.0, -1 / r, self._y1 / r - 0.5], [0, 0, 1]])
+        v0 = self._v0
+        shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])  # render rows v0.. only
+        m = world_to_tex @ car_to_world @ self.h.matrix @ shift
+        img = self._background.copy()
+        floor = img[v0:]
+        cv2.warpPerspective(self.texture, m, (WIDTH, HEIGHT - v0), dst=floor,
+                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=WALL_BGR)
+        cv2.copyTo(self._background[v0:], self._not_floor, floor)
+        self._draw_walls(img, x, y, yaw)
+        self._draw_billboards(img, x, y, yaw, billboards)
+        if rng is not None:
+            img = self._degrade(img, rng)
+        return img
+
+    # --- upright objects -------------------------------------------------------------------------
+    def _draw_billboards(self, img, x, y, yaw, billboards) -> None:
+        c, s = math.cos(yaw), math.sin(yaw)
+        items = []
+        for b in billboards:
+            dx, dy = b.x - x, b.y - y
+            fx, fy = c * dx + s * dy, -s * dx + c * dy  # car frame
+            dist = math.hypot(dx, dy)
+            if fx < 0.25 or dist > self.p.max_view:
+                continue
+            if self.caster is not None:
+                free = float(self.caster.cast(x, y, math.atan2(dy, dx)))
+                if free < dist - 0.2:
+                    continue  # behind a wall
+            items.append((fx, fy, dist, b))
+        for fx, fy, _, b in sorted(items, key=lambda it: -it[2]):
+            uv = self.h.to_image(np.array([[fx, fy]]))[0]
+            if not np.isfinite(uv).all():
+                continue
+            facing = math.cos(b.yaw) * (x - b.x) + math.sin(b.yaw) * (y - b.y) > 0
+            _SPRITES[b.kind.split("_")[0]](img, float(uv[0]), float(uv[1]), self.focal / fx, b.kind, facing)
+
+    def _degrade(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        p = self.p
+        gain = 1.0 + p.gain_std * rng.standard_normal()
+        bias = p.bias_std * rng.standard_normal()
+        if gain != 1.0 or bias != 0.0:
+            img = cv2.convertScaleAbs(img, alpha=gain, beta=bias)
+        if p.blur_sigma > 0:
+            img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma)
+        if self._noise:
+            plus, minus = self._noise[int(rng.integers(len(self._noise)))]
+            img = cv2.subtract(cv2.add(img, plus), minus)
+        return img
+
+
+def _pt(u, v):
+    return int(round(u * 16)), int(round(v * 16))
+
+
+def _rect(img, u0, v0, u1, v1, color):
+    cv2.rectangle(img, _pt(u0, v0), _pt(u1, v1), color, -1, cv2.LINE_AA, shift=4)
+
+
+def _disc(img, u, v, r, color):
+    cv2.circle(img, _pt(u, v), max(int(round(r * 16)), 16), color, -1, cv2.LINE_AA, shift=4)
+
+
+def _light(img, u, v, ppm, kind, facing):
+    """The course light: a black housing with two lamps on a short post with a round foot."""
+    _rect(img, u - 0.06 * ppm, v - 0.02 * ppm, u + 0.06 * ppm, v, (25, 25, 25))
+    _rect(img, u - 0.012 * ppm, v - 0.25 * ppm, u + 0.012 * ppm, v, (30, 30, 30))
+    _rect(img, u - 0.07 * ppm, v - 0.52 * ppm, u + 0.07 * ppm, v - 0.25 * ppm, (20, 20, 22))
+    if not facing:
+        return
+    red_on, green_on = kind == "light_red", kind == "light_green"
+    _disc(img, u, v - 0.45 * ppm, 0.045 * ppm, (40, 40, 255) if red_on else (20, 20, 60))
+    _disc(img, u, v - 0.32 * ppm, 0.045 * ppm, (80, 255, 60) if green_on else (20, 55, 20))
+    if red_on:
+        _disc(img, u, v - 0.45 * ppm, 0.02 * ppm, (200, 210, 255))
+
+
+def _stop(img, u, v, ppm, kind, facing):
+    """A stop sign: octagon 0.3 m across, centre 0.45 m up, on a thin post."""
+    _rect(img, u - 0.01 * ppm, v - 0.45 * ppm, u + 0.01 * ppm, v, (110, 110, 110))
+    cx, cy, rad = u, v - 0.45 * ppm, 0.15 * ppm
+    angles = np.radians(22.5 + 45 * np.arange(8))
+    octo = np.column_stack([cx + rad * np.cos(angles), cy + rad * np.sin(angles)])
+    cv2.fillPoly(img, [np.round(octo * 16).astype(np.int32).reshape(-1, 1, 2)],
+                 (235, 235, 235) if facing else (150, 150, 150), cv2.LINE_AA, shift=4)
+    if not facing:
+        return
+    inner = np.column_stack([cx + 0.9 * rad * np.cos(angles), cy + 0.9 * rad * np.sin(angles)])
+    cv2.fillPoly(img, [np.round(inner * 16).astype(np.int32).reshape(-1, 1, 2)], (30, 20, 190), cv2.LINE_AA, shift=4)
+    if rad > 10:
+        scale = rad / 42.0
+        thick = max(1, int(rad / 12))
+        (tw, th), _ = cv2.getTextSize("STOP", cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
+        cv2.putText(img, "STOP", (int(cx - tw / 2), int(cy + th / 2)), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                    (245, 245, 245), thick, cv2.LINE_AA)
+
+
+def _pedestrian(img, u, v, ppm, kind, facing):
+    """A person-sized figure (a 1.0 m mannequin): legs, torso, head."""
+    _rect(img, u - 0.12 * ppm, v - 0.45 * ppm, u - 0.02 * ppm, v, (60, 40, 30))
+    _rect(img, u + 0.02 * ppm, v - 0.45 * ppm, u + 0.12 * ppm, v, (60, 40, 30))
+    _rect(img, u - 0.16 * ppm, v - 0.85 * ppm, u + 0.16 * ppm, v - 0.43 * ppm, (170, 90, 30))
+    _disc(img, u, v - 0.93 * ppm, 0.08 * ppm, (120, 160, 210))
+
+
+_SPRITES = {"light": _light, "stop": _stop, "pedestrian": _pedestrian}

@@ -1,0 +1,233 @@
+"""``racetree sim``: the simulator, the service as a subprocess, a mission, a report.
+
+The racetree CLI mounts this module (``add_arguments`` and ``run``); ``python -m sim`` runs it alone.
+The simulator's session is the Zenoh router; the service is started exactly as on a car
+(``racetree run TREE --profile sim --connect tcp/127.0.0.1:PORT``), so what is tested is the code
+that drives the car.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+import zenoh
+
+from sim.camera import CameraParams
+from sim.engine import SimConfig, Simulation
+from sim.node import SimNode, free_port, router_config
+from sim.world import WorldError, load_world, resolve_world
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_TREES = {"track": ROOT / "trees" / "track_racing.yaml", "city": ROOT / "trees" / "city_driving.yaml"}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--world", default="city", help="track, city, or a world YAML file (default: city)")
+    parser.add_argument("--tree", help="mission tree YAML (default: trees/track_racing.yaml on a track "
+                                       "world, trees/city_driving.yaml otherwise)")
+    parser.add_argument("--goals", help='goals "x,y;x,y;..." in the map frame (default: the world\'s); '
+                                        "the start is appended as the last leg")
+    parser.add_argument("--laps", type=int, help="laps to drive on a track world (default 1)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
+    parser.add_argument("--report", help="write the JSON report here (it is printed either way)")
+    parser.add_argument("--plot", help="draw the path and infractions over the map into this PNG")
+    parser.add_argument("--camera-noise", type=float, default=3.0, help="per-pixel noise std, grey levels (3)")
+    parser.add_argument("--camera-exposure", type=float, default=0.06,
+                        help="per-frame exposure gain std, relative (0.06)")
+    parser.add_argument("--camera-blur", type=float, default=0.0, help="Gaussian blur sigma in pixels (0: off)")
+    parser.add_argument("--trace", help="write the driven path (t, x, y every 0.1 s) to this CSV")
+    parser.add_argument("--max-time", type=float, default=600.0, help="stop after this many simulated seconds")
+    parser.add_argument("--profile", default="sim", help="car profile the service runs with (default: sim)")
+    parser.add_argument("--tick-hz", type=float, help="service tick rate (default: the profile's rates.tick_hz)")
+    parser.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
+    parser.add_argument("--no-service", action="store_true",
+                        help="do not start the service; wait for one started by hand (prints the port)")
+    parser.add_argument("--startup-timeout", type=float, default=60.0,
+                        help="wall seconds to wait for the service's liveliness token")
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def parse_goals(text: str) -> list[tuple[float, float]]:
+    goals = []
+    for k, part in enumerate(p for p in text.split(";") if p.strip()):
+        xy = part.split(",")
+        try:
+            x, y = (float(v) for v in xy)
+        except ValueError:
+            raise ValueError(f"--goals: goal {k + 1} {part.strip()!r} is not 'x,y'") from None
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise ValueError(f"--goals: goal {k + 1} is not finite")
+        goals.append((x, y))
+    if not goals:
+        raise ValueError("--goals: no goals given")
+    return goals
+
+
+def _tick_hz(profile: str) -> float:
+    path = Path(profile)
+    if not path.is_file():
+        path = ROOT / "racetree" / "profiles" / f"{profile}.yaml"
+    try:
+        return float(yaml.safe_load(path.read_text())["rates"]["tick_hz"])
+    except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
+        return 50.0
+
+
+def mission_goals(world, goals: list[tuple[float, float]], tolerance: float) -> list[tuple[float, float]]:
+    """The goals with the start appended (the last leg is the return to start)."""
+    sx, sy, _ = world.start
+    if not goals or math.hypot(goals[-1][0] - sx, goals[-1][1] - sy) > tolerance:
+        goals = [*goals, (sx, sy)]
+    return goals
+
+
+def _bad(message: str) -> int:
+    print(message, file=sys.stderr)
+    return 2
+
+
+def _wait_alive(session: zenoh.Session, proc: subprocess.Popen | None, timeout: float) -> str | None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for reply in session.liveliness().get("racetree/alive/*", timeout=0.5):
+            if reply.ok is not None:
+                return str(reply.ok.key_expr)
+        if proc is not None and proc.poll() is not None:
+            return None
+        time.sleep(0.1)
+    return None
+
+
+def _stop(proc: subprocess.Popen | None) -> None:
+    if proc is None or proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        world = load_world(resolve_world(args.world))
+    except WorldError as exc:
+        return _bad(str(exc))
+    laps = 0
+    if world.kind == "track" and not args.goals:
+        laps = args.laps if args.laps is not None else 1
+        if laps < 1:
+            return _bad("--laps must be at least 1")
+        goals: list[tuple[float, float]] = []
+    else:
+        try:
+            goals = parse_goals(args.goals) if args.goals else list(world.goals)
+        except ValueError as exc:
+            return _bad(str(exc))
+        if not goals:
+            return _bad(f"--goals: {world.path} has no default goals; give --goals \"x,y;x,y\"")
+        for k, (gx, gy) in enumerate(goals):
+            if not world.map.is_free_world(gx, gy):
+                return _bad(f"--goals: goal {k + 1} ({gx:g}, {gy:g}) is not on a free cell of {world.map.source}")
+    for name in ("camera_noise", "camera_exposure", "camera_blur"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value >= 0):
+            return _bad(f"--{name.replace('_', '-')} must be a number >= 0, got {value}")
+    camera = CameraParams(noise_std=args.camera_noise, gain_std=args.camera_exposure, blur_sigma=args.camera_blur,
+                          bias_std=CameraParams.bias_std if args.camera_exposure > 0 else 0.0)
+    goals = mission_goals(world, goals, SimConfig.goal_tolerance) if not laps else []
+    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(goals), camera=camera)
+    tree = None
+    if not args.no_service:
+        tree = Path(args.tree) if args.tree else DEFAULT_TREES["track" if world.kind == "track" else "city"]
+        if not tree.is_file():
+            return _bad(f"{tree}: mission tree not found (give --tree FILE)")
+    tick_s = 1.0 / (args.tick_hz or _tick_hz(args.profile))
+
+    port = args.port or free_port()
+    session = zenoh.open(router_config(port))
+    proc = None
+    node = None
+    try:
+        sim = Simulation(world, config)
+        node = SimNode(sim, session, tick_s=tick_s, realtime=args.realtime)
+        if tree is not None:
+            cmd = [sys.executable, "-m", "racetree", "run", str(tree), "--profile", args.profile,
+                   "--connect", f"tcp/127.0.0.1:{port}"]
+            proc = subprocess.Popen(cmd, stdout=sys.stderr, cwd=str(ROOT))
+        else:
+            print(f"sim: router on tcp/127.0.0.1:{port}; waiting for racetree/alive/*", file=sys.stderr)
+        alive = _wait_alive(session, proc, args.startup_timeout)
+        if alive is None:
+            why = f"exited with code {proc.returncode}" if proc is not None and proc.poll() is not None else \
+                f"no racetree/alive/* token within {args.startup_timeout:g} s"
+            print(f"sim: the service {why}", file=sys.stderr)
+            return 1
+        if goals:
+            session.put("racetree/goals", json.dumps({"goals": [list(g) for g in goals], "mode": "replace"}))
+            time.sleep(0.2)  # let the goal intake take them before the first tick
+        last_line = 0.0
+        try:
+            while not sim.scorer.done and node.t < args.max_time - 1e-9:
+                if proc is not None and proc.poll() is not None:
+                    print(f"\nsim: the service exited with code {proc.returncode} at t = {node.t:.2f} s",
+                          file=sys.stderr)
+                    break
+                node.tick()
+                if not args.quiet and node.wall_elapsed() - last_line >= 1.0:
+                    last_line = node.wall_elapsed()
+                    _progress(node)
+        except KeyboardInterrupt:  # Ctrl-C: still report what was driven so far
+            print(f"\nsim: interrupted at t = {node.t:.2f} s", file=sys.stderr)
+        wall = node.wall_elapsed()
+        if not args.quiet:
+            _progress(node)
+            print(file=sys.stderr)
+        report = sim.report(wall)
+        text = json.dumps(report, indent=2)
+        print(text)
+        if args.report:
+            Path(args.report).write_text(text + "\n")
+        if args.trace:
+            lines = ["t,x,y"] + [f"{t:.3f},{x:.6f},{y:.6f}" for t, x, y in sim.scorer.path]
+            Path(args.trace).write_text("\n".join(lines) + "\n")
+        if args.plot:
+            from sim.plot import plot_run
+
+            plot_run(world, sim.scorer, args.plot, f"{world.name}, seed {args.seed}")
+        if node.stats.missed_ticks or node.stats.dropped:
+            print(f"sim: {node.stats.missed_ticks} missed ticks, {node.stats.dropped} undecodable commands",
+                  file=sys.stderr)
+        return 0 if report["completed"] else 1
+    finally:
+        _stop(proc)
+        if node is not None:
+            node.close()
+        session.close()
+
+
+def _progress(node: SimNode) -> None:
+    sc = node.sim.scorer
+    wall = node.wall_elapsed()
+    rtf = node.t / wall if wall > 0 else 0.0
+    n = sum(sc.counts().values())
+    line = (f"sim {node.t:7.1f} s  x{rtf:5.1f} realtime  legs {sc.legs_completed}/{sc.legs_total}  "
+            f"infractions {n}  missed ticks {node.stats.missed_ticks}")
+    end = "\r" if sys.stderr.isatty() else "\n"
+    print(line, end=end, file=sys.stderr, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))

@@ -1,0 +1,157 @@
+"""One simulated run without any I/O: the car, its sensors, the traffic and the scorer on one clock.
+
+The Zenoh node (sim/node.py) drives this in lockstep; tests and benchmarks drive it directly. All
+randomness comes from one seeded generator, consumed in a fixed order, so a run is a function of
+(world, config, seed, the commands received at each tick).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bridges.types import Image, Odometry, Scan
+from sim.camera import Billboard, Camera, CameraParams
+from sim.car import Car, CarParams, WheelOdometry
+from sim.lidar import Lidar, LidarParams
+from sim.scoring import Scorer
+from sim.world import World
+from skills.raycast import RayCaster
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    seed: int = 0
+    physics_dt: float = 0.005
+    car: CarParams = field(default_factory=CarParams)
+    lidar: LidarParams = field(default_factory=LidarParams)
+    camera: CameraParams = field(default_factory=CameraParams)
+    odom_rate_hz: float = 50.0
+    pose_noise_xy: float = 0.02  # m, what a good MCL achieves on this map
+    pose_noise_yaw: float = 0.01  # rad
+    lidar_enabled: bool = True
+    camera_enabled: bool = True
+    goals: tuple[tuple[float, float], ...] = ()
+    laps: int = 0
+    goal_tolerance: float = 0.5
+
+
+@dataclass(frozen=True)
+class Sample:
+    channel: str  # scan, image, odom, pose
+    value: Scan | Image | Odometry
+
+
+class Simulation:
+    def __init__(self, world: World, config: SimConfig | None = None, camera: Camera | None = None):
+        self.world = world
+        self.cfg = config or SimConfig()
+        self.rng = np.random.default_rng(self.cfg.seed)
+        sx, sy, syaw = world.start
+        self.car = Car(self.cfg.car, sx, sy, syaw, world.map)
+        self.odom = WheelOdometry(self.cfg.car, self.rng)
+        self.lidar = Lidar(world.map, self.cfg.lidar) if self.cfg.lidar_enabled else None
+        if self.cfg.camera_enabled:
+            # The camera sees walls further than the LiDAR's 10 m: its own, longer caster.
+            caster = RayCaster(world.map, self.cfg.camera.wall_range)
+            self.camera = camera or Camera(world, self.cfg.camera, caster=caster, seed=self.cfg.seed)
+        else:
+            self.camera = None
+        self.scorer = Scorer(world, list(self.cfg.goals), self.cfg.laps, self.cfg.car, self.cfg.goal_tolerance)
+        self.t = 0.0
+        self._step = 0
+        periods = {"odom": 1.0 / self.cfg.odom_rate_hz}
+        if self.lidar is not None:
+            periods["scan"] = 1.0 / self.cfg.lidar.rate_hz
+        if self.camera is not None:
+            periods["image"] = 1.0 / self.cfg.camera.rate_hz
+        self._periods = periods
+        self._next_due = dict.fromkeys(periods, 0.0)
+        self._started = False
+
+    # --- control ---------------------------------------------------------------------------------
+    def command(self, speed: float, steering: float, at: float | None = None) -> None:
+        """A drive command received at time ``at`` (default: now); it reaches the wheels after the
+        car's actuation latency."""
+        self.car.command(self.t if at is None else at, speed, steering)
+
+    def start(self) -> list[Sample]:
+        """The samples due at t = 0 (every sensor's first one)."""
+        self._started = True
+        self._score()
+        return self._due()
+
+    def advance(self, t_to: float) -> list[Sample]:
+        """Step physics up to ``t_to``; returns the sensor samples that fell due on the way."""
+        if not self._started:
+            raise RuntimeError("call start() first")
+        out: list[Sample] = []
+        dt = self.cfg.physics_dt
+        while self.t < t_to - 1e-9:
+            self._step += 1
+            t_new = min(self._step * dt, t_to)
+            h = t_new - self.t
+            self.car.step(self.t, h)
+            self.odom.update(self.car.state.speed, self.car.yaw_rate(), h)
+            self.t = t_new
+            self._score()
+            out.extend(self._due())
+        return out
+
+    # --- world state -----------------------------------------------------------------------------
+    def pedestrians(self) -> list[tuple[float, float, float]]:
+        return [(*p.position(self.t), p.radius) for p in self.world.pedestrians]
+
+    def lights_red(self) -> list[bool]:
+        return [lt.is_red(self.t) for lt in self.world.traffic_lights]
+
+    def billboards(self) -> list[Billboard]:
+        out = [Billboard("light_red" if lt.is_red(self.t) else "light_green", lt.x, lt.y, lt.yaw)
+               for lt in self.world.traffic_lights]
+        out += [Billboard("stop_sign", s.x, s.y, s.yaw) for s in self.world.stop_signs]
+        out += [Billboard("pedestrian", x, y) for x, y, _ in self.pedestrians()]
+        return out
+
+    def _score(self) -> None:
+        self.scorer.update(self.t, self.car.state, self.car.colliding, self.pedestrians(), self.lights_red())
+
+    def _due(self) -> list[Sample]:
+        out = []
+        for channel, period in self._periods.items():
+            if self.t + 1e-9 >= self._next_due[channel]:
+                self._next_due[channel] += period
+                if self._next_due[channel] <= self.t:  # never fall behind by more than one period
+                    self._next_due[channel] = self.t + period
+                out.extend(self._render(channel))
+        return out
+
+    def _render(self, channel: str) -> list[Sample]:
+        s = self.car.state
+        t = self.t
+        if channel == "odom":
+            o = self.odom
+            return [Sample("odom", Odometry(t, o.x, o.y, o.yaw, o.speed, o.yaw_rate, "odom", "base_link"))]
+        if channel == "scan":
+            ranges = self.lidar.scan(s.x, s.y, s.yaw, self.pedestrians(), self.rng)
+            lp = self.cfg.lidar
+            scan = Scan(t, lp.angle_min, lp.angle_increment, lp.min_range, lp.max_range, ranges, "laser",
+                        1.0 / lp.rate_hz)
+            # The localized pose comes with each scan, as the car's particle filter publishes it.
+            n = self.rng.standard_normal(3)
+            pose = Odometry(t, s.x + self.cfg.pose_noise_xy * n[0], s.y + self.cfg.pose_noise_xy * n[1],
+                            _wrap(s.yaw + self.cfg.pose_noise_yaw * n[2]), s.speed, self.car.yaw_rate(), "map",
+                            "base_link")
+            return [Sample("scan", scan), Sample("pose", pose)]
+        if channel == "image":
+            pixels = self.camera.render(s.x, s.y, s.yaw, self.billboards(), self.rng)
+            return [Sample("image", Image(t, pixels, "zed_left_camera_optical_frame"))]
+        raise ValueError(channel)
+
+    def report(self, wall_time: float) -> dict:
+        return self.scorer.report(self.t, wall_time, self.cfg.seed)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi

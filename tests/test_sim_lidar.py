@@ -1,0 +1,65 @@
+"""The simulated LiDAR against analytic distances in a box world, with and without a pedestrian."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim.lidar import Lidar, LidarParams
+from sim.testing import box_world
+from sim.world import load_world
+
+ROOM = (6.0, 4.0)  # free floor [0.5, 6.5] x [0.5, 4.5]
+
+
+def _box_ranges(ox, oy, theta, x0=0.5, x1=6.5, y0=0.5, y1=4.5):
+    c, s = np.cos(theta), np.sin(theta)
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (x1 - ox) / c, np.where(c < 0, (x0 - ox) / c, np.inf))
+        ty = np.where(s > 0, (y1 - oy) / s, np.where(s < 0, (y0 - oy) / s, np.inf))
+    return np.minimum(tx, ty)
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    return load_world(box_world(tmp_path_factory.mktemp("room"), size=ROOM, start=(2.0, 2.0, 0.0)))
+
+
+@pytest.mark.parametrize("pose", [(2.0, 2.0, 0.0), (3.3, 1.7, 0.7), (5.2, 3.9, -2.5)])
+def test_ranges_match_the_box(room, pose):
+    p = LidarParams(noise_std=0.0)
+    lidar = Lidar(room.map, p)
+    ranges = lidar.scan(*pose)
+    assert ranges.shape == (1081,) and ranges.dtype == np.float32
+    ox, oy = lidar.origin(*pose)
+    theta = pose[2] + p.angle_min + p.angle_increment * np.arange(p.beams)
+    expected = _box_ranges(ox, oy, theta)
+    assert np.abs(ranges - expected).max() < 0.005
+    assert p.angle_increment * (p.beams - 1) == pytest.approx(math.radians(270))
+
+
+def test_noise_is_small_and_seeded(room):
+    lidar = Lidar(room.map, LidarParams(noise_std=0.01))
+    a = lidar.scan(2.0, 2.0, 0.0, rng=np.random.default_rng(3))
+    b = lidar.scan(2.0, 2.0, 0.0, rng=np.random.default_rng(3))
+    clean = Lidar(room.map, LidarParams(noise_std=0.0)).scan(2.0, 2.0, 0.0)
+    assert np.array_equal(a, b)
+    assert 0.005 < float(np.std(a - clean)) < 0.015
+
+
+def test_pedestrian_circle_shadows_the_wall(room):
+    lidar = Lidar(room.map, LidarParams(noise_std=0.0))
+    ranges = lidar.scan(2.0, 2.0, 0.0, [(4.27, 2.0, 0.25)])
+    mid = 540  # straight ahead
+    assert ranges[mid] == pytest.approx(4.27 - 2.27 - 0.25, abs=1e-4)
+    # A beam that grazes past the circle still sees the wall.
+    side = lidar.scan(2.0, 2.0, 0.0, [(4.27, 3.0, 0.25)])
+    assert side[mid] == pytest.approx(6.5 - 2.27, abs=0.005)
+
+
+def test_no_return_is_inf(tmp_path):
+    world = load_world(box_world(tmp_path, size=(30.0, 4.0), start=(2.0, 2.0, 0.0)))
+    ranges = Lidar(world.map, LidarParams(noise_std=0.0, max_range=10.0)).scan(2.0, 2.0, 0.0)
+    assert np.isinf(ranges[540]) and np.isfinite(ranges[0])
