@@ -26,6 +26,7 @@ from py_trees.common import Access, Status
 from behaviors.base import Key, Param, RaceBehaviour
 from behaviors.proposals import Priority
 from behaviors.registry import register
+from skills.cornering import round_left_corners
 from skills.maps import MapError, load_centerline, load_map
 from skills.planning import Planner, PlanningError
 from skills.pure_pursuit import PurePursuit
@@ -33,6 +34,7 @@ from skills.three_part import three_part_path
 from skills.trajectory import arc_lengths, clean_polyline, nearest_point, slice_by_arc
 
 LANE_OFFSET = 0.3175  # m right of the centerline, the original team's city lane (1/2 ft + tape)
+CORNER_BEHIND = 1.0  # m of path behind the car that still counts as "in the corner" (hold the corner speed)
 SIM_GOAL_TOLERANCE = 0.5  # sim/scoring.py: a leg counts when base_link is within 0.5 m of its goal
 
 
@@ -128,7 +130,9 @@ class PlanPath(RaceBehaviour):
 
     Part A is an any-angle grid plan (skills.planning.Planner, the map inflated by ``car_radius``)
     from the localized pose to the lane, part B follows the centerline ``lane_offset`` metres to the
-    right of travel, part C plans from the lane to the goal (skills.three_part). A closed
+    right of travel, part C plans from the lane to the goal (skills.three_part). The lane's left
+    corners become arcs of ``corner_radius`` that keep the car's body right of the centerline
+    (skills.cornering; a sharp corner cannot be driven without cutting across it). A closed
     centerline is driven the way it is drawn (see :func:`loop_from`); an open one either way.
 
     The map is loaded, inflated and prepared for search in ``setup()``; a tick plans only when the
@@ -146,7 +150,12 @@ class PlanPath(RaceBehaviour):
         "centerline": Param("path", doc="LineTrajectory JSON of the centerline"),
         "lane_offset": Param(float, LANE_OFFSET, "m right of the centerline the lane runs", minimum=0.0, maximum=2.0),
         "car_radius": Param(float, 0.3, "m of clearance kept from walls by the grid plans", minimum=0.0, maximum=2.0),
-        "min_lane_length": Param(float, 1.0, "m of lane below which part B is skipped", minimum=0.0),
+        "min_lane_length": Param(float, 0.0, "m of lane below which the route skips it and plans directly",
+                                 minimum=0.0),
+        "corner_radius": Param(float, 1.2, "m; left corners of the lane become arcs this wide (0: keep them "
+                               "sharp). Above the car's 0.92 m turning radius", minimum=0.0, maximum=10.0),
+        "half_width": Param(float, 0.15, "half the car's width, m (kept right of the centerline)", minimum=0.0),
+        "corner_margin": Param(float, 0.15, "m kept between the car and the centerline corner", minimum=0.0),
         "retry_s": Param(float, 1.0, "s between attempts when no route exists", minimum=0.0),
     }
     KEYS = {
@@ -195,11 +204,23 @@ class PlanPath(RaceBehaviour):
                     raise
                 lead, start = start, (float(exc.nearest_free[0]), float(exc.nearest_free[1]))
         line = loop_from(self.centerline, start) if self.closed else self.centerline
-        route = three_part_path(line, start, goal, self.planner.plan, offset=self.p.lane_offset,
-                                start_heading=yaw, min_lane_length=self.p.min_lane_length).combined()
+        parts = three_part_path(line, start, goal, self.planner.plan, offset=self.p.lane_offset,
+                                start_heading=yaw, min_lane_length=self.p.min_lane_length)
+        lane = parts.part_b
+        if _degenerate(lane):
+            # no lane between start and goal (the goal projects where the car does): an unshifted
+            # single lane point would send the car to the centerline and back, so plan directly
+            route = self.planner.plan(start, goal)
+        else:
+            if self.p.corner_radius > 0 and len(lane) >= 3:
+                lane = round_left_corners(lane, self.p.lane_offset, self.p.corner_radius, self.p.half_width,
+                                          self.p.corner_margin)
+            route = np.vstack([p for p in (parts.part_a, lane[1:], parts.part_c[1:]) if len(p)])
         if lead is not None:
             route = np.vstack([lead, route])
-        return clean_polyline(route) if len(route) > 1 else np.array([start, goal], dtype=float)
+        if _degenerate(route):  # already on the goal
+            return np.array([start, goal], dtype=float)
+        return clean_polyline(route)
 
     def update(self) -> Status:
         goal = self.read("goal")
@@ -244,14 +265,19 @@ class FollowPath(RaceBehaviour):
     """Drive ``/mission/path`` with pure pursuit; RUNNING while driving, SUCCESS at its end.
 
     Speed is the least of ``speed``; a corner limit that falls from ``speed`` to
-    ``corner_speed`` as the path ahead (within ``preview`` m plus a second of travel) turns by up
-    to 90 degrees, so the car has slowed before it steers; and a braking limit
+    ``corner_speed`` as the path near the car (from 1 m behind to ``preview`` m plus a second of
+    travel ahead) turns by up to 90 degrees, so the car has slowed before it steers and holds the
+    corner speed until it is out of the corner; and a braking limit
     sqrt(2 ``decel`` d) on the distance d left, so it arrives slowly enough to stop on the goal.
 
     The goal is reached when the localized pose is within ``goal_tolerance`` of the path's end,
     measured both straight and along the path. It must stay below the simulator's 0.5 m
     (sim/scoring.py) by more than the pose noise, so the car never thinks it arrived where the
     scorer does not: 0.3 m by default.
+
+    The lookahead is shorter than the original team's 0.9 m: a long lookahead turns early and cuts
+    left corners across the centerline (0.4 m + 0.3 s x speed keeps straights steady and corners
+    on the arcs PlanPath draws).
 
     Progress along the path is tracked (the car's arc position only moves within a few metres of
     where it was), and pure pursuit sees only the stretch just ahead, so a route that passes near
@@ -269,9 +295,9 @@ class FollowPath(RaceBehaviour):
         "min_speed": Param(float, 0.3, "slowest speed while still short of the goal, m/s", minimum=0.05, maximum=2.0),
         "decel": Param(float, 1.5, "m/s^2 the approach to the goal is planned with", minimum=0.1, maximum=6.0),
         "preview": Param(float, 1.0, "m of path ahead checked for corners (plus 1 s of travel)", minimum=0.0),
-        "lookahead": Param(float, 0.9, "pure pursuit lookahead at standstill, m", minimum=0.1),
-        "speed_gain": Param(float, 0.2, "extra lookahead per m/s, s", minimum=0.0),
-        "max_lookahead": Param(float, 2.0, "m", minimum=0.1),
+        "lookahead": Param(float, 0.4, "pure pursuit lookahead at standstill, m", minimum=0.1),
+        "speed_gain": Param(float, 0.3, "extra lookahead per m/s, s", minimum=0.0),
+        "max_lookahead": Param(float, 1.5, "m", minimum=0.1),
         "goal_tolerance": Param(float, 0.3, "m; below the scorer's 0.5 m", minimum=0.05, maximum=SIM_GOAL_TOLERANCE),
         "wheelbase": Param(float, 0.325, "m", minimum=0.05),
         "max_steering": Param(float, 0.34, "rad", minimum=0.01, maximum=1.0),
@@ -309,19 +335,19 @@ class FollowPath(RaceBehaviour):
         self.progress = lo + nearest_point(clean_polyline(window), (x, y)).arc_length
         return self.progress
 
-    def _turn_ahead(self, s: float, reach: float) -> float:
-        """The largest heading change (rad) between the path at ``s`` and any point up to ``reach`` on."""
-        ahead = slice_by_arc(self.path, s, min(self.cum[-1], s + reach))
+    def _turn_near(self, s: float, reach: float) -> float:
+        """The largest heading change (rad) on the path from ``CORNER_BEHIND`` before ``s`` to ``reach`` after."""
+        ahead = slice_by_arc(self.path, max(0.0, s - CORNER_BEHIND), min(self.cum[-1], s + reach))
         d = np.diff(ahead, axis=0)
         d = d[np.hypot(d[:, 0], d[:, 1]) > 1e-6]
         if len(d) < 2:
             return 0.0
         h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-        return float(np.max(np.abs(h - h[0])))
+        return float(np.ptp(h))
 
     def speed_for(self, s: float, remaining: float) -> float:
         p = self.p
-        turn = self._turn_ahead(s, p.preview + self.speed_cmd * 1.0)
+        turn = self._turn_near(s, p.preview + self.speed_cmd * 1.0)
         v = p.speed - (p.speed - min(p.corner_speed, p.speed)) * min(1.0, turn / (math.pi / 2))
         v = min(v, math.sqrt(2.0 * p.decel * max(0.0, remaining)))
         return max(v, min(p.min_speed, p.speed))

@@ -1,0 +1,62 @@
+name: city_driving
+doc: >
+  Drive the city mission: visit the goals in order on the right-hand lane (the original team's
+  three-part route: plan to the lane, follow the centerline 0.3175 m to its right, plan off it),
+  stand still 5 s at each goal, then hold the car when every goal is done. An obstacle in the
+  corridor ahead preempts everything with a safety stop; once it is clear the leg resumes. Traffic
+  rules (lights, stop signs, pedestrians) will be a Traffic branch between Safety and Mission.
+root:
+  type: Selector
+  name: City driving
+  memory: false
+  children:
+    - type: Sequence
+      name: Safety
+      memory: false
+      children:
+        - type: ObstacleAhead
+          name: Obstacle ahead
+          distance: 0.5
+          half_width: 0.4
+          margin: 0.4
+        - type: Stop
+          name: Safety stop
+          priority: safety
+          reason: obstacle ahead
+    # A Traffic branch (stop lights, stop signs, pedestrians) slots in here, at traffic priority.
+    - type: Sequence
+      name: Mission
+      memory: false
+      children:
+        - type: SelectGoal
+          name: Next goal
+        - type: PlanPath
+          name: Plan route
+          map: ../maps/city/city.yaml
+          centerline: ../maps/city/lane.json
+          lane_offset: 0.3175
+          car_radius: 0.3
+          corner_radius: 1.2
+          corner_margin: 0.15
+        - type: Sequence
+          name: Leg
+          memory: true
+          children:
+            - type: FollowPath
+              name: Drive to goal
+              speed: 3.0
+              corner_speed: 1.5
+              lookahead: 0.4
+              speed_gain: 0.3
+              max_lookahead: 1.5
+              goal_tolerance: 0.3
+            - type: Wait
+              name: Wait at goal
+              duration: 5.0
+              hold: true
+            - type: MarkGoalDone
+              name: Goal done
+    - type: Stop
+      name: Idle
+      priority: idle
+      reason: mission complete
