@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
 from tests.standin_car import StandinCar, cyclone_config
 
 ZENOH_VERSION = "1.10.2"

@@ -16,13 +16,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from rosbags.typesys import Stores, get_typestore
+
+from bridges import cdr
+from bridges.keystyle import Ros2ddsStyle
+from bridges.types import Drive
+from racetree.profile import load_profile
 from tests.conftest_bridge import (  # noqa: F401 - fixtures
     dds_domain,
     launch_ros2dds_bridge,
     ros2dds_bridge,
     standin_car,
 )
-from rosbags.typesys import Stores, get_typestore
 from tests.standin_car import (
     SCAN_ANGLE_MIN,
     SCAN_BEAMS,
@@ -46,11 +51,6 @@ from tests.standin_car import (
     Vector3,
     scan_ranges,
 )
-
-from bridges import cdr
-from bridges.keystyle import Ros2ddsStyle
-from bridges.types import Drive
-from racetree.profile import load_profile
 
 
 def test_standin_car_speaks_ros2_cdr():
