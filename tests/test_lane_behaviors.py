@@ -64,9 +64,10 @@ def track():
     return world, sim_camera.Camera(world, seed=4)
 
 
-def _lateral_from_centre(world, x, y):
-    """Distance from (x, y) to the start lane's centre polyline."""
-    a, b = world.lane[:-1], world.lane[1:]
+def _distance_to_left_line(world, x, y):
+    """Distance from (x, y) to the own lane's left line (lane 1: the inner line)."""
+    line = world.lane_lines[0]
+    a, b = line[:-1], line[1:]
     ab = b - a
     t = np.clip(((x - a[:, 0]) * ab[:, 0] + (y - a[:, 1]) * ab[:, 1]) / np.maximum((ab**2).sum(axis=1), 1e-12), 0, 1)
     px, py = a[:, 0] + t * ab[:, 0], a[:, 1] + t * ab[:, 1]
@@ -76,8 +77,9 @@ def _lateral_from_centre(world, x, y):
 def test_follows_the_lane_and_stops_for_an_obstacle(track):
     world, cam = track
     rig = Rig()
-    x, y, yaw = world.start
-    y += 0.15  # start 15 cm left of the lane centre
+    x, _, yaw = world.start
+    offset = next(n.params["offset"] for n in load(TREE).root.iterate() if n.kind.name == "FollowLane")
+    y = float(world.lane_lines[0][0, 1]) - (offset + 0.15)  # start 15 cm right of the running line
     speed = steer = 0.0
     rng = np.random.default_rng(0)
     decisions = []
@@ -91,7 +93,7 @@ def test_follows_the_lane_and_stops_for_an_obstacle(track):
             obstacle_x = x + 2.5  # a box appears 2.5 m ahead in the lane (the start straight is along x)
         gap = obstacle_x - x if obstacle_x is not None and t < 4.5 else None
         d = rig.tick(t, image, Odometry(t, x, y, yaw, speed, speed * math.tan(steer) / 0.325), gap)
-        decisions.append((t, d, _lateral_from_centre(world, x, y), gap))
+        decisions.append((t, d, abs(_distance_to_left_line(world, x, y) - offset), gap))
         # Kinematic car with a first-order speed response (no instant 0 -> 4 m/s).
         speed += np.clip(d.speed - speed, -8.0 * TICK, 4.0 * TICK)
         steer = d.steering_angle

@@ -31,8 +31,8 @@ def test_generated_track_is_a_200m_six_lane_track(tmp_path):
     assert np.diff(radii) == pytest.approx(np.ones(6), abs=0.01)
     x, y, _ = world.start
     assert world.map.is_free_world(x, y)
-    # The start is in lane 3: between the third and fourth lines.
-    assert radii[2] < abs(y) < radii[3]
+    # The start is in lane 1 (the 200 m lap): between the first and second lines.
+    assert radii[0] < abs(y) < radii[1]
     assert sorted(m.text for m in world.markings) == [str(k) for k in range(1, 7)]
 
 

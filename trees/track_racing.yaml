@@ -39,7 +39,7 @@ root:
         - type: FollowLane
           name: Follow lane
           speed: 4.0
-          offset: 0.5
+          offset: 0.3
           hold: 0.3
           stop_after: 1.0
     - type: Stop
