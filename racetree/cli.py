@@ -268,7 +268,7 @@ def _client_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--namespace", metavar="NS", help="the service's namespace (keys are prefixed NS/)")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(with_sim: bool = True) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="racetree",
         description="Behavior-tree orchestration for small autonomous racecars over Zenoh.",
@@ -315,18 +315,25 @@ def build_parser() -> argparse.ArgumentParser:
     _client_options(p)
     p.set_defaults(func=cmd_status)
 
-    sim_cli = _sim_module()
+    # The simulator imports the camera and physics (seconds of start-up): mount it only when the
+    # command line asks for it, so `racetree goal` and friends start fast.
+    sim_cli = _sim_module() if with_sim else None
+    sim_help = "simulate a mission: simulator and service over real Zenoh"
     if sim_cli is not None:
-        p = sub.add_parser("sim", help="simulate a mission: simulator and service over real Zenoh")
+        p = sub.add_parser("sim", help=sim_help)
         sim_cli.add_arguments(p)
         p.set_defaults(func=sim_cli.run)
-        p = sub.add_parser("demo", help="the default simulated mission (what `make demo` runs)")
-        p.set_defaults(func=cmd_demo)
+    else:
+        sub.add_parser("sim", help=sim_help, add_help=False)
+    p = sub.add_parser("demo", help="the default simulated mission (what `make demo` runs)")
+    p.set_defaults(func=cmd_demo)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(with_sim=command == "sim")
     args = parser.parse_args(argv)
     try:
         return args.func(args)
