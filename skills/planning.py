@@ -43,6 +43,25 @@ class PlanningError(ValueError):
 # ---------------------------------------------------------------------------------------------
 # binary heap on flat arrays, keyed by (f, -g)
 @njit(cache=True)
+def _heap_new(cap):
+    """Empty heap arrays: f values, g values (ties broken towards larger g) and node ids."""
+    return np.empty(cap, np.float64), np.empty(cap, np.float64), np.empty(cap, np.int64)
+
+
+@njit(cache=True)
+def _heap_grow(hf, hg, hn, size):
+    """The heap's arrays at twice the capacity (a full heap's next push needs room)."""
+    cap = 2 * hf.shape[0]
+    hf2 = np.empty(cap, np.float64)
+    hg2 = np.empty(cap, np.float64)
+    hn2 = np.empty(cap, np.int64)
+    hf2[:size] = hf[:size]
+    hg2[:size] = hg[:size]
+    hn2[:size] = hn[:size]
+    return hf2, hg2, hn2
+
+
+@njit(cache=True)
 def _heap_push(hf, hg, hn, size, f, g, n):
     i = size
     hf[i] = f
@@ -99,10 +118,7 @@ def _astar_kernel(free, sr, sc, gr, gc, g, state, parent):
     rows, cols = free.shape
     start = sr * cols + sc
     goal = gr * cols + gc
-    cap = 1 << 16
-    hf = np.empty(cap, np.float64)
-    hg = np.empty(cap, np.float64)
-    hn = np.empty(cap, np.int64)
+    hf, hg, hn = _heap_new(1 << 16)
     size = 0
     size = _heap_push(hf, hg, hn, size, _octile(sr, sc, gr, gc), 0.0, start)
     state[start] = 1
@@ -149,17 +165,8 @@ def _astar_kernel(free, sr, sc, gr, gc, g, state, parent):
                 g[m] = gm
                 parent[m] = n
                 state[m] = 1
-                if size == cap:
-                    cap *= 2
-                    hf2 = np.empty(cap, np.float64)
-                    hg2 = np.empty(cap, np.float64)
-                    hn2 = np.empty(cap, np.int64)
-                    hf2[:size] = hf[:size]
-                    hg2[:size] = hg[:size]
-                    hn2[:size] = hn[:size]
-                    hf = hf2
-                    hg = hg2
-                    hn = hn2
+                if size == hf.shape[0]:
+                    hf, hg, hn = _heap_grow(hf, hg, hn, size)
                 size = _heap_push(hf, hg, hn, size, gm + _octile(nr, nc, gr, gc), gm, m)
     return 0
 
@@ -225,10 +232,7 @@ def _jps_kernel(free, sr, sc, gr, gc):
     rows, cols = free.shape
     start = sr * cols + sc
     goal = gr * cols + gc
-    cap = 1 << 12
-    hf = np.empty(cap, np.float64)
-    hg = np.empty(cap, np.float64)
-    hn = np.empty(cap, np.int64)
+    hf, hg, hn = _heap_new(1 << 12)
     size = _heap_push(hf, hg, hn, 0, _octile(sr, sc, gr, gc), 0.0, start)
     g = Dict.empty(key_type=types.int64, value_type=types.float64)
     parent = Dict.empty(key_type=types.int64, value_type=types.int64)
@@ -316,17 +320,8 @@ def _jps_kernel(free, sr, sc, gr, gc):
             if m not in g or gm < g[m]:
                 g[m] = gm
                 parent[m] = n
-                if size == cap:
-                    cap *= 2
-                    hf2 = np.empty(cap, np.float64)
-                    hg2 = np.empty(cap, np.float64)
-                    hn2 = np.empty(cap, np.int64)
-                    hf2[:size] = hf[:size]
-                    hg2[:size] = hg[:size]
-                    hn2[:size] = hn[:size]
-                    hf = hf2
-                    hg = hg2
-                    hn = hn2
+                if size == hf.shape[0]:
+                    hf, hg, hn = _heap_grow(hf, hg, hn, size)
                 size = _heap_push(hf, hg, hn, size, gm + _octile(mr, mc, gr, gc), gm, m)
     return np.empty((0, 2), np.int64)
 
@@ -488,10 +483,7 @@ def _jps_plus_kernel(dist, sr, sc, gr, gc, g, stamp, parent, gen, closed_gen):
     cols = dist.shape[2]
     start = sr * cols + sc
     goal = gr * cols + gc
-    cap = 1 << 12
-    hf = np.empty(cap, np.float64)
-    hg = np.empty(cap, np.float64)
-    hn = np.empty(cap, np.int64)
+    hf, hg, hn = _heap_new(1 << 12)
     size = _heap_push(hf, hg, hn, 0, _octile(sr, sc, gr, gc), 0.0, start)
     stamp[start] = gen
     g[start] = 0.0
@@ -569,17 +561,8 @@ def _jps_plus_kernel(dist, sr, sc, gr, gc, g, stamp, parent, gen, closed_gen):
                 g[m] = gm
                 parent[m] = n
                 stamp[m] = gen
-                if size == cap:
-                    cap *= 2
-                    hf2 = np.empty(cap, np.float64)
-                    hg2 = np.empty(cap, np.float64)
-                    hn2 = np.empty(cap, np.int64)
-                    hf2[:size] = hf[:size]
-                    hg2[:size] = hg[:size]
-                    hn2[:size] = hn[:size]
-                    hf = hf2
-                    hg = hg2
-                    hn = hn2
+                if size == hf.shape[0]:
+                    hf, hg, hn = _heap_grow(hf, hg, hn, size)
                 mr = r + steps * dr
                 mc = c + steps * dc
                 size = _heap_push(hf, hg, hn, size, gm + _octile(mr, mc, gr, gc), gm, m)
