@@ -56,7 +56,21 @@ root:
               hold: true
             - type: MarkGoalDone
               name: Goal done
-    - type: Stop
+    - type: Selector
       name: Idle
-      priority: idle
-      reason: mission complete
+      memory: false
+      children:
+        - type: Sequence
+          name: Done
+          memory: false
+          children:
+            - type: HaveGoals
+              name: Had goals
+            - type: Stop
+              name: Mission complete
+              priority: idle
+              reason: mission complete
+        - type: Stop
+          name: Waiting for goals
+          priority: idle
+          reason: waiting for goals
