@@ -104,26 +104,6 @@ def _degenerate(pts: np.ndarray) -> bool:
     return not bool((np.abs(np.diff(pts, axis=0)) > 1e-9).any())
 
 
-def _closed(line: np.ndarray, tol: float = 1e-3) -> bool:
-    return len(line) > 3 and float(np.hypot(*(line[-1] - line[0]))) <= tol
-
-
-def loop_from(line: np.ndarray, point, behind: float = 0.05) -> np.ndarray:
-    """A closed centerline re-cut to begin ``behind`` metres before ``point``'s projection.
-
-    The three-part route picks its travel direction by comparing arc lengths, which on a loop
-    would drive it backwards whenever the goal lies past the seam (the last leg back to the start).
-    Starting the loop at the car makes every goal lie ahead: a loop is driven the way it is drawn,
-    which is the way its right-hand lane runs. The small step back keeps the car's own projection
-    off the seam.
-    """
-    total = float(arc_lengths(line)[-1])
-    s0 = (nearest_point(line, point).arc_length - behind) % total
-    head = slice_by_arc(line, s0, total)
-    tail = slice_by_arc(line, 0.0, s0)
-    return clean_polyline(np.vstack([head, tail[1:]]))
-
-
 @register
 class PlanPath(RaceBehaviour):
     """Plan the original team's three-part route to ``/mission/goal``; SUCCESS once a route exists.
@@ -133,7 +113,7 @@ class PlanPath(RaceBehaviour):
     right of travel, part C plans from the lane to the goal (skills.three_part). The lane's left
     corners become arcs of ``corner_radius`` that keep the car's body right of the centerline
     (skills.cornering; a sharp corner cannot be driven without cutting across it). A closed
-    centerline is driven the way it is drawn (see :func:`loop_from`); an open one either way.
+    centerline is driven the way it is drawn, across its seam; an open one either way.
 
     The map is loaded, inflated and prepared for search in ``setup()``; a tick plans only when the
     goal, its leg or the goals version changed since the last route, and is otherwise a look-up.
@@ -150,8 +130,8 @@ class PlanPath(RaceBehaviour):
         "centerline": Param("path", doc="LineTrajectory JSON of the centerline"),
         "lane_offset": Param(float, LANE_OFFSET, "m right of the centerline the lane runs", minimum=0.0, maximum=2.0),
         "car_radius": Param(float, 0.3, "m of clearance kept from walls by the grid plans", minimum=0.0, maximum=2.0),
-        "min_lane_length": Param(float, 0.0, "m of lane below which the route skips it and plans directly",
-                                 minimum=0.0),
+        "min_lane_length": Param(float, 0.0, "m of lane below which the route does not follow it, only "
+                                 "passes one lane point", minimum=0.0),
         "corner_radius": Param(float, 1.2, "m; left corners of the lane become arcs this wide (0: keep them "
                                "sharp). Above the car's 0.92 m turning radius", minimum=0.0, maximum=10.0),
         "half_width": Param(float, 0.15, "half the car's width, m (kept right of the centerline)", minimum=0.0),
@@ -175,7 +155,6 @@ class PlanPath(RaceBehaviour):
         except MapError as exc:
             raise MapError(f"{self.name}: {exc}") from exc
         self.planner = Planner(occ, self.p.car_radius)
-        self.closed = _closed(self.centerline)
         self.planned_for = None  # (version, leg, goal) of the route on the blackboard
         self.failed_for = None
         self.failed_at = -math.inf
@@ -203,19 +182,13 @@ class PlanPath(RaceBehaviour):
                 if exc.nearest_free is None:
                     raise
                 lead, start = start, (float(exc.nearest_free[0]), float(exc.nearest_free[1]))
-        line = loop_from(self.centerline, start) if self.closed else self.centerline
-        parts = three_part_path(line, start, goal, self.planner.plan, offset=self.p.lane_offset,
+        parts = three_part_path(self.centerline, start, goal, self.planner.plan, offset=self.p.lane_offset,
                                 start_heading=yaw, min_lane_length=self.p.min_lane_length)
         lane = parts.part_b
-        if _degenerate(lane):
-            # no lane between start and goal (the goal projects where the car does): an unshifted
-            # single lane point would send the car to the centerline and back, so plan directly
-            route = self.planner.plan(start, goal)
-        else:
-            if self.p.corner_radius > 0 and len(lane) >= 3:
-                lane = round_left_corners(lane, self.p.lane_offset, self.p.corner_radius, self.p.half_width,
-                                          self.p.corner_margin)
-            route = np.vstack([p for p in (parts.part_a, lane[1:], parts.part_c[1:]) if len(p)])
+        if self.p.corner_radius > 0 and len(lane) >= 3:
+            lane = round_left_corners(lane, self.p.lane_offset, self.p.corner_radius, self.p.half_width,
+                                      self.p.corner_margin)
+        route = np.vstack([p for p in (parts.part_a, lane[1:], parts.part_c[1:]) if len(p)])
         if lead is not None:
             route = np.vstack([lead, route])
         if _degenerate(route):  # already on the goal

@@ -20,7 +20,6 @@ from behaviors.navigation import (
     MarkGoalDone,
     PlanPath,
     SelectGoal,
-    loop_from,
 )
 from behaviors.proposals import Priority
 from bridges.types import Odometry
@@ -253,9 +252,7 @@ def test_a_closed_loop_is_driven_forwards_across_its_seam(world):
     length = float(np.hypot(*np.diff(path, axis=0).T).sum())
     assert length < 6.0  # 2 m down, round the corner, 2 m along; not 22 m the other way round
     assert all(_signed_right(LOOP, p) > 0.2 for p in path)
-    loop = loop_from(LOOP, (1.0 - LANE, 3.0))
-    assert np.allclose(loop[0], (1.0, 3.05)) and np.allclose(loop[-1], loop[0])
-    assert abs(np.hypot(*np.diff(loop, axis=0).T).sum() - 28.0) < 1e-9
+    assert np.allclose(path[0], (1.0 - LANE, 3.0)) and np.allclose(path[-1], goal)
 
 
 def test_no_route_fails_with_the_reason_and_retries_later(world):
@@ -300,7 +297,7 @@ def test_a_start_next_to_a_wall_plans_from_the_nearest_free_point(world):
     assert plan.planner.free[r, c].all() and path[1][1] > 0.25
 
 
-def test_a_leg_without_lane_is_planned_directly_and_a_car_on_its_goal_is_there(world):
+def test_a_leg_without_lane_keeps_to_the_lane_side_and_a_car_on_its_goal_is_there(world):
     plan = _planner(world, min_lane_length=5.0)
     follow = FollowPath("follow")
     rig = Rig(plan, follow)
@@ -309,7 +306,9 @@ def test_a_leg_without_lane_is_planned_directly_and_a_car_on_its_goal_is_there(w
     _set_leg(rig, (4.0, 1.0 - LANE))  # 2 m of lane: below min_lane_length
     assert rig.tick(plan) == Status.SUCCESS
     path = rig.bb.get("/mission/path")
-    assert min(nearest_point(LOOP, p).distance for p in path) == pytest.approx(LANE)  # not via the centerline
+    # not via the centerline: the one lane point it passes is offset like the lane
+    assert min(nearest_point(LOOP, p).distance for p in path) == pytest.approx(LANE)
+    assert all(_signed_right(LOOP, p) > 0.3 for p in path)
     _set_leg(rig, (2.1, 1.0 - LANE), version=2)
     assert rig.tick(plan) == Status.SUCCESS
     assert rig.tick(follow) == Status.SUCCESS  # 0.1 m away: arrived
