@@ -7,7 +7,10 @@
    a. the engine alone (no Zenoh), driven by pure pursuit in-process, with a per-part breakdown;
    b. the Zenoh node in lockstep with a responder process that decodes every sample (as the
       service must) and answers each clock with pure pursuit along the lane;
-   c. ``racetree sim --world city`` with the real service, when its city tree exists.
+   c. the city mission with the real service in its own process and the node in this one, with
+      where a tick's wall time goes (stepping ahead, waiting for the drive, the puts) and the CPU
+      each process spends per simulated second;
+   d. ``racetree sim --world city|track`` with the real service, when its tree exists.
 2. LiDAR beams/s: sim.lidar (the shared numba ray caster) against a plain numpy ray-march (all
    beams stepped together by half a cell), same map, same poses along the lane; plus how far
    apart their ranges are.
@@ -18,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -144,6 +148,72 @@ def node_rtf(world_spec: str, seconds: float) -> dict:
         session.close()
 
 
+def _proc_cpu_s(pid: int) -> float:
+    """utime + stime of a live process (Linux /proc), in seconds."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def breakdown_rtf(seconds: float) -> dict:
+    """The city mission with the real service, the node in this process: where the wall time of a
+    tick goes (the simulator stepping and rendering ahead, waiting for the drive, the puts) and how
+    much CPU each process spends per simulated second (on two cores the sum bounds the factor)."""
+    import zenoh
+
+    from sim.cli import _stop, _wait_alive, mission_goals
+    from sim.node import SimNode, free_port, router_config
+
+    world = load_world(resolve_world("city"))
+    goals = mission_goals(world, list(world.goals), SimConfig.goal_tolerance)
+    port = free_port()
+    session = zenoh.open(router_config(port))
+    proc = subprocess.Popen([sys.executable, "-m", "racetree", "run", str(ROOT / "trees" / "city_driving.yaml"),
+                             "--profile", "sim", "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    node = None
+    try:
+        if _wait_alive(session, proc, 60) is None:
+            raise RuntimeError("the service did not come up")
+        session.put("racetree/goals", json.dumps({"goals": [list(g) for g in goals], "mode": "replace"}))
+        time.sleep(0.2)
+        sim = Simulation(world, SimConfig(seed=0, goals=tuple(goals)))
+        node = SimNode(sim, session)
+        phases = {"ahead": 0.0, "wait": 0.0, "put": 0.0}
+
+        def timed(name, fn):
+            def wrapper(*a, **kw):
+                t0 = time.perf_counter()
+                out = fn(*a, **kw)
+                phases[name] += time.perf_counter() - t0
+                return out
+            return wrapper
+
+        sim.advance = timed("ahead", sim.advance)
+        node._encode = timed("ahead", node._encode)
+        node._publish = timed("put", node._publish)
+        node._cond.wait = timed("wait", node._cond.wait)
+        cpu0, svc0 = time.process_time(), _proc_cpu_s(proc.pid)
+        node.tick()  # the first tick includes start-up work on both sides
+        cpu0, svc0 = time.process_time(), _proc_cpu_s(proc.pid)
+        wall0, t0 = node.wall_elapsed(), node.t
+        phases = dict.fromkeys(phases, 0.0)
+        while not sim.scorer.done and node.t < seconds - 1e-9:
+            node.tick()
+        wall, sim_s = node.wall_elapsed() - wall0, node.t - t0
+        cpu, svc = time.process_time() - cpu0, _proc_cpu_s(proc.pid) - svc0
+        ticks = round(sim_s / node.tick_s)
+        out = {"rtf": sim_s / wall, "sim_s": sim_s, "wall_s": wall, "missed_ticks": node.stats.missed_ticks,
+               "sim_cpu_ms_per_sim_s": 1000 * cpu / sim_s, "service_cpu_ms_per_sim_s": 1000 * svc / sim_s}
+        out.update({f"{k}_ms_per_tick": 1000 * v / ticks for k, v in phases.items()})
+        out["other_ms_per_tick"] = 1000 * wall / ticks - sum(out[f"{k}_ms_per_tick"] for k in phases)
+        return out
+    finally:
+        _stop(proc)
+        if node is not None:
+            node.close()
+        session.close()
+
+
 def service_rtf(world: str, seconds: float) -> dict | None:
     tree = {"city": "city_driving.yaml", "track": "track_racing.yaml"}[world]
     if not (ROOT / "trees" / tree).exists():
@@ -257,6 +327,14 @@ def main() -> int:
     n = node_rtf("city", args.seconds)
     print(f"node + responder process over Zenoh: x{n['rtf']:.1f} real time ({n['wall_s']:.2f} s wall), "
           f"missed ticks {n['missed_ticks']}, published {n['published']}")
+    if not args.skip_service:
+        b = breakdown_rtf(args.seconds)
+        print(f"node + the real service (city mission), measured per tick: x{b['rtf']:.1f} real time over "
+              f"{b['sim_s']:.1f} s simulated; per 20 ms tick: stepping/rendering/encoding ahead "
+              f"{b['ahead_ms_per_tick']:.2f} ms, waiting for the drive {b['wait_ms_per_tick']:.2f} ms, puts "
+              f"{b['put_ms_per_tick']:.2f} ms, rest {b['other_ms_per_tick']:.2f} ms; CPU per simulated second: "
+              f"simulator {b['sim_cpu_ms_per_sim_s']:.0f} ms, service {b['service_cpu_ms_per_sim_s']:.0f} ms; "
+              f"missed ticks {b['missed_ticks']}")
     for world in ([] if args.skip_service else ["city", "track"]):
         s = service_rtf(world, args.seconds)
         if s is None:

@@ -51,6 +51,16 @@ class Billboard:
     yaw: float = 0.0
 
 
+@dataclass(frozen=True)
+class Exposure:
+    """The random part of one frame: exposure gain, brightness offset, index of the noise frame
+    (-1: none)."""
+
+    gain: float = 1.0
+    bias: float = 0.0
+    noise: int = -1
+
+
 class Camera:
     def __init__(self, world: World, params: CameraParams | None = None, homography: Homography | None = None,
                  caster: RayCaster | None = None, seed: int = 0):
@@ -107,6 +117,19 @@ class Camera:
             self._paint_text(tex, mk)
         self.texture = tex
 
+    @property
+    def texture(self) -> np.ndarray:
+        """The top-down floor texture, bgr8 (assigning a new one is allowed)."""
+        return self._texture
+
+    @texture.setter
+    def texture(self, tex: np.ndarray) -> None:
+        # The warp samples a 4-channel copy: OpenCV's bilinear remap has a vector path for 4
+        # channels that it lacks for 3 (0.5 ms instead of 1.1-1.4 ms per frame here), and every
+        # channel is interpolated on its own, so the BGR result is bit-for-bit the same.
+        self._texture = tex
+        self._texture_bgra = cv2.cvtColor(np.ascontiguousarray(tex, dtype=np.uint8), cv2.COLOR_BGR2BGRA)
+
     def world_to_texture(self, x, y) -> np.ndarray:
         """Map-frame metres -> texture pixel coordinates (col, row), pixel centres at integers."""
         r = self.p.texture_res
@@ -159,6 +182,7 @@ class Camera:
         rows = np.flatnonzero(floor.any(axis=1))
         self._v0 = int(rows[0]) if len(rows) else HEIGHT  # rows above never show the floor
         self._not_floor = (~floor).astype(np.uint8)[self._v0:]
+        self._floor_bgra = np.empty((HEIGHT - self._v0, WIDTH, 4), dtype=np.uint8)  # reused every frame
         bg = np.empty((HEIGHT, WIDTH, 3), dtype=np.uint8)
         horizon = np.array([self.h.horizon_v(x) for x in range(WIDTH)])
         above = v < horizon[None, :] - 25
@@ -218,8 +242,13 @@ class Camera:
         img[base_rows[cols], cols] = (40, 40, 42)  # the skirting line where wall meets floor
 
     def render(self, x: float, y: float, yaw: float, billboards: list[Billboard] = (),
-               rng: np.random.Generator | None = None) -> np.ndarray:
-        """A bgr8 frame for the car's base_link at (x, y, yaw)."""
+               rng: np.random.Generator | None = None, exposure: Exposure | None = None) -> np.ndarray:
+        """A bgr8 frame for the car's base_link at (x, y, yaw).
+
+        The frame's randomness is drawn from ``rng`` first (:meth:`draw_exposure`), or given as
+        ``exposure``, so a caller can draw it in the run's order and render on another thread."""
+        if exposure is None and rng is not None:
+            exposure = self.draw_exposure(rng)
         c, s = math.cos(yaw), math.sin(yaw)
         r = self.p.texture_res
         car_to_world = np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
@@ -229,14 +258,15 @@ class Camera:
         m = world_to_tex @ car_to_world @ self.h.matrix @ shift
         img = self._background.copy()
         floor = img[v0:]
-        cv2.warpPerspective(self.texture, m, (WIDTH, HEIGHT - v0), dst=floor,
+        cv2.warpPerspective(self._texture_bgra, m, (WIDTH, HEIGHT - v0), dst=self._floor_bgra,
                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                            borderValue=WALL_BGR)
+                            borderValue=(*WALL_BGR, 255))
+        cv2.cvtColor(self._floor_bgra, cv2.COLOR_BGRA2BGR, dst=floor)
         cv2.copyTo(self._background[v0:], self._not_floor, floor)
         self._draw_walls(img, x, y, yaw)
         self._draw_billboards(img, x, y, yaw, billboards)
-        if rng is not None:
-            img = self._degrade(img, rng)
+        if exposure is not None:
+            img = self._degrade(img, exposure)
         return img
 
     # --- upright objects -------------------------------------------------------------------------
@@ -261,16 +291,23 @@ class Camera:
             facing = math.cos(b.yaw) * (x - b.x) + math.sin(b.yaw) * (y - b.y) > 0
             _SPRITES[b.kind.split("_")[0]](img, float(uv[0]), float(uv[1]), self.focal / fx, b.kind, facing)
 
-    def _degrade(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def draw_exposure(self, rng: np.random.Generator) -> Exposure:
+        """One frame's gain, brightness offset and noise frame, drawn from ``rng`` in a fixed order."""
         p = self.p
         gain = 1.0 + p.gain_std * rng.standard_normal()
         bias = p.bias_std * rng.standard_normal()
+        noise = int(rng.integers(len(self._noise))) if self._noise else -1
+        return Exposure(gain, bias, noise)
+
+    def _degrade(self, img: np.ndarray, exposure: Exposure) -> np.ndarray:
+        p = self.p
+        gain, bias = exposure.gain, exposure.bias
         if gain != 1.0 or bias != 0.0:
             img = cv2.convertScaleAbs(img, alpha=gain, beta=bias)
         if p.blur_sigma > 0:
             img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma)
-        if self._noise:
-            plus, minus = self._noise[int(rng.integers(len(self._noise)))]
+        if exposure.noise >= 0:
+            plus, minus = self._noise[exposure.noise]
             img = cv2.subtract(cv2.add(img, plus), minus)
         return img
 

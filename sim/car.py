@@ -16,6 +16,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from skills.maps import FREE, OccupancyMap
 
@@ -53,6 +54,11 @@ class CarState:
         return CarState(self.x, self.y, self.yaw, self.speed, self.steer)
 
 
+def _clip(v: float, lo: float, hi: float) -> float:
+    """np.clip for one float, without its ~5 us of array overhead (same value, NaN included)."""
+    return min(max(v, lo), hi)
+
+
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
@@ -79,8 +85,8 @@ class Car:
 
     def command(self, t: float, speed: float, steer: float) -> None:
         """A drive command received at time t; it reaches the wheels ``latency_s`` later."""
-        speed = float(np.clip(speed, -self.p.max_speed / 2, self.p.max_speed))
-        steer = float(np.clip(steer, -self.p.max_steer, self.p.max_steer))
+        speed = _clip(float(speed), -self.p.max_speed / 2, self.p.max_speed)
+        steer = _clip(float(steer), -self.p.max_steer, self.p.max_steer)
         if not (math.isfinite(speed) and math.isfinite(steer)):
             return
         self._pending.append((t + self.p.latency_s, speed, steer))
@@ -95,8 +101,8 @@ class Car:
         v_cmd, d_cmd = self._target
         dv = v_cmd - s.speed
         limit = self.p.max_accel if (s.speed * dv > 0 or s.speed == 0) else self.p.max_decel
-        v_new = s.speed + float(np.clip(dv, -limit * dt, limit * dt))
-        d_new = s.steer + float(np.clip(d_cmd - s.steer, -self.p.max_steer_rate * dt, self.p.max_steer_rate * dt))
+        v_new = s.speed + _clip(dv, -limit * dt, limit * dt)
+        d_new = s.steer + _clip(d_cmd - s.steer, -self.p.max_steer_rate * dt, self.p.max_steer_rate * dt)
         x, y, yaw = arc(s.x, s.y, s.yaw, 0.5 * (s.speed + v_new) * dt, 0.5 * (s.steer + d_new), self.p.wheelbase)
         hit = self.map is not None and self.hits_map(x, y, yaw)
         if hit:
@@ -119,12 +125,27 @@ class Car:
         return to_world(body, s.x, s.y, s.yaw)
 
     def hits_map(self, x: float, y: float, yaw: float) -> bool:
-        pts = to_world(self._outline, x, y, yaw)
-        rows, cols = self.map.world_to_cell(pts[:, 0], pts[:, 1])
-        inside = self.map.in_bounds(rows, cols)
-        if not inside.all():
+        # Compiled: it runs every 5 ms step on ~100 outline points (30 us in numpy, 1 us here),
+        # with the same arithmetic, in the same order, as to_world and OccupancyMap.world_to_cell.
+        m = self.map
+        c0, s0 = math.cos(m.origin[2]), math.sin(m.origin[2])  # as OccupancyMap computes them
+        return _outline_hits(self._outline, x, y, yaw, float(m.origin[0]), float(m.origin[1]), c0, s0,
+                             float(m.resolution), m.grid, FREE)
+
+
+@njit(cache=True)
+def _outline_hits(body, x, y, yaw, ox, oy, c0, s0, res, grid, free):
+    c, s = math.cos(yaw), math.sin(yaw)
+    rows, cols = grid.shape
+    for k in range(body.shape[0]):
+        px = x + c * body[k, 0] - s * body[k, 1]
+        py = y + s * body[k, 0] + c * body[k, 1]
+        dx, dy = px - ox, py - oy
+        col = math.floor((c0 * dx + s0 * dy) / res)
+        row = math.floor((-s0 * dx + c0 * dy) / res)
+        if row < 0 or row >= rows or col < 0 or col >= cols or grid[int(row), int(col)] != free:
             return True
-        return bool((self.map.grid[rows, cols] != FREE).any())
+    return False
 
 
 def arc(x: float, y: float, yaw: float, ds: float, steer: float, wheelbase: float) -> tuple[float, float, float]:

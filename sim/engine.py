@@ -8,7 +8,9 @@ randomness comes from one seeded generator, consumed in a fixed order, so a run 
 from __future__ import annotations
 
 import math
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -40,8 +42,19 @@ class SimConfig:
 
 @dataclass(frozen=True)
 class Sample:
+    """One sensor sample. A camera frame rendered on a worker (:meth:`Simulation.render_on`) holds a
+    future until it is read: ``value`` waits for it."""
+
     channel: str  # scan, image, odom, pose
-    value: Scan | Image | Odometry
+    raw: Scan | Image | Odometry | Future
+
+    @property
+    def value(self) -> Scan | Image | Odometry:
+        return self.raw.result() if isinstance(self.raw, Future) else self.raw
+
+    @property
+    def pending(self) -> bool:
+        return isinstance(self.raw, Future)
 
 
 class Simulation:
@@ -70,6 +83,19 @@ class Simulation:
         self._periods = periods
         self._next_due = dict.fromkeys(periods, 0.0)
         self._started = False
+        self._executor: Executor | None = None
+        # Scoring of steps computed ahead of the lockstep (advance(hold=True)) waits here until
+        # commit(t): the scorer, and so the report, then never sees past what was published.
+        self._held: list[tuple] = []
+        self.scored_t = 0.0
+        self.scored_state = self.car.state
+
+    def render_on(self, executor: Executor | None) -> None:
+        """Render camera frames on ``executor`` (one worker keeps them in order) while physics and
+        the LiDAR go on; None renders inline. The frame's pose, billboards and random draws are
+        taken when it falls due, so the run is the same either way; OpenCV releases the GIL, so
+        the render really runs beside the caller."""
+        self._executor = executor
 
     # --- control ---------------------------------------------------------------------------------
     def command(self, speed: float, steering: float, at: float | None = None) -> None:
@@ -83,8 +109,10 @@ class Simulation:
         self._score()
         return self._due()
 
-    def advance(self, t_to: float) -> list[Sample]:
-        """Step physics up to ``t_to``; returns the sensor samples that fell due on the way."""
+    def advance(self, t_to: float, hold: bool = False) -> list[Sample]:
+        """Step physics up to ``t_to``; returns the sensor samples that fell due on the way.
+
+        ``hold``: keep the steps' scoring until :meth:`commit` (for steps computed ahead of time)."""
         if not self._started:
             raise RuntimeError("call start() first")
         out: list[Sample] = []
@@ -96,9 +124,17 @@ class Simulation:
             self.car.step(self.t, h)
             self.odom.update(self.car.state.speed, self.car.yaw_rate(), h)
             self.t = t_new
-            self._score()
+            self._score(hold)
             out.extend(self._due())
         return out
+
+    def commit(self, t: float) -> None:
+        """Score the held steps up to time ``t``."""
+        n = 0
+        while n < len(self._held) and self._held[n][0] <= t + 1e-9:
+            self._apply_score(self._held[n])
+            n += 1
+        del self._held[:n]
 
     # --- world state -----------------------------------------------------------------------------
     def pedestrians(self) -> list[tuple[float, float, float]]:
@@ -114,8 +150,17 @@ class Simulation:
         out += [Billboard("pedestrian", x, y) for x, y, _ in self.pedestrians()]
         return out
 
-    def _score(self) -> None:
-        self.scorer.update(self.t, self.car.state, self.car.colliding, self.pedestrians(), self.lights_red())
+    def _score(self, hold: bool = False) -> None:
+        entry = (self.t, self.car.state, self.car.colliding, self.pedestrians(), self.lights_red())
+        if hold:
+            self._held.append(entry)
+            return
+        self.commit(self.t)
+        self._apply_score(entry)
+
+    def _apply_score(self, entry: tuple) -> None:
+        self.scorer.update(*entry)
+        self.scored_t, self.scored_state = entry[0], entry[1]
 
     def _due(self) -> list[Sample]:
         out = []
@@ -145,12 +190,20 @@ class Simulation:
                             "base_link")
             return [Sample("scan", scan), Sample("pose", pose)]
         if channel == "image":
-            pixels = self.camera.render(s.x, s.y, s.yaw, self.billboards(), self.rng)
-            return [Sample("image", Image(t, pixels, "zed_left_camera_optical_frame"))]
+            if self._executor is None:
+                return [Sample("image", self._frame(t, s.x, s.y, s.yaw, self.billboards(), self.rng))]
+            exposure = self.camera.draw_exposure(self.rng)
+            return [Sample("image", self._executor.submit(self._frame, t, s.x, s.y, s.yaw, self.billboards(), None,
+                                                          exposure))]
         raise ValueError(channel)
 
+    def _frame(self, t: float, x: float, y: float, yaw: float, billboards: list[Billboard], rng: Any,
+               exposure: Any = None) -> Image:
+        pixels = self.camera.render(x, y, yaw, billboards, rng, exposure)
+        return Image(t, pixels, "zed_left_camera_optical_frame")
+
     def report(self, wall_time: float) -> dict:
-        return self.scorer.report(self.t, wall_time, self.cfg.seed)
+        return self.scorer.report(self.scored_t, wall_time, self.cfg.seed)
 
 
 def _wrap(a: float) -> float:

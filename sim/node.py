@@ -8,10 +8,12 @@ t arrives within ``drive_timeout_s`` of wall time the tick counts as missed and 
 last command (as the car's mux would) until that is ``command_timeout_s`` old in sim time; then it
 stops. A safety-mux command (``vesc/low_level/input/safety``) overrides drive while it is fresh.
 
-Because the car's actuation latency (40 ms) is longer than a tick (20 ms), the command for tick t
-cannot act before t + tick: the node steps physics and renders the next sensors while it waits for
-that command (``overlap``), so the simulator and the service work in parallel on two cores and the
-run is bit-for-bit the one strict ordering gives (tests/test_sim_node.py checks it).
+Because the car's actuation latency (40 ms) is two ticks (20 ms), the command for tick t cannot
+act before t + 2 ticks: the node steps physics and renders the sensors up to there while it waits
+for that command (``overlap``, ``lookahead`` ticks), holding back their puts and their scoring
+until the drive stamped t is in. Camera frames render (and encode) on a worker thread beside the
+physics and the wait. So the simulator and the service work in parallel on two cores and the run
+is bit-for-bit the one strict ordering gives (tests/test_sim_node.py checks it).
 
 The node's session is the router (mode router, listening on 127.0.0.1, no multicast scouting), so
 the service connects to it and nothing else is needed on the machine.
@@ -21,9 +23,12 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import socket
 import threading
 import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import zenoh
@@ -94,6 +99,13 @@ class SimNode:
         if overlap and not latency_covers_tick:
             raise ValueError(f"overlap needs the actuation latency ({sim.cfg.car.latency_s} s) >= the tick ({tick_s} s)")
         self.overlap = latency_covers_tick if overlap is None else overlap
+        # How many ticks of physics may run ahead of the drive command the node waits for: the
+        # command for tick t acts at t + latency, so steps before t + k * tick (k * tick <= latency)
+        # do not depend on it. Two ticks with the defaults: the camera frames (3 in 5 ticks) then
+        # spread over the ticks instead of all landing in the wait of the tick they fall in.
+        self.lookahead = int(math.floor(sim.cfg.car.latency_s / tick_s + 1e-9)) if self.overlap else 0
+        self._chunks: deque[list] = deque()  # payloads of the ticks computed ahead, oldest first
+        self._computed = 0  # ticks of physics stepped so far
         self.stats = NodeStats()
         self.topics = dict(TOPICS, **(topics or {}))
         style = make_style(key_style)
@@ -110,6 +122,10 @@ class SimNode:
             style.subscriber(session, self.topics["drive"][0], DRIVE.typename, self._on_drive),
             style.subscriber(session, self.topics["safety"][0], DRIVE.typename, self._on_safety),
         ]
+        # The camera renders (and its frames encode) on one worker thread beside physics, the
+        # LiDAR and the wait for the drive; the frames' order and random draws do not change.
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-camera")
+        sim.render_on(self._worker)
         self._last_cmd: tuple[float, float, float] = (-1e9, 0.0, 0.0)  # (sim time, speed, steer)
         self._t = 0.0
         self._started = False
@@ -151,17 +167,29 @@ class SimNode:
     def t(self) -> float:
         return self._t
 
-    def _publish(self, samples: list[Sample]) -> None:
-        for smp in samples:
-            self._pubs[smp.channel].put(self._codecs[smp.channel].encode(smp.value))
-            self.stats.published[smp.channel] = self.stats.published.get(smp.channel, 0) + 1
+    def _encode(self, samples: list[Sample]) -> list[tuple[str, zenoh.ZBytes | Future]]:
+        # A frame still rendering on the worker is encoded there too, right after it (one worker,
+        # first in first out), so the main thread never waits for it before the drive comes.
+        # Payloads are wrapped in ZBytes here, ahead: put(ZBytes) of a 760 kB frame takes 0.09 ms,
+        # put(bytes) 0.23 ms, and the puts are what the service waits for.
+        return [(smp.channel, self._worker.submit(self._encode_one, smp) if smp.pending else
+                 self._encode_one(smp)) for smp in samples]
+
+    def _encode_one(self, smp: Sample) -> zenoh.ZBytes:
+        return zenoh.ZBytes(self._codecs[smp.channel].encode(smp.value))
+
+    def _publish(self, payloads: list[tuple[str, zenoh.ZBytes | Future]]) -> None:
+        published = self.stats.published
+        for channel, payload in payloads:
+            self._pubs[channel].put(payload.result() if isinstance(payload, Future) else payload)
+            published[channel] = published.get(channel, 0) + 1
 
     def tick(self) -> None:
         """One lockstep tick: sensors due, clock t, drive stamped t, physics to t + tick."""
         if not self._started:
             self._started = True
             self._wall0 = time.perf_counter()
-            self._publish(self.sim.start())
+            self._publish(self._encode(self.sim.start()))
         t = self._t
         if self.realtime:
             delay = self._wall0 + t - time.perf_counter()
@@ -169,13 +197,14 @@ class SimNode:
                 time.sleep(delay)
         self._pubs["clock"].put(CLOCK.encode(t))
         self.stats.published["clock"] = self.stats.published.get("clock", 0) + 1
-        t_next = round((self.stats.ticks + 1) * self.tick_s, 9)
-        samples = None
-        if self.overlap:
-            # The command for tick t reaches the wheels only after the actuation latency (>= one
-            # tick), so physics and sensors up to t + tick cannot depend on it: compute them while
-            # the service computes its answer. The run is the same as in strict order.
-            samples = self.sim.advance(t_next)
+        n = self.stats.ticks
+        t_next = round((n + 1) * self.tick_s, 9)
+        # The command for tick t reaches the wheels only after the actuation latency, so physics
+        # and sensors up to t + lookahead * tick cannot depend on it: compute them, and their CDR
+        # payloads, while the service computes its answer. The run is the same as in strict order;
+        # only the puts (and the scoring) wait for the drive stamped t.
+        while self._computed < n + self.lookahead:
+            self._compute_chunk()
         want = round(t * 1e9)
         deadline = time.perf_counter() + self.drive_timeout_s
         with self._cond:
@@ -200,16 +229,25 @@ class SimNode:
             speed, steer = 0.0, self._last_cmd[2]
         self.sim.command(speed, steer, at=t)
         self.stats.ticks += 1
-        if samples is None:
-            samples = self.sim.advance(t_next)
+        if self._computed < n + 1:
+            self._compute_chunk()
+        payloads = self._chunks.popleft()
+        self.sim.commit(t_next)
         with self._cond:
             self._t = t_next
-        self._publish(samples)
+        self._publish(payloads)
+
+    def _compute_chunk(self) -> None:
+        self._computed += 1
+        t_end = round(self._computed * self.tick_s, 9)
+        self._chunks.append(self._encode(self.sim.advance(t_end, hold=True)))
 
     def wall_elapsed(self) -> float:
         return 0.0 if self._wall0 is None else time.perf_counter() - self._wall0
 
     def close(self) -> None:
+        self.sim.render_on(None)
+        self._worker.shutdown(wait=True, cancel_futures=True)
         for entity in [*self._subs, *self._pubs.values()]:
             with contextlib.suppress(Exception):  # closing anyway; the session may be gone
                 entity.undeclare()

@@ -154,6 +154,7 @@ class Scorer:
         for k, (mx, my) in enumerate(mids):
             buckets.setdefault((math.floor(mx / CELL), math.floor(my / CELL)), []).append(k)
         self._buckets = {key: np.array(v) for key, v in buckets.items()}
+        self._near: dict[tuple[int, int], np.ndarray | None] = {}
         self._edges = {k: _Edge() for k in ("lane_breaches", "collisions", "pedestrian_collisions")}
         self._lights = [_Gate(lt.x, lt.y, lt.yaw) for lt in self.world.traffic_lights]
         self._signs = [_Gate(sg.x, sg.y, sg.yaw) for sg in self.world.stop_signs]
@@ -200,10 +201,14 @@ class Scorer:
         # Lane lines near the car only (the body fits in a 0.6 m circle around its middle).
         mx, my = s.x + 0.5 * (p.front - p.rear_overhang) * math.cos(s.yaw), s.y + 0.5 * (p.front - p.rear_overhang) * math.sin(s.yaw)
         cx, cy = math.floor(mx / CELL), math.floor(my / CELL)
-        near = [self._buckets[k] for k in ((cx + i, cy + j) for i in (-1, 0, 1) for j in (-1, 0, 1))
-                if k in self._buckets]
-        breach = bool(near) and segments_hit_box(self._segments[np.concatenate(near)], s.x, s.y, s.yaw,
-                                                 -p.rear_overhang, p.front, p.width / 2)
+        near = self._near.get((cx, cy), False)
+        if near is False:  # the segments of the 3 x 3 buckets around a cell, gathered once per cell
+            idx = [self._buckets[k] for k in ((cx + i, cy + j) for i in (-1, 0, 1) for j in (-1, 0, 1))
+                   if k in self._buckets]
+            near = np.ascontiguousarray(self._segments[np.concatenate(idx)], dtype=np.float64) if idx else None
+            self._near[(cx, cy)] = near
+        breach = near is not None and segments_hit_box(near, s.x, s.y, s.yaw, -p.rear_overhang, p.front,
+                                                       p.width / 2)
         if self._edges["lane_breaches"].update(t, breach):
             self._add("lane_breaches", t, s.x, s.y)
         if self._edges["collisions"].update(t, colliding):

@@ -62,7 +62,7 @@ def _cast_one(blocked, dist, ox, oy, ct, st, max_cells):
     return max_cells
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # no GIL: the simulator's camera thread casts beside its LiDAR
 def _cast_many(blocked, dist, lx, ly, th, max_cells, out):
     for k in range(lx.size):
         out[k] = _cast_one(blocked, dist, lx[k], ly[k], math.cos(th[k]), math.sin(th[k]), max_cells)

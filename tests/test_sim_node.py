@@ -152,20 +152,24 @@ def test_safety_wins_while_fresh(setup):
 
 
 def test_overlapped_stepping_is_the_strictly_ordered_run(setup):
-    """Physics for (t, t + tick] runs while the service computes tick t's answer; the actuation
-    latency (40 ms > 20 ms tick) makes that exact: same path as waiting first."""
+    """Physics up to t + 2 ticks runs while the service computes tick t's answer; the actuation
+    latency (40 ms = 2 ticks of 20 ms) makes that exact: same path as waiting first. The scoring
+    (what the report sees) stops at the tick published last."""
     port, make = setup
     finals = []
     for overlap in (True, False):
         sim, node = make(overlap=overlap)
         assert node.overlap is overlap
+        assert node.lookahead == (2 if overlap else 0)
         driver = Driver(port, speed=2.0)
         _wait_connected(driver)
         for _ in range(60):
             node.tick()
         driver.close()
         assert node.stats.missed_ticks == 0
-        s = sim.car.state
-        finals.append((s.x, s.y, s.yaw, s.speed, s.steer, sim.odom.x))
+        assert sim.scored_t == node.t
+        assert sim.t == pytest.approx(node.t + (0.02 if overlap else 0.0))
+        s = sim.scored_state
+        finals.append((s.x, s.y, s.yaw, s.speed, s.steer, list(sim.scorer.path), dict(node.stats.published)))
     assert finals[0] == finals[1]
     assert finals[0][4] != 0.0  # the pose-dependent steering did act
