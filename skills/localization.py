@@ -18,11 +18,25 @@
   (augmented MCL's w_fast / w_slow) fires on clutter and scatters a good cloud. A wrong pose in
   open space sees only "short" beams, though, so a short-term average of the per-beam likelihood
   falling far below what a correct pose scores (``collapse_fraction``) also counts.
-* Annealing while lost: when no hypothesis matches the scan, particles are weighted with a
-  second, much wider beam model (``sigma_hit_lost``) computed from the same ray casts. With the
-  sharp model a pose 0.5 m or 10 degrees off scores no better than a wrong corridor, so freshly
-  injected particles near the truth would not be told apart; the wide one pulls the cloud
-  towards them, and the sharp one takes over once the scans match again.
+* Annealing while lost: when the best hypotheses' beams go through walls, particles are
+  weighted with a second, much wider beam model (``sigma_hit_lost``) computed from the same ray
+  casts. Not on a mere likelihood collapse (``wide_on_collapse``): heavy clutter lowers the
+  correct pose's likelihood too, and under the wide model a freshly injected wrong pose took
+  the estimate 8 m away from a correct cloud (80 boxes on the benchmark route: 0.77 m mean
+  error with it, 0.016 m without). With the sharp model a pose 0.5 m or 10 degrees off scores
+  no better than a wrong corridor, so freshly injected particles near the truth would not be
+  told apart; the wide one pulls the cloud towards them, and the sharp one takes over once the
+  scans match again.
+* Probe along the heading: in a long corridor a cloud shifted along the axis explains nearly
+  every beam, so neither trigger above fires, yet the true pose explains the scan tens of nats
+  better. Every ``probe_every`` updates a line of poses along the estimate's heading (with that
+  heading and, since a corridor driven the other way looks alike too, its reverse) is scored,
+  the best few are refined by a local pattern search, and if one beats every particle by
+  ``probe_margin`` half the cloud moves there; the next scans decide between the two.
+* Widening search: injected particles come from near the estimate (half of them keeping its
+  heading) until the filter has been lost for ``global_after`` updates, and only then also from
+  anywhere: one global candidate in thousands fits a single scan well enough to carry the
+  cloud into another corridor, tens of metres from a truth that was a few metres off.
 * Estimate: the weighted mean of the particles around the heaviest one, not of the whole cloud,
   which while recovering is spread over several hypotheses and averages to a pose in a wall.
 """
@@ -64,13 +78,27 @@ class MCLConfig:
     resample_ess: float = 0.5  # resample when the effective sample size < this x N
     alpha_fast: float = 0.3  # smoothing of the per-beam likelihood average
     recovery_radius: float = 8.0
+    keep_heading: float = 0.5  # fraction of the near candidates drawn with the estimate's heading
+    keep_heading_std: float = 0.1  # radians of spread about it
+    global_after: int = 20  # lost updates before injected particles may come from anywhere
     max_injection: float = 0.3  # this fraction of particles is redrawn per update while lost
     recovery_candidates: float = 8.0  # random poses scored per injected particle
     recovery_beams: int = 30  # beams they are scored on
     collapse_fraction: float = 0.12  # lost below this x the per-beam likelihood of a perfect match
     through_tolerance: float = 0.3  # metres beyond the expected range that count as through a wall
     lost_fraction: float = 0.15  # lost when this fraction of the best hypotheses' beams go through walls
+    wide_on_collapse: bool = False  # weight with the wide model when the best per-beam likelihood collapses
     cluster_radius: float = 1.0  # metres around the heaviest particle that make the estimate
+    # probing for a better hypothesis along the heading (corridor aliasing), see MCL._probe
+    probe_every: int = 3  # sensor updates between probes (0 = never)
+    probe_span: float = 10.0  # metres either way along the estimate's heading
+    probe_step: float = 0.1  # metres between candidates along the heading
+    probe_lateral: tuple[float, ...] = (-0.15, 0.0, 0.15)  # metres across the heading
+    probe_reverse: bool = True  # also probe the line with the heading reversed
+    probe_beams: int = 50  # beams the candidate grid is scored on (the refinement uses all)
+    probe_keep: int = 8  # best distinct candidates refined by local search
+    probe_margin: float = 15.0  # log-likelihood (all beams) a refined candidate must win by
+    probe_fraction: float = 0.5  # fraction of the particles moved to a winning candidate
     laser_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # laser pose in the car frame
 
 
@@ -161,6 +189,7 @@ class MCL:
         self.lost = False  # whether the last update judged the filter lost (and injected)
         self.wide = False  # whether the last update weighted with the wide model
         self.contradiction = 0.0  # fraction of the best hypotheses' beams through walls
+        self.best_log_likelihood = -math.inf  # of the best particle in the last update (all beams)
         free_r, free_c = np.nonzero(occ_map.free)
         if len(free_r) == 0:
             raise ValueError(f"{occ_map.source}: the map has no free cell to localize on")
@@ -172,6 +201,9 @@ class MCL:
         self.w_perfect = float(np.exp(np.mean(np.diag(self.table))))
         self.w_fast = self.w_perfect
         self.injected = 0  # particles redrawn in the last update (for diagnostics)
+        self.probe_switches = 0  # times a probe found a better hypothesis (for diagnostics)
+        self._updates = 0
+        self._lost_updates = 0  # consecutive updates judged lost
         self._estimate: tuple[np.ndarray, np.ndarray] | None = None
 
     # --- initialisation ------------------------------------------------------------------------
@@ -182,6 +214,7 @@ class MCL:
         self.particles[:, 2] = _wrap(self.particles[:, 2])
         self.weights = np.full(n, 1.0 / n)
         self.w_fast = self.w_perfect
+        self._lost_updates = 0
         self._estimate = None
 
     def initialize_global(self) -> None:
@@ -269,7 +302,8 @@ class MCL:
         ll_wide = np.where(ok, ll_wide, -np.inf)
         # per-beam likelihood of the best hypothesis, smoothed over a few scans
         cfg = self.cfg
-        w_best = float(np.exp(np.max(ll) / len(idx))) if np.isfinite(ll).any() else 0.0
+        self.best_log_likelihood = float(np.max(ll))
+        w_best = float(np.exp(self.best_log_likelihood / len(idx))) if np.isfinite(ll).any() else 0.0
         self.w_fast += cfg.alpha_fast * (w_best - self.w_fast)
         # how much the best hypotheses contradict the map (weights from the sharp model)
         if np.isfinite(ll).any():
@@ -283,7 +317,7 @@ class MCL:
         # the model for this scan: sharp as soon as one hypothesis matches this scan sharply,
         # even while the smoothed evidence still says lost (else the wide model would keep the
         # cloud from ever concentrating on it)
-        self.wide = frac > cfg.lost_fraction or w_best < collapse
+        self.wide = frac > cfg.lost_fraction or (cfg.wide_on_collapse and w_best < collapse)
         used = ll_wide if self.wide else ll
         if not np.isfinite(used).any():
             logw = np.zeros(len(used))
@@ -293,13 +327,26 @@ class MCL:
         w = np.exp(logw)
         self.weights = w / w.sum()
         self._estimate = self._cluster_estimate()
+        self._updates += 1
+        challenger = None
+        if cfg.probe_every > 0 and self._updates % cfg.probe_every == 0 and np.isfinite(ll).any():
+            challenger = self._probe(ranges[idx], angles, float(np.max(ll)))
         self._resample_and_inject(ranges[idx], angles)
+        if challenger is not None:
+            n = len(self.particles)
+            k = int(cfg.probe_fraction * n)
+            slots = self.rng.choice(n, k, replace=False)
+            self.particles[slots] = challenger + self.rng.normal(size=(k, 3)) * (0.05, 0.05, 0.02)
+            self.particles[slots, 2] = _wrap(self.particles[slots, 2])
+            self.weights = np.full(n, 1.0 / n)
+            self.probe_switches += 1
 
     def _resample_and_inject(self, ranges: np.ndarray, angles: np.ndarray) -> None:
         cfg = self.cfg
         n = len(self.particles)
         ess = 1.0 / np.sum(self.weights ** 2)
         k = int(cfg.max_injection * n) if self.lost else 0
+        self._lost_updates = self._lost_updates + 1 if self.lost else 0
         if ess < cfg.resample_ess * n or k > 0:
             idx = systematic_resample(self.weights, self.rng)
             self.particles = self.particles[idx]
@@ -311,17 +358,82 @@ class MCL:
         self.injected = k
 
     def _recovery_poses(self, k: int, est: np.ndarray, ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
-        """k new particles: the best of ``recovery_candidates`` x k random poses (half near the
-        estimate, half anywhere) scored on a few beams of the current scan with the wide model.
-        Scoring is cheap next to the hopelessness of blind guesses: with random headings, only
-        about one pose in several thousand lands within 0.3 m and 10 degrees of the truth."""
+        """k new particles: the best of ``recovery_candidates`` x k random poses (near the
+        estimate, and after ``global_after`` lost updates half of them anywhere) scored on a few
+        beams of the current scan with the wide model. Scoring is cheap next to the hopelessness
+        of blind guesses: with random headings, only about one pose in several thousand lands
+        within 0.3 m and 10 degrees of the truth. The search widens only when the near one has
+        failed for a while: drawn from the whole map at once, one of thousands of candidates in
+        some other corridor fits a single scan well enough to carry the cloud there, tens of
+        metres from a truth that was a few metres off."""
         cfg = self.cfg
         n = max(k, int(cfg.recovery_candidates * k))
-        half = n // 2
+        half = n // 2 if self._lost_updates > cfg.global_after else n
         cand = np.vstack([self._random_poses(half, est, cfg.recovery_radius), self._random_poses(n - half)])
+        # a share of the near ones keep the estimate's heading: walls fix the heading long
+        # before the position, and a random heading is right only about once in twenty draws
+        kept = int(cfg.keep_heading * half)
+        cand[:kept, 2] = _wrap(est[2] + self.rng.normal(0.0, cfg.keep_heading_std, kept))
         pick = np.linspace(0, len(angles) - 1, min(cfg.recovery_beams, len(angles))).round().astype(int)
         _, wide, _ = self.log_likelihood(ranges[pick], angles[pick], cand)
         return cand[np.argsort(wide)[-k:]]
+
+    def _probe(self, ranges: np.ndarray, angles: np.ndarray, best_ll: float) -> np.ndarray | None:
+        """A pose that explains the scan much better than every particle, or None.
+
+        In a long corridor a cloud shifted along the axis sees nearly the scan it expects: no beam
+        goes through a wall and the per-beam likelihood stays high, so nothing says "lost", yet
+        the true pose scores tens of nats better over 100 beams at the first doorway. Random
+        injection cannot find it (the sharp beam model ranks a pose 0.1 m off below a wrong
+        corridor), so search where the ambiguity is: a line of candidates along the estimate's
+        heading, whose lateral offset and heading the walls already fix, then a local pattern
+        search on the best few, and a fair comparison with the best particle on the same beams.
+        """
+        cfg = self.cfg
+        est = self._estimate[0] if self._estimate is not None else self.estimate()[0]
+        u = np.arange(-cfg.probe_span, cfg.probe_span + 1e-9, cfg.probe_step)
+        uu, vv = np.meshgrid(u, np.asarray(cfg.probe_lateral, dtype=float))
+        uu, vv = uu.ravel(), vv.ravel()
+        c, s = math.cos(est[2]), math.sin(est[2])
+        xy = np.column_stack([est[0] + c * uu - s * vv, est[1] + s * uu + c * vv])
+        cand = np.column_stack([xy, np.full(uu.size, est[2])])
+        if cfg.probe_reverse:  # the same corridor driven the other way sees a similar scan too
+            cand = np.vstack([cand, np.column_stack([xy, np.full(uu.size, _wrap(est[2] + math.pi))])])
+            uu = np.concatenate([uu, uu])
+        rows, cols = self.map.world_to_cell(cand[:, 0], cand[:, 1])
+        inside = self.map.in_bounds(rows, cols)
+        ok = np.zeros(len(cand), dtype=bool)
+        ok[inside] = self.map.grid[rows[inside], cols[inside]] == 0
+        near = (np.abs(uu) <= 0.5) & (np.abs(_wrap(cand[:, 2] - est[2])) < 1.0)
+        cand = cand[ok & ~near]  # the cloud itself covers its first half metre
+        if len(cand) == 0:
+            return None
+        pick = np.linspace(0, len(angles) - 1, min(cfg.probe_beams, len(angles))).round().astype(int)
+        coarse, _, _ = self.log_likelihood(ranges[pick], angles[pick], cand)
+        # the best few, at least a metre apart, so one good stretch does not take every slot
+        keep: list[int] = []
+        for j in np.argsort(coarse)[::-1]:
+            if all((cand[j, 0] - cand[i, 0]) ** 2 + (cand[j, 1] - cand[i, 1]) ** 2 > 1.0 for i in keep):
+                keep.append(int(j))
+                if len(keep) == cfg.probe_keep:
+                    break
+        pose = cand[keep]
+        score, _, _ = self.log_likelihood(ranges, angles, pose)
+        for step, turn in ((0.1, 0.02), (0.05, 0.01), (0.025, 0.005)):
+            moves = np.array([[step, 0, 0], [-step, 0, 0], [0, step, 0], [0, -step, 0],
+                              [0, 0, turn], [0, 0, -turn]])
+            for _ in range(2):
+                trial = (pose[:, None, :] + moves[None, :, :]).reshape(-1, 3)
+                ts, _, _ = self.log_likelihood(ranges, angles, trial)
+                ts = ts.reshape(len(pose), len(moves))
+                j = np.argmax(ts, axis=1)
+                better = ts[np.arange(len(pose)), j] > score
+                pose[better] = pose[better] + moves[j[better]]
+                score[better] = ts[better, j[better]]
+        b = int(np.argmax(score))
+        if score[b] > best_ll + cfg.probe_margin:
+            return pose[b]
+        return None
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """Pose (x, y, yaw) and its 3x3 covariance, from the last sensor update (moved by the

@@ -99,6 +99,73 @@ def test_recovers_from_a_wrong_start():
     assert pos[-15:].max() < 0.15  # ... and ends localized
 
 
+def corridor():
+    """24 m x 2 m with alcoves of different widths on alternate sides: a pose shifted along the
+    axis sees walls where it expects them on most beams, and differs only at the alcoves."""
+    occ = np.ones((60, 500), dtype=bool)
+    occ[10:50, 10:490] = False
+    for c0, width, top in ((100, 10, True), (170, 30, False), (230, 16, True), (300, 40, False), (360, 12, True)):
+        if top:
+            occ[50:58, c0:c0 + width] = False
+        else:
+            occ[2:10, c0:c0 + width] = False
+    return OccupancyMap.from_grid(occ, RES, source="corridor")
+
+
+@pytest.mark.parametrize("probe_every", [3, 0])
+def test_corridor_shift_along_the_axis(probe_every):
+    """Started 4 m ahead of the truth in the corridor: the shifted cloud explains most beams, so
+    the probe along the heading finds the truth within a few updates; without it, only the
+    random injection can, and it takes more than 20 updates (4 m of driving) if ever."""
+    occ_map = corridor()
+    rng = np.random.default_rng(3)
+    lidar = RayCaster(occ_map, 30.0)
+    x = np.linspace(3.0, 11.0, 40)
+    poses = np.column_stack([x, np.full(40, 1.5), np.zeros(40)])
+    cfg = MCLConfig(n_particles=600, n_beams=60, max_range=8.0, probe_every=probe_every)
+    mcl = MCL(occ_map, cfg, rng=rng, raycaster=RayCaster(occ_map, cfg.max_range))
+    mcl.initialize(poses[0] + np.array([4.0, 0.0, 0.0]), std=(0.1, 0.1, 0.03))
+    pos = np.array([e[0] for e in drive(mcl, lidar, poses, rng)])
+    assert pos[0] > 3.0
+    if probe_every:
+        assert mcl.probe_switches >= 1
+        assert pos[10:].max() < 0.1  # localized within 10 updates (2 m of driving), and stays
+    else:
+        assert mcl.probe_switches == 0
+        assert pos[:20].min() > 1.0
+
+
+def test_probe_keeps_a_correct_cloud():
+    """Tracking from the true pose in the corridor, the probe never finds a better pose."""
+    occ_map = corridor()
+    rng = np.random.default_rng(4)
+    lidar = RayCaster(occ_map, 30.0)
+    x = np.linspace(3.0, 20.0, 60)
+    poses = np.column_stack([x, 1.5 + 0.2 * np.sin(x), np.full(60, 0.0)])
+    poses[:, 2] = np.arctan2(np.gradient(poses[:, 1]), np.gradient(poses[:, 0]))
+    mcl = MCL(occ_map, CFG, rng=rng, raycaster=RayCaster(occ_map, CFG.max_range))
+    mcl.initialize(poses[0], std=(0.05, 0.05, 0.02))
+    pos = np.array([e[0] for e in drive(mcl, lidar, poses, rng)])
+    assert mcl.probe_switches == 0
+    assert pos.max() < 0.1
+
+
+def test_recovery_search_widens_only_after_failing_near():
+    """Injected particles stay within the recovery radius until ``global_after`` lost updates."""
+    occ_map = room()
+    cfg = MCLConfig(n_particles=400, n_beams=30, recovery_radius=1.0, global_after=2)
+    mcl = MCL(occ_map, cfg, rng=np.random.default_rng(5))
+    est = np.array([4.0, 2.0, 0.0])
+    ranges = np.full(30, 3.0)
+    angles = np.linspace(-2.0, 2.0, 30)
+    mcl._lost_updates = 1
+    near = mcl._recovery_poses(200, est, ranges, angles)
+    assert np.hypot(near[:, 0] - est[0], near[:, 1] - est[1]).max() < 1.1
+    mcl._lost_updates = 3
+    wide = mcl._recovery_poses(200, est, ranges, angles)
+    assert np.hypot(wide[:, 0] - est[0], wide[:, 1] - est[1]).max() > 2.0
+
+
 def test_bad_scans_and_maps():
     occ_map = room()
     mcl = MCL(occ_map, CFG, rng=np.random.default_rng(2))
