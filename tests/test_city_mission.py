@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _sim(tmp_path: Path, *args: str, timeout: float = 85.0) -> tuple[dict, float, subprocess.CompletedProcess]:
     report = tmp_path / "report.json"
     t0 = time.monotonic()
-    proc = subprocess.run([sys.executable, "-m", "racetree", "sim", "--world", "city", "--quiet",
+    proc = subprocess.run([sys.executable, "-m", "racetree", "sim", "--world", "city",
                            "--report", str(report), *args],
                           cwd=ROOT, capture_output=True, text=True, timeout=timeout)
     wall = time.monotonic() - t0
@@ -32,8 +32,11 @@ def _sim(tmp_path: Path, *args: str, timeout: float = 85.0) -> tuple[dict, float
 @pytest.mark.slow
 def test_city_mission_completes_every_leg_without_collisions_or_breaches(tmp_path):
     pytest.importorskip("sim.cli")
-    rep, wall, proc = _sim(tmp_path, "--seed", "0")
+    plot = tmp_path / "path.png"
+    rep, wall, proc = _sim(tmp_path, "--seed", "0", "--plot", str(plot))
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "legs 4/4" in proc.stderr  # the progress line
+    assert plot.stat().st_size > 20_000  # the driven path over the map
     assert rep["completed"] and rep["returned_to_start"]
     assert rep["legs_total"] == 4 and rep["legs_completed"] == 4  # three default goals and the start
     assert rep["infractions"]["collisions"] == 0

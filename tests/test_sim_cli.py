@@ -150,26 +150,3 @@ def test_the_real_service_drives_the_track_reproducibly(tmp_path):
     # Lockstep is only reproducible because the service keeps the order of samples across keys
     # (bridges.keystyle.in_order): its tick at t sees every sample published before clock t.
     assert trace == (tmp_path / "t1.csv").read_text()
-
-
-@pytest.mark.slow
-def test_the_real_service_completes_the_city_mission(tmp_path):
-    """The default city mission (three goals and the return to start) with the real service."""
-    import subprocess
-    import sys
-
-    if not cli.DEFAULT_TREES["city"].is_file():
-        pytest.skip("trees/city_driving.yaml not written yet")
-    report, plot = tmp_path / "r.json", tmp_path / "p.png"
-    res = subprocess.run([sys.executable, "-m", "racetree", "sim", "--world", "city", "--max-time", "240",
-                          "--report", str(report), "--plot", str(plot)], cwd=cli.ROOT, capture_output=True,
-                         text=True, timeout=200)
-    assert report.exists(), res.stderr[-2000:]
-    r = json.loads(report.read_text())
-    assert res.returncode == (0 if r["completed"] else 1)
-    assert r["completed"] and r["returned_to_start"], r
-    assert r["legs_completed"] == r["legs_total"] == 4
-    assert len(r["lap_times_s"]) == 4 and r["infractions"]["collisions"] == 0
-    assert "legs 4/4" in res.stderr  # the progress line
-    assert plot.stat().st_size > 20_000
-    assert json.loads(res.stdout) == r  # the report is printed as well
