@@ -43,6 +43,17 @@ class PlanningError(ValueError):
 # ---------------------------------------------------------------------------------------------
 # binary heap on flat arrays, keyed by (f, -g)
 @njit(cache=True)
+def _chain_length(parent, start, goal):
+    """Cells on the parent chain from ``goal`` back to ``start``, both included."""
+    count = 1
+    m = goal
+    while m != start:
+        m = parent[m]
+        count += 1
+    return count
+
+
+@njit(cache=True)
 def _heap_new(cap):
     """Empty heap arrays: f values, g values (ties broken towards larger g) and node ids."""
     return np.empty(cap, np.float64), np.empty(cap, np.float64), np.empty(cap, np.int64)
@@ -134,12 +145,7 @@ def _astar_kernel(free, sr, sc, gr, gc, g, state, parent):
             continue  # a stale heap entry
         state[n] = 2
         if n == goal:
-            count = 1
-            m = n
-            while m != start:
-                m = parent[m]
-                count += 1
-            return count
+            return _chain_length(parent, start, goal)
         r = n // cols
         c = n - r * cols
         for k in range(8):
@@ -497,12 +503,7 @@ def _jps_plus_kernel(dist, sr, sc, gr, gc, g, stamp, parent, gen, closed_gen):
             continue
         stamp[n] = closed_gen
         if n == goal:
-            count = 1
-            m = n
-            while m != start:
-                m = parent[m]
-                count += 1
-            return count
+            return _chain_length(parent, start, goal)
         r = n // cols
         c = n - r * cols
         nd = 0
