@@ -302,7 +302,7 @@ class FollowPath(RaceBehaviour):
             self.progress = 0.0
             self.speed_cmd = 0.0
         lo = max(0.0, self.progress - 1.0)
-        window = slice_by_arc(path, lo, min(float(self.cum[-1]), self.progress + 3.0))
+        window = slice_by_arc(path, lo, min(float(self.cum[-1]), self.progress + 3.0), self.cum)
         if _degenerate(window):
             return self.progress
         self.progress = lo + nearest_point(clean_polyline(window), (x, y)).arc_length
@@ -310,7 +310,7 @@ class FollowPath(RaceBehaviour):
 
     def _turn_near(self, s: float, reach: float) -> float:
         """The largest heading change (rad) on the path from ``CORNER_BEHIND`` before ``s`` to ``reach`` after."""
-        ahead = slice_by_arc(self.path, max(0.0, s - CORNER_BEHIND), min(self.cum[-1], s + reach))
+        ahead = slice_by_arc(self.path, max(0.0, s - CORNER_BEHIND), min(self.cum[-1], s + reach), self.cum)
         d = np.diff(ahead, axis=0)
         d = d[np.hypot(d[:, 0], d[:, 1]) > 1e-6]
         if len(d) < 2:
@@ -343,7 +343,8 @@ class FollowPath(RaceBehaviour):
             self.bb.reached = (self.read("leg_version"), self.read("leg", 0))
             self.feedback_message = f"goal reached ({to_end:.2f} m)"
             return Status.SUCCESS
-        window = slice_by_arc(path, max(0.0, s - 0.5), min(float(self.cum[-1]), s + self.p.max_lookahead + 2.0))
+        window = slice_by_arc(path, max(0.0, s - 0.5), min(float(self.cum[-1]), s + self.p.max_lookahead + 2.0),
+                              self.cum)
         if _degenerate(window):
             window = clean_polyline(path)[-2:]
         cmd = self.pursuit.step(clean_polyline(window), pose.x, pose.y, pose.yaw, pose.speed)

@@ -7,6 +7,7 @@ image is a view on the received buffer, not a copy.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -26,7 +27,15 @@ class Scan:
 
     @property
     def angles(self) -> np.ndarray:
-        return self.angle_min + self.angle_increment * np.arange(len(self.ranges))
+        """Read-only: every scan of a LiDAR has the same angles, so they are built once."""
+        return _angles(self.angle_min, self.angle_increment, len(self.ranges))
+
+
+@lru_cache(maxsize=8)
+def _angles(angle_min: float, angle_increment: float, n: int) -> np.ndarray:
+    a = angle_min + angle_increment * np.arange(n)
+    a.flags.writeable = False
+    return a
 
 
 @dataclass(slots=True)

@@ -129,6 +129,7 @@ class Camera:
         # channel is interpolated on its own, so the BGR result is bit-for-bit the same.
         self._texture = tex
         self._texture_bgra = cv2.cvtColor(np.ascontiguousarray(tex, dtype=np.uint8), cv2.COLOR_BGR2BGRA)
+        self._static = None  # the floor-and-walls image of the last pose, stale with the old texture
 
     def world_to_texture(self, x, y) -> np.ndarray:
         """Map-frame metres -> texture pixel coordinates (col, row), pixel centres at integers."""
@@ -249,6 +250,19 @@ class Camera:
         ``exposure``, so a caller can draw it in the run's order and render on another thread."""
         if exposure is None and rng is not None:
             exposure = self.draw_exposure(rng)
+        img = self._floor_and_walls(x, y, yaw)
+        self._draw_billboards(img, x, y, yaw, billboards)
+        if exposure is not None:
+            img = self._degrade(img, exposure)
+        return img
+
+    def _floor_and_walls(self, x: float, y: float, yaw: float) -> np.ndarray:
+        """A fresh copy of what depends on the pose alone. The car stands still for seconds at a
+        time (the start, each goal, red lights), so the last pose's image is kept and reused when
+        the pose is exactly the same: the floor warp and the wall cast are most of a frame."""
+        key = (x, y, yaw)
+        if self._static is not None and self._static[0] == key:
+            return self._static[1].copy()
         c, s = math.cos(yaw), math.sin(yaw)
         r = self.p.texture_res
         car_to_world = np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
@@ -264,9 +278,7 @@ class Camera:
         cv2.cvtColor(self._floor_bgra, cv2.COLOR_BGRA2BGR, dst=floor)
         cv2.copyTo(self._background[v0:], self._not_floor, floor)
         self._draw_walls(img, x, y, yaw)
-        self._draw_billboards(img, x, y, yaw, billboards)
-        if exposure is not None:
-            img = self._degrade(img, exposure)
+        self._static = (key, img.copy())
         return img
 
     # --- upright objects -------------------------------------------------------------------------

@@ -39,6 +39,7 @@ class Lidar:
         self.p = params or LidarParams()
         self.caster = caster or RayCaster(occ_map, self.p.max_range)
         self._rel = (self.p.angle_min + self.p.angle_increment * np.arange(self.p.beams)).astype(np.float64)
+        self._last = None  # (pose, theta, map ranges) of the last scan: a car standing still casts once
 
     def origin(self, x: float, y: float, yaw: float) -> tuple[float, float]:
         return x + self.p.mount_x * math.cos(yaw), y + self.p.mount_x * math.sin(yaw)
@@ -47,8 +48,13 @@ class Lidar:
              rng: np.random.Generator | None = None) -> np.ndarray:
         """float32 ranges for the car at (x, y, yaw); ``circles`` are (cx, cy, r) obstacles."""
         ox, oy = self.origin(x, y, yaw)
-        theta = yaw + self._rel
-        ranges = self.caster.cast(ox, oy, theta).astype(np.float64)
+        key = (x, y, yaw)
+        if self._last is not None and self._last[0] == key:
+            _, theta, ranges = self._last  # never written in place below
+        else:
+            theta = yaw + self._rel
+            ranges = self.caster.cast(ox, oy, theta).astype(np.float64)
+            self._last = (key, theta, ranges)
         if circles:
             dx, dy = np.cos(theta), np.sin(theta)
             for cx, cy, r in circles:

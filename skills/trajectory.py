@@ -116,10 +116,13 @@ def arc_lengths(points: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
 
 
-def slice_by_arc(points: np.ndarray, s0: float, s1: float) -> np.ndarray:
-    """The part of the polyline between arc lengths s0 and s1 (reversed when s1 < s0)."""
+def slice_by_arc(points: np.ndarray, s0: float, s1: float, cum: np.ndarray | None = None) -> np.ndarray:
+    """The part of the polyline between arc lengths s0 and s1 (reversed when s1 < s0).
+
+    ``cum``: the polyline's :func:`arc_lengths`, for a caller that slices one path every tick."""
     pts = np.asarray(points, dtype=float)
-    cum = arc_lengths(pts)
+    if cum is None:
+        cum = arc_lengths(pts)
     lo, hi = sorted((float(np.clip(s0, 0, cum[-1])), float(np.clip(s1, 0, cum[-1]))))
     x = np.interp([lo, hi], cum, pts[:, 0])
     y = np.interp([lo, hi], cum, pts[:, 1])

@@ -132,3 +132,27 @@ def test_walls_stand_where_the_floor_meets_them(tmp_path):
     # Without a caster (no map knowledge) there are no upright walls.
     plain = Camera(world, CLEAN).render(1.5, 3.5, 0.0)
     assert not np.array_equal(plain, img.astype(np.uint8))
+
+
+def test_a_repeated_pose_gives_the_frame_a_fresh_camera_draws(world):
+    """The floor and walls of the last pose are reused when the car has not moved: the frame must
+    be the one an uncached camera renders, billboards and noise still per frame, and a new
+    texture must not show the old floor."""
+    from sim.camera import Exposure
+    from skills.raycast import RayCaster
+
+    caster = RayCaster(world.map, 10.0)
+    cam = Camera(world, caster=caster, seed=1)
+    still, moved = (3.0, 6.0, 0.1), (3.2, 6.1, 0.15)
+    bb = [Billboard("stop_sign", 6.0, 6.0, math.pi)]
+    ex = Exposure(1.05, -2.0, 3)
+    frames = [cam.render(*pose, billboards=b, exposure=ex) for pose, b in
+              [(still, ()), (still, bb), (moved, ()), (still, ())]]
+    for (pose, b), got in zip([(still, ()), (still, bb), (moved, ()), (still, ())], frames, strict=True):
+        fresh = Camera(world, caster=caster, seed=1).render(*pose, billboards=b, exposure=ex)
+        assert np.array_equal(got, fresh)
+    assert not np.array_equal(frames[0], frames[1])  # the sign is drawn on the reused floor
+    frames[0][:] = 0  # the caller owns its frame: scribbling on it leaves the cache alone
+    assert np.array_equal(cam.render(*still, exposure=ex), frames[3])
+    cam.texture = np.full_like(cam.texture, 200)
+    assert not np.array_equal(cam.render(*still, exposure=ex), frames[3])

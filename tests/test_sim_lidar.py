@@ -63,3 +63,16 @@ def test_no_return_is_inf(tmp_path):
     world = load_world(box_world(tmp_path, size=(30.0, 4.0), start=(2.0, 2.0, 0.0)))
     ranges = Lidar(world.map, LidarParams(noise_std=0.0, max_range=10.0)).scan(2.0, 2.0, 0.0)
     assert np.isinf(ranges[540]) and np.isfinite(ranges[0])
+
+
+def test_a_repeated_pose_gives_the_scan_a_fresh_lidar_casts(room):
+    """The map cast of the last pose is reused while the car stands still; pedestrians and noise
+    are still per scan, and nothing written to a returned scan leaks into the next."""
+    lidar = Lidar(room.map, LidarParams(noise_std=0.01))
+    ped = [(4.27, 2.0, 0.25)]
+    poses = [((2.0, 2.0, 0.0), ()), ((2.0, 2.0, 0.0), ped), ((3.3, 1.7, 0.7), ()), ((2.0, 2.0, 0.0), ())]
+    for k, (pose, circles) in enumerate(poses):
+        got = lidar.scan(*pose, circles, rng=np.random.default_rng(k))
+        fresh = Lidar(room.map, LidarParams(noise_std=0.01)).scan(*pose, circles, rng=np.random.default_rng(k))
+        assert np.array_equal(got, fresh)
+        got[:] = 0
