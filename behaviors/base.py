@@ -22,6 +22,8 @@ from typing import Any, ClassVar
 import py_trees
 from py_trees.common import Access
 
+from behaviors.proposals import Proposal
+
 REQUIRED = object()
 
 
@@ -164,8 +166,6 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         return self.bb.get(short) if self.bb.exists(short) else default
 
     def propose(self, speed: float, steering_angle: float, priority: int, reason: str) -> None:
-        from behaviors.proposals import Proposal
-
         self.arbiter.propose(Proposal(float(speed), float(steering_angle), int(priority), reason, self.name))
 
     def emit(self, kind: str, **fields: Any) -> None:

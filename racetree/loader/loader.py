@@ -38,6 +38,9 @@ class NodeSpec:
     condition: NodeSpec | None = None
     remap: dict[str, str] = field(default_factory=dict)  # effective, outer remaps applied
     where: Diagnostic | None = None  # position of the node (message empty)
+    explicit_name: bool = False  # named in the file (duplicates are errors) or named after its type
+    #: this node's own remaps, inner to outer (its own, then its include's), with their YAML entries
+    local_remaps: list[tuple[dict[str, str], str, Any]] = field(default_factory=list)
 
     def iterate(self):
         yield self
@@ -216,11 +219,9 @@ class _Checker:
             if not isinstance(name, str) or not name:
                 self.error(file, fields["name"][1], "'name' must be a non-empty string")
                 name = type_name
-        explicit_name = "name" in fields
         params = self.params(file, kind, name, fields)
-        spec = NodeSpec(kind, name, params, remap=remap, where=Diagnostic.at(file, node, ""))
-        spec.local_remaps = [(local, file, fields.get("remap"))]  # type: ignore[attr-defined]
-        spec.explicit_name = explicit_name  # type: ignore[attr-defined]
+        spec = NodeSpec(kind, name, params, remap=remap, where=Diagnostic.at(file, node, ""),
+                        explicit_name="name" in fields, local_remaps=[(local, file, fields.get("remap"))])
         allowed = {"children"} if kind.category == COMPOSITE else {"child"} if kind.category == DECORATOR else set()
         if kind.name == "EternalGuard":
             allowed = {"child", "condition"}
@@ -262,8 +263,8 @@ class _Checker:
             if isinstance(name, str) and name:
                 sub.name = name
                 sub.where = Diagnostic.at(file, node, "")
-                sub.explicit_name = True  # type: ignore[attr-defined]
-        sub.local_remaps.append((local, file, fields.get("remap")))  # type: ignore[attr-defined]
+                sub.explicit_name = True
+        sub.local_remaps.append((local, file, fields.get("remap")))
         return sub
 
     def params(self, file, kind: Kind, name: str, fields) -> dict[str, Any]:
@@ -349,7 +350,7 @@ class _Checker:
             keys = set()
             for child in ([spec.condition] if spec.condition else []) + spec.children:
                 keys |= self.check_remaps(child)
-        for local, file, entry in getattr(spec, "local_remaps", []):
+        for local, file, entry in spec.local_remaps:
             if entry is not None and isinstance(entry[1], yaml.MappingNode):
                 for src, src_node, _ in mapping_items(file, entry[1], []):
                     if _absolute(src) not in keys:
@@ -365,7 +366,7 @@ class _Checker:
         first: dict[str, NodeSpec] = {}
         counts: dict[str, int] = {}
         for spec in root.iterate():
-            if getattr(spec, "explicit_name", False):
+            if spec.explicit_name:
                 if spec.name in first:
                     f = first[spec.name].where
                     w = spec.where
@@ -374,7 +375,7 @@ class _Checker:
                 else:
                     first[spec.name] = spec
         for spec in root.iterate():
-            if not getattr(spec, "explicit_name", False):
+            if not spec.explicit_name:
                 base = spec.name
                 counts[base] = counts.get(base, 0) + 1
                 candidate = base if counts[base] == 1 and base not in first else f"{base} #{counts[base]}"
