@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from sim.world import World
 from skills.homography import Homography, fit_pinhole
@@ -38,6 +39,11 @@ class CameraParams:
     gain_std: float = 0.06  # relative std of the per-frame exposure
     bias_std: float = 4.0  # grey levels of per-frame brightness offset
     blur_sigma: float = 0.0  # Gaussian blur in pixels (0: off)
+    # Capture to delivery: a frame stamped at capture reaches the service this much later, as a
+    # real camera's exposure, readout and transfer take tens of ms (the ZED's are 30-70 ms). The
+    # Zenoh node delivers it before the first clock at or after stamp + latency; one tick or more
+    # also lets the frame render beside the service's tick instead of ahead of its own clock.
+    latency_s: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -190,6 +196,7 @@ class Camera:
         bg[:] = WALL_BGR
         bg[above] = SKY_BGR
         self._background = bg
+        self._static_img = np.empty_like(bg)  # the last pose's floor and walls (see _floor_and_walls)
 
     def _build_wall_rays(self) -> None:
         """Each image column sees a line on the floor (the homography's preimage of the column). A
@@ -202,7 +209,9 @@ class Camera:
         d = far - near
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         self._col_near, self._col_dir = near, d
+        self._col_angle = np.arctan2(d[:, 1], d[:, 0])
         self._wall_mask = np.empty((HEIGHT, WIDTH), dtype=np.uint8)
+        self._wall_words = self._wall_mask.view(np.uint64)  # WIDTH is a multiple of 8
 
     def _draw_walls(self, img: np.ndarray, x: float, y: float, yaw: float) -> None:
         if self.caster is None:
@@ -210,7 +219,7 @@ class Camera:
         c, s = math.cos(yaw), math.sin(yaw)
         n, d = self._col_near, self._col_dir
         ox, oy = x + c * n[:, 0] - s * n[:, 1], y + s * n[:, 0] + c * n[:, 1]
-        theta = yaw + np.arctan2(d[:, 1], d[:, 0])
+        theta = yaw + self._col_angle
         limit = self.caster.max_range - 1e-3
         dist = self.caster.cast(ox, oy, theta).astype(np.float64)
         hit = dist < limit
@@ -220,49 +229,47 @@ class Camera:
         v_base = self.h.to_image(base)[:, 1]
         depth = np.maximum(base[:, 0], 0.05)
         v_top = v_base - self.focal * self.world.wall_height / depth
-        v_base = np.where(hit & np.isfinite(v_base), v_base, -1.0)
         # One polygon per run of columns that see a wall: along the tops, back along the bases.
+        # Built, filled and painted in compiled code: as numpy calls per run they cost a frame
+        # 0.3 ms of the GIL that the physics thread beside the camera wants.
+        pts, starts = _wall_outlines(v_top, v_base, hit)
         wall = self._wall_mask
         wall[:] = 0
-        ok = v_base >= 0
-        edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(np.int8), 0]))
-        polys = []
-        for a, b in zip(edges[::2], edges[1::2], strict=True):
-            u = np.arange(a, b + 1, dtype=np.float64)  # column a spans [a - .5, a + .5]: close at b + .5
-            top = np.clip(np.r_[v_top[a:b], v_top[b - 1]], -1.0, HEIGHT)
-            bot = np.clip(np.r_[v_base[a:b], v_base[b - 1]], -1.0, HEIGHT)
-            outline = np.r_[np.column_stack([u - 0.5, top]), np.column_stack([u - 0.5, bot])[::-1]]
-            polys.append(np.round(outline * 16).astype(np.int32).reshape(-1, 1, 2))
-        cv2.fillPoly(wall, polys, 1, cv2.LINE_8, shift=4)
-        shade = np.clip(1.0 - 0.045 * dist, 0.45, 1.0)
-        colors = (np.array(WALL_FACE_BGR, dtype=np.float64)[None, :] * shade[:, None]).astype(np.uint8)
-        faces = cv2.repeat(colors[None, :, :], HEIGHT, 1)
-        cv2.copyTo(faces, wall, img)
-        base_rows = np.clip(np.round(v_base).astype(int), 0, HEIGHT - 1)
-        cols = np.flatnonzero(hit & (v_base >= 0))
-        img[base_rows[cols], cols] = (40, 40, 42)  # the skirting line where wall meets floor
+        cv2.fillPoly(wall, [pts[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)], 1, cv2.LINE_8,
+                     shift=4)
+        _paint_walls(img, wall, self._wall_words, pts, dist, v_base, hit)
 
     def render(self, x: float, y: float, yaw: float, billboards: list[Billboard] = (),
                rng: np.random.Generator | None = None, exposure: Exposure | None = None) -> np.ndarray:
         """A bgr8 frame for the car's base_link at (x, y, yaw).
 
         The frame's randomness is drawn from ``rng`` first (:meth:`draw_exposure`), or given as
-        ``exposure``, so a caller can draw it in the run's order and render on another thread."""
+        ``exposure``, so a caller can draw it in the run's order and render on another thread.
+        Every call returns a new array, which the camera never touches again."""
         if exposure is None and rng is not None:
             exposure = self.draw_exposure(rng)
-        img = self._floor_and_walls(x, y, yaw)
-        self._draw_billboards(img, x, y, yaw, billboards)
+        static = self._floor_and_walls(x, y, yaw)
+        items = self._visible_billboards(x, y, yaw, billboards)
+        # The pose's image is the cache, never handed out: every returned frame is a new array (the
+        # caller encodes and sends it later, on another thread). So it is copied only when sprites
+        # are drawn on it; otherwise the exposure pass reads it and writes the new frame.
+        img = None
+        if items:
+            img = static.copy()
+            self._draw_billboards(img, x, y, yaw, items)
         if exposure is not None:
-            img = self._degrade(img, exposure)
-        return img
+            return self._degrade(static if img is None else img, exposure, owned=img is not None)
+        return static.copy() if img is None else img
 
     def _floor_and_walls(self, x: float, y: float, yaw: float) -> np.ndarray:
-        """A fresh copy of what depends on the pose alone. The car stands still for seconds at a
-        time (the start, each goal, red lights), so the last pose's image is kept and reused when
-        the pose is exactly the same: the floor warp and the wall cast are most of a frame."""
+        """What depends on the pose alone, in a buffer the camera keeps: read it, never write it.
+        The car stands still for seconds at a time (the start, each goal, red lights), so the
+        last pose's image is reused when the pose is exactly the same: the floor warp and the wall
+        cast are most of a frame."""
         key = (x, y, yaw)
-        if self._static is not None and self._static[0] == key:
-            return self._static[1].copy()
+        img = self._static_img
+        if self._static is not None and self._static == key:
+            return img
         c, s = math.cos(yaw), math.sin(yaw)
         r = self.p.texture_res
         car_to_world = np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
@@ -270,7 +277,8 @@ class Camera:
         v0 = self._v0
         shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])  # render rows v0.. only
         m = world_to_tex @ car_to_world @ self.h.matrix @ shift
-        img = self._background.copy()
+        self._static = None  # the buffer is being redrawn: a failure below must not leave it valid
+        img[:v0] = self._background[:v0]  # rows v0.. are all written below, by the floor or the mask
         floor = img[v0:]
         cv2.warpPerspective(self._texture_bgra, m, (WIDTH, HEIGHT - v0), dst=self._floor_bgra,
                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
@@ -278,11 +286,12 @@ class Camera:
         cv2.cvtColor(self._floor_bgra, cv2.COLOR_BGRA2BGR, dst=floor)
         cv2.copyTo(self._background[v0:], self._not_floor, floor)
         self._draw_walls(img, x, y, yaw)
-        self._static = (key, img.copy())
+        self._static = key
         return img
 
     # --- upright objects -------------------------------------------------------------------------
-    def _draw_billboards(self, img, x, y, yaw, billboards) -> None:
+    def _visible_billboards(self, x, y, yaw, billboards) -> list:
+        """The billboards in view and not behind a wall, as (fx, fy, dist, billboard)."""
         c, s = math.cos(yaw), math.sin(yaw)
         items = []
         for b in billboards:
@@ -291,11 +300,14 @@ class Camera:
             dist = math.hypot(dx, dy)
             if fx < 0.25 or dist > self.p.max_view:
                 continue
-            if self.caster is not None:
-                free = float(self.caster.cast(x, y, math.atan2(dy, dx)))
-                if free < dist - 0.2:
-                    continue  # behind a wall
-            items.append((fx, fy, dist, b))
+            items.append((fx, fy, dist, b, math.atan2(dy, dx)))
+        if self.caster is not None and items:
+            # One cast for all of them (each ray's range is the same as cast alone).
+            free = self.caster.cast(x, y, np.array([it[4] for it in items]))
+            items = [it for it, f in zip(items, free.tolist(), strict=True) if not f < it[2] - 0.2]
+        return [it[:4] for it in items]
+
+    def _draw_billboards(self, img, x, y, yaw, items) -> None:
         for fx, fy, _, b in sorted(items, key=lambda it: -it[2]):
             uv = self.h.to_image(np.array([[fx, fy]]))[0]
             if not np.isfinite(uv).all():
@@ -311,18 +323,36 @@ class Camera:
         noise = int(rng.integers(len(self._noise))) if self._noise else -1
         return Exposure(gain, bias, noise)
 
-    def _degrade(self, img: np.ndarray, exposure: Exposure) -> np.ndarray:
+    def _degrade(self, img: np.ndarray, exposure: Exposure, owned: bool = True) -> np.ndarray:
+        """The frame as the sensor delivers it: exposure, blur, noise. Writes ``img`` in place if
+        ``owned``, else leaves it alone; always returns an array the caller may keep."""
         p = self.p
         gain, bias = exposure.gain, exposure.bias
-        if gain != 1.0 or bias != 0.0:
-            img = cv2.convertScaleAbs(img, alpha=gain, beta=bias)
-        if p.blur_sigma > 0:
+        scaled = gain != 1.0 or bias != 0.0
+        noisy = exposure.noise >= 0
+        if p.blur_sigma > 0:  # the blur sits between exposure and noise: three passes
+            if scaled:
+                img = cv2.convertScaleAbs(img, alpha=gain, beta=bias)
             img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma)
-        if exposure.noise >= 0:
+            if noisy:
+                plus, minus = self._noise[exposure.noise]
+                img = cv2.subtract(cv2.add(img, plus), minus)
+            return img
+        if not (scaled or noisy):
+            return img if owned else img.copy()
+        # The same OpenCV calls as three fresh arrays, written into one (in place when it is ours):
+        # each is elementwise, so the bytes are the same, without two 760 kB allocations a frame.
+        # (A compiled pass through a convertScaleAbs table is exact too, but its byte gather is
+        # slower than OpenCV's vector arithmetic.)
+        out = img if owned else np.empty_like(img)
+        if scaled:
+            cv2.convertScaleAbs(img, out, alpha=gain, beta=bias)
+            img = out
+        if noisy:
             plus, minus = self._noise[exposure.noise]
-            img = cv2.subtract(cv2.add(img, plus), minus)
-        return img
-
+            cv2.add(img, plus, dst=out)
+            cv2.subtract(out, minus, dst=out)
+        return out
 
 def _pt(u, v):
     return int(round(u * 16)), int(round(v * 16))
@@ -379,3 +409,113 @@ def _pedestrian(img, u, v, ppm, kind, facing):
 
 
 _SPRITES = {"light": _light, "stop": _stop, "pedestrian": _pedestrian}
+
+
+# --- compiled per-frame kernels (no GIL: the camera renders on a thread beside the physics) --------
+@njit(cache=True, nogil=True)
+def _wall_outlines(v_top, v_base, hit):
+    """The wall polygons in cv2.fillPoly's 1/16-pixel units: one per run of columns whose base is
+    on screen, along the tops and back along the bases, rounded half to even like np.round.
+    Returns (points (N, 1, 2) int32, run boundaries into points)."""
+    w = v_base.size
+    ok = np.zeros(w, dtype=np.bool_)
+    for k in range(w):
+        vb = v_base[k]
+        ok[k] = hit[k] and np.isfinite(vb) and vb >= 0.0
+    runs = 0
+    total = 0
+    k = 0
+    while k < w:
+        if ok[k]:
+            a = k
+            while k < w and ok[k]:
+                k += 1
+            runs += 1
+            total += 2 * (k - a + 1)
+        else:
+            k += 1
+    pts = np.empty((total, 1, 2), dtype=np.int32)
+    starts = np.empty(runs + 1, dtype=np.int64)
+    starts[0] = 0
+    p = 0
+    r = 0
+    k = 0
+    hmax = float(HEIGHT)
+    while k < w:
+        if not ok[k]:
+            k += 1
+            continue
+        a = k
+        while k < w and ok[k]:
+            k += 1
+        b = k
+        m = b - a
+        for j in range(m + 1):
+            col = a + j if j < m else b - 1
+            pts[p + j, 0, 0] = np.int32(np.rint((a + j - 0.5) * 16.0))
+            pts[p + j, 0, 1] = np.int32(np.rint(min(max(v_top[col], -1.0), hmax) * 16.0))
+            q = p + 2 * m + 1 - j
+            pts[q, 0, 0] = np.int32(np.rint((a + j - 0.5) * 16.0))
+            pts[q, 0, 1] = np.int32(np.rint(min(max(v_base[col], -1.0), hmax) * 16.0))
+        p += 2 * (m + 1)
+        r += 1
+        starts[r] = p
+    return pts, starts
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _copy(dst, src, a, b):
+    d, s = dst[a:b], src[a:b]
+    for j in range(b - a):  # from 0: numba then knows the index is not negative and vectorizes
+        d[j] = s[j]
+
+
+@njit(cache=True, nogil=True)
+def _paint_walls(img, wall, words, pts, dist, v_base, hit):
+    """Wall faces where ``wall`` is set, shaded by each column's distance, then the skirting line.
+    ``words`` is ``wall`` seen as uint64: runs of set pixels are found 8 at a time and copied
+    from one row of face colours as contiguous bytes (a per-pixel branch costs twice as much)."""
+    h, w = wall.shape
+    flat = img.reshape(h, 3 * w)
+    colors = np.empty(3 * w, dtype=np.uint8)
+    for c in range(w):
+        shade = min(max(1.0 - 0.045 * dist[c], 0.45), 1.0)
+        for ch in range(3):
+            colors[3 * c + ch] = np.uint8(int(WALL_FACE_BGR[ch] * shade))
+    ones = np.uint64(0x0101010101010101)
+    # Only the rows the polygons span can be set (fillPoly's 1/16-pixel units, with a row to spare).
+    lo, hi = h, 0
+    for k in range(pts.shape[0]):
+        yq = pts[k, 0, 1]
+        lo = min(lo, (yq >> 4) - 1)
+        hi = max(hi, (yq >> 4) + 2)
+    for r in range(max(lo, 0), min(hi, h)):
+        row, dst = wall[r], flat[r]
+        start = -1
+        for i in range(words.shape[1]):
+            word = words[r, i]
+            if word == 0:
+                if start >= 0:
+                    _copy(dst, colors, 3 * start, 24 * i)
+                    start = -1
+            elif word == ones:
+                if start < 0:
+                    start = 8 * i
+            else:
+                for c in range(8 * i, 8 * i + 8):
+                    if row[c]:
+                        if start < 0:
+                            start = c
+                    elif start >= 0:
+                        _copy(dst, colors, 3 * start, 3 * c)
+                        start = -1
+        if start >= 0:
+            _copy(dst, colors, 3 * start, 3 * w)
+    for c in range(w):
+        vb = v_base[c]
+        if hit[c] and np.isfinite(vb) and vb >= 0.0:
+            row_i = min(max(int(np.rint(vb)), 0), h - 1)
+            img[row_i, c, 0] = 40
+            img[row_i, c, 1] = 40
+            img[row_i, c, 2] = 42
+
