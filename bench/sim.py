@@ -8,8 +8,8 @@
    b. the Zenoh node in lockstep with a responder process that decodes every sample (as the
       service must) and answers each clock with pure pursuit along the lane;
    c. the city mission with the real service in its own process and the node in this one, with
-      where a tick's wall time goes (stepping ahead, waiting for the drive, the puts) and the CPU
-      each process spends per simulated second;
+      where the node's wall time goes per tick (stepping physics and the sensors, waiting for a
+      drive, the puts on its own thread) and the CPU each process spends per simulated second;
    d. ``racetree sim --world city|track`` with the real service, when its tree exists.
 2. LiDAR beams/s: sim.lidar (the shared numba ray caster) against a plain numpy ray-march (all
    beams stepped together by half a cell), same map, same poses along the lane; plus how far
@@ -84,7 +84,8 @@ def engine_rtf(world: World, seconds: float) -> dict:
 
 # --- 1b: the node with a responder process ----------------------------------------------------------
 def responder(port: int, world_spec: str) -> None:
-    """A stand-in service: decode everything, pure pursuit on the latest pose, answer each clock."""
+    """A stand-in service: decode everything, answer each clock with pure pursuit on the latest
+    pose that came before it (the simulator puts the next ticks' samples ahead of their clocks)."""
     import zenoh
 
     from sim.node import client_config
@@ -92,7 +93,7 @@ def responder(port: int, world_spec: str) -> None:
     world = load_world(resolve_world(world_spec))
     path = driving_line(world)
     pp = PurePursuit(lookahead=1.0)
-    state = {"pose": None, "n": 0}
+    state = {"pose": None, "n": 0, "next": []}
     s = zenoh.open(client_config(port))
     drive = s.declare_publisher("drive", congestion_control=zenoh.CongestionControl.BLOCK)
     direct = zenoh.handlers.Callback
@@ -102,11 +103,13 @@ def responder(port: int, world_spec: str) -> None:
             value = codec.decode(sample.payload.to_bytes())
             state["n"] += 1
             if key == "pose":
-                state["pose"] = value
+                state["next"].append(value)
         return cb
 
     def on_clock(sample):
         t = CLOCK.decode(sample.payload.to_bytes())
+        if state["next"]:
+            state["pose"], state["next"] = state["next"][-1], []
         p = state["pose"]
         steer = pp.step(path, p.x, p.y, p.yaw, p.speed).steering if p is not None else 0.0
         drive.put(DRIVE.encode(Drive(t, 2.0, steer)))
@@ -259,7 +262,8 @@ def lidar_bench(world: World, label: str, n_poses: int = 40) -> dict:
     p = LidarParams(noise_std=0.0)
     lidar = Lidar(world.map, p)
     line = world.lane
-    idx = np.linspace(0, len(line) - 2, n_poses).astype(int)
+    # Distinct poses: the LiDAR reuses its map cast when the pose repeats (a car standing still).
+    idx = np.unique(np.linspace(0, len(line) - 2, n_poses).astype(int))
     poses = []
     for i in idx:
         (x0, y0), (x1, y1) = line[i], line[i + 1]
@@ -297,6 +301,7 @@ def main() -> int:
         return 0
     import cv2
 
+    cv2.setNumThreads(1)  # as the simulator's process runs (sim/cli.py)
     print(f"cv2 threads {cv2.getNumThreads()}, {args.seconds:g} simulated seconds per run")
     city = load_world(resolve_world("city"))
     print("\n## LiDAR (1081 beams, 10 m max range)")
@@ -330,8 +335,8 @@ def main() -> int:
     if not args.skip_service:
         b = breakdown_rtf(args.seconds)
         print(f"node + the real service (city mission), measured per tick: x{b['rtf']:.1f} real time over "
-              f"{b['sim_s']:.1f} s simulated; per 20 ms tick: stepping/rendering/encoding ahead "
-              f"{b['ahead_ms_per_tick']:.2f} ms, waiting for the drive {b['wait_ms_per_tick']:.2f} ms, puts "
+              f"{b['sim_s']:.1f} s simulated; the node's main thread per 20 ms tick: stepping and sensors "
+              f"{b['ahead_ms_per_tick']:.2f} ms, waiting for a drive {b['wait_ms_per_tick']:.2f} ms, puts "
               f"{b['put_ms_per_tick']:.2f} ms, rest {b['other_ms_per_tick']:.2f} ms; CPU per simulated second: "
               f"simulator {b['sim_cpu_ms_per_sim_s']:.0f} ms, service {b['service_cpu_ms_per_sim_s']:.0f} ms; "
               f"missed ticks {b['missed_ticks']}")

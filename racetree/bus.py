@@ -13,6 +13,7 @@ import contextlib
 import json
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -53,18 +54,37 @@ class ChannelStats:
 
 
 class SensorInbox:
-    """Latest decoded value per channel with its receive time; counts what was dropped and why."""
+    """Latest decoded value per channel with its receive time; counts what was dropped and why.
+
+    On a simulated clock a tick sees exactly the samples that arrived before its own ``clock``
+    sample, even when it runs behind: the simulator may publish the next ticks' samples and clocks
+    before the service has answered this one (docs/architecture.md, "Lockstep"), and they wait
+    here, in arrival order, until the tick they precede. Each counts as received at that tick's
+    time. The simulator decides by where it puts a sample in the stream which tick first sees it,
+    so a run stays a function of the seed. On the wall clock nothing waits.
+    """
 
     def __init__(self, clock):
         self._clock = clock
+        self._hold = bool(getattr(clock, "sim", False))
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[Any, float]] = {}
+        self._held: dict[str, deque[tuple[int, Any]]] = {}
         self.stats: dict[str, ChannelStats] = {}
 
     def put(self, channel: str, value: Any) -> None:
         with self._lock:
-            self._latest[channel] = (value, self._clock.now())
-            self.stats.setdefault(channel, ChannelStats()).received += 1
+            st = self.stats.get(channel)
+            if st is None:
+                st = self.stats[channel] = ChannelStats()
+            st.received += 1
+            if self._hold:  # tagged with the number of clock samples before it
+                held = self._held.get(channel)
+                if held is None:
+                    held = self._held[channel] = deque()
+                held.append((self._clock.received, value))
+            else:
+                self._latest[channel] = (value, self._clock.now())
 
     def drop(self, channel: str, reason: str) -> int:
         with self._lock:
@@ -74,8 +94,14 @@ class SensorInbox:
             return st.dropped
 
     def take(self) -> dict[str, tuple[Any, float]]:
-        """Everything received since the last take (one value per channel: the newest)."""
+        """Everything received since the last take (one value per channel: the newest); on a
+        simulated clock, what arrived before the current tick's clock sample."""
         with self._lock:
+            if self._hold:
+                index, now = self._clock.index, self._clock.now()
+                for channel, held in self._held.items():
+                    while held and held[0][0] < index:
+                        self._latest[channel] = (held.popleft()[1], now)
             latest, self._latest = self._latest, {}
             return latest
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 
 
 class WallClock:
@@ -21,12 +22,26 @@ class WallClock:
 
 
 class SimClock:
-    """Time set by ``clock`` samples. ``wait_until`` blocks the runner until time reaches a value."""
+    """Time set by ``clock`` samples, one tick at a time.
+
+    The ``clock`` subscriber :meth:`receive` s each time; the runner :meth:`advance` s to the next one
+    that is due and ticks there. ``now()`` changes only then, so a whole tick (and everything the
+    callbacks stamp meanwhile) sees one time. Received times queue rather than overwrite: a
+    simulator that publishes the next clocks before the answer to this one (docs/architecture.md,
+    "Lockstep") gets a tick at each of them, in order, none skipped. Clock samples are counted as
+    they come (:attr:`received`), and :attr:`index` is the count at the current tick's own sample:
+    the sensor inbox uses the two to show a tick exactly what arrived before its clock.
+    :meth:`set` puts the time directly, for code that ticks a tree by hand.
+    """
 
     sim = True
 
-    def __init__(self) -> None:
+    def __init__(self, backlog: int = 256) -> None:
         self._now = 0.0
+        self._latest = float("-inf")
+        self._times: deque[tuple[int, float]] = deque(maxlen=backlog)  # a free-running clock cannot pile up
+        self._received = 0
+        self._index = 0
         self._started = False
         self._cond = threading.Condition()
 
@@ -37,15 +52,40 @@ class SimClock:
     def started(self) -> bool:
         return self._started
 
-    def set(self, t: float) -> None:
-        """Called from the ``clock`` subscriber; time never runs backwards here."""
+    @property
+    def received(self) -> int:
+        """Clock samples received so far (read on the receive thread, in arrival order)."""
+        return self._received
+
+    @property
+    def index(self) -> int:
+        """The current tick's clock sample: the ``received`` count once it had come; 0 before."""
+        return self._index
+
+    def receive(self, t: float) -> None:
+        """Called from the ``clock`` subscriber; a time that runs backwards is ignored."""
         with self._cond:
-            if t >= self._now or not self._started:
-                self._now = t
-                self._started = True
+            if t > self._latest:
+                self._latest = t
+                self._received += 1
+                self._times.append((self._received, t))
                 self._cond.notify_all()
 
-    def wait_until(self, t: float, timeout: float) -> bool:
-        """True once time >= t; False after ``timeout`` wall seconds (so shutdown stays responsive)."""
+    def advance(self, due: float, timeout: float) -> bool:
+        """Make the first received time >= ``due`` the current one (earlier ones are passed over)
+        and return True; False after ``timeout`` wall seconds without one (so shutdown stays
+        responsive)."""
         with self._cond:
-            return self._cond.wait_for(lambda: self._started and self._now >= t, timeout=timeout)
+            if not self._cond.wait_for(lambda: bool(self._times) and self._times[-1][1] >= due, timeout=timeout):
+                return False
+            while self._times[0][1] < due:
+                self._times.popleft()
+            self._index, self._now = self._times.popleft()
+            self._started = True
+            return True
+
+    def set(self, t: float) -> None:
+        """Put the time directly (tests and tools that tick a tree by hand)."""
+        with self._cond:
+            self._now = t
+            self._started = True

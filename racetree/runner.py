@@ -2,8 +2,8 @@
 
 On the wall clock the schedule is drift-free (tick k is due at start + k * period) and a tick that
 overruns its slot is counted, not caught up: a late steering command is worth less than the next
-fresh one. On a simulated clock the runner waits for simulated time to reach the next tick, so the
-service runs exactly as fast as the simulator lets it.
+fresh one. On a simulated clock the runner ticks at each received clock time at least a period after its
+last tick, in order, so the service runs exactly as fast as the simulator lets it.
 """
 
 from __future__ import annotations
@@ -83,15 +83,14 @@ class Runner:
     def _run_sim(self, stop: threading.Event, max_ticks: int | None, duration: float | None) -> None:
         # Tolerate float noise in the simulator's clock steps: a tick is due slightly early.
         eps = self.period * 1e-3
-        while not stop.is_set() and not self.clock.wait_until(0.0, timeout=0.1):
-            pass
-        start = self.clock.now()
-        last: float | None = None
+        start: float | None = None
+        due = float("-inf")
         ticks = 0
-        while not stop.is_set() and not self._done(ticks, start, max_ticks, duration):
-            due = 0.0 if last is None else last + self.period - eps
-            if not self.clock.wait_until(due, timeout=0.1):
+        while not stop.is_set() and not (start is not None and self._done(ticks, start, max_ticks, duration)):
+            if not self.clock.advance(due, timeout=0.1):
                 continue
-            last = self.clock.now()
+            now = self.clock.now()
+            start = now if start is None else start
+            due = now + self.period - eps
             self._timed_tick()
             ticks += 1

@@ -79,7 +79,7 @@ class Service:
         self.bus.subscribe_ros("clicked_goals", self._on_clicked_goals,
                                lambda reason: self._reject_goal(f"bad PoseArray on {profile.key('clicked_goals')}: {reason}"))
         if isinstance(self.clock, SimClock):
-            self.bus.subscribe_ros("clock", self.clock.set, lambda reason: self._sensor_dropped("clock", reason))
+            self.bus.subscribe_ros("clock", self.clock.receive, lambda reason: self._sensor_dropped("clock", reason))
         self.bus.json_queryable("status", self.status)
         self.tree.setup(timeout=15.0, clock=self.clock, arbiter=self.arbiter, events=self.events, profile=profile)
         self.alive_key = self.bus.declare_alive(name)
@@ -153,9 +153,11 @@ class Service:
 
     def _send(self, decision: Decision) -> None:
         drive = Drive(self.clock.now(), decision.speed, decision.steering_angle)
-        self._publish_drive(drive)
+        # Safety first: the drive command closes the tick, so a simulator that acts on it has
+        # every command of that tick in hand.
         if decision.is_safety:
             self._publish_safety(drive)
+        self._publish_drive(drive)
 
     def _note_change(self, decision: Decision) -> None:
         old = self.decision

@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import yaml
 import zenoh
 
@@ -44,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-exposure", type=float, default=0.06,
                         help="per-frame exposure gain std, relative (0.06)")
     parser.add_argument("--camera-blur", type=float, default=0.0, help="Gaussian blur sigma in pixels (0: off)")
+    parser.add_argument("--camera-latency", type=float, default=CameraParams.latency_s,
+                        help=f"seconds from a frame's capture to its delivery ({CameraParams.latency_s:g})")
     parser.add_argument("--trace", help="write the driven path (t, x, y every 0.1 s) to this CSV")
     parser.add_argument("--max-time", type=float, default=600.0, help="stop after this many simulated seconds")
     parser.add_argument("--profile", default="sim", help="car profile the service runs with (default: sim)")
@@ -139,12 +142,13 @@ def run(args: argparse.Namespace) -> int:
         for k, (gx, gy) in enumerate(goals):
             if not world.map.is_free_world(gx, gy):
                 return _bad(f"--goals: goal {k + 1} ({gx:g}, {gy:g}) is not on a free cell of {world.map.source}")
-    for name in ("camera_noise", "camera_exposure", "camera_blur"):
+    for name in ("camera_noise", "camera_exposure", "camera_blur", "camera_latency"):
         value = getattr(args, name)
         if not (math.isfinite(value) and value >= 0):
             return _bad(f"--{name.replace('_', '-')} must be a number >= 0, got {value}")
     camera = CameraParams(noise_std=args.camera_noise, gain_std=args.camera_exposure, blur_sigma=args.camera_blur,
-                          bias_std=CameraParams.bias_std if args.camera_exposure > 0 else 0.0)
+                          bias_std=CameraParams.bias_std if args.camera_exposure > 0 else 0.0,
+                          latency_s=args.camera_latency)
     goals = mission_goals(world, goals, SimConfig.goal_tolerance) if not laps else []
     config = SimConfig(seed=args.seed, laps=laps, goals=tuple(goals), camera=camera)
     tree = None
@@ -154,19 +158,24 @@ def run(args: argparse.Namespace) -> int:
             return _bad(f"{tree}: mission tree not found (give --tree FILE)")
     tick_s = 1.0 / (args.tick_hz or _tick_hz(args.profile))
 
+    # The camera renders on one worker beside the physics (sim.node): OpenCV's own thread pool
+    # would only split each warp across the same two cores the service needs, for 15 ms of CPU
+    # more per simulated second and no faster a run.
+    cv2.setNumThreads(1)
     port = args.port or free_port()
     session = zenoh.open(router_config(port))
     proc = None
     node = None
     try:
-        sim = Simulation(world, config)
-        node = SimNode(sim, session, tick_s=tick_s, realtime=args.realtime)
         if tree is not None:
             cmd = [sys.executable, "-m", "racetree", "run", str(tree), "--profile", args.profile,
                    "--connect", f"tcp/127.0.0.1:{port}"]
             proc = subprocess.Popen(cmd, stdout=sys.stderr, cwd=str(ROOT))
         else:
             print(f"sim: router on tcp/127.0.0.1:{port}; waiting for racetree/alive/*", file=sys.stderr)
+        sim = Simulation(world, config)
+        node = SimNode(sim, session, tick_s=tick_s, realtime=args.realtime,
+                       peer_alive=(lambda: proc.poll() is None) if proc is not None else None)
         alive = _wait_alive(session, proc, args.startup_timeout)
         if alive is None:
             why = f"exited with code {proc.returncode}" if proc is not None and proc.poll() is not None else \

@@ -46,6 +46,7 @@ class Sample:
     future until it is read: ``value`` waits for it."""
 
     channel: str  # scan, image, odom, pose
+    stamp: float  # when it was taken (its header stamp)
     raw: Scan | Image | Odometry | Future
 
     @property
@@ -177,7 +178,7 @@ class Simulation:
         t = self.t
         if channel == "odom":
             o = self.odom
-            return [Sample("odom", Odometry(t, o.x, o.y, o.yaw, o.speed, o.yaw_rate, "odom", "base_link"))]
+            return [Sample("odom", t, Odometry(t, o.x, o.y, o.yaw, o.speed, o.yaw_rate, "odom", "base_link"))]
         if channel == "scan":
             ranges = self.lidar.scan(s.x, s.y, s.yaw, self.pedestrians(), self.rng)
             lp = self.cfg.lidar
@@ -188,12 +189,12 @@ class Simulation:
             pose = Odometry(t, s.x + self.cfg.pose_noise_xy * n[0], s.y + self.cfg.pose_noise_xy * n[1],
                             _wrap(s.yaw + self.cfg.pose_noise_yaw * n[2]), s.speed, self.car.yaw_rate(), "map",
                             "base_link")
-            return [Sample("scan", scan), Sample("pose", pose)]
+            return [Sample("scan", t, scan), Sample("pose", t, pose)]
         if channel == "image":
             if self._executor is None:
-                return [Sample("image", self._frame(t, s.x, s.y, s.yaw, self.billboards(), self.rng))]
+                return [Sample("image", t, self._frame(t, s.x, s.y, s.yaw, self.billboards(), self.rng))]
             exposure = self.camera.draw_exposure(self.rng)
-            return [Sample("image", self._executor.submit(self._frame, t, s.x, s.y, s.yaw, self.billboards(), None,
+            return [Sample("image", t, self._executor.submit(self._frame, t, s.x, s.y, s.yaw, self.billboards(), None,
                                                           exposure))]
         raise ValueError(channel)
 

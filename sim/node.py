@@ -1,19 +1,22 @@
 """The simulator on Zenoh: the same keys and ROS 2 CDR messages as a car behind zenoh-bridge-ros2dds.
 
-Lockstep (docs/architecture.md): at each tick time t the node publishes the sensor samples that
-fell due up to t, then ``clock`` = t, then waits for the drive command stamped t, applies it and
-steps physics to t + tick. Zenoh keeps one session's puts in order, so the service's tick at t has
-seen every sample published before the clock: a run is a function of the seed. If no drive stamped
-t arrives within ``drive_timeout_s`` of wall time the tick counts as missed and the car keeps its
-last command (as the car's mux would) until that is ``command_timeout_s`` old in sim time; then it
-stops. A safety-mux command (``vesc/low_level/input/safety``) overrides drive while it is fresh.
+Lockstep (docs/architecture.md): before ``clock`` = t_k goes out, the node puts every sensor sample
+due by tick k; the service's tick at t_k sees exactly the samples that came before that clock
+(``racetree.bus.SensorInbox``), so where the node puts a sample decides which tick first sees it,
+and a run is a function of the seed. A sample is due at the first tick at or after its stamp; a
+camera frame at the first tick at or after capture + ``CameraParams.latency_s``, as a real camera
+delivers late. The service answers each clock with one drive command stamped t_k. If none comes
+within ``drive_timeout_s`` of wall time (or ``peer_alive`` says the service is gone) the tick counts as missed and the car keeps its last command
+(as the car's mux would) until that is ``command_timeout_s`` old in sim time; then it stops. A
+safety-mux command (``vesc/low_level/input/safety``) overrides drive while it is fresh.
 
-Because the car's actuation latency (40 ms) is two ticks (20 ms), the command for tick t cannot
-act before t + 2 ticks: the node steps physics and renders the sensors up to there while it waits
-for that command (``overlap``, ``lookahead`` ticks), holding back their puts and their scoring
-until the drive stamped t is in. Camera frames render (and encode) on a worker thread beside the
-physics and the wait. So the simulator and the service work in parallel on two cores and the run
-is bit-for-bit the one strict ordering gives (tests/test_sim_node.py checks it).
+The command for tick k reaches the wheels after the car's actuation latency (40 ms = 2 ticks), so
+nothing up to t_{k+2} depends on it: the node runs physics, and puts samples and clocks, up to
+``lookahead`` ticks ahead of the drive it waits for. The service so always has the next clocks in
+hand, the round trip is off the critical path, and the run is bit-for-bit the one strict ordering
+gives (tests/test_sim_node.py checks it); only the scoring waits for each drive. Camera frames
+render and encode on a worker thread beside the physics; a put that has to wait for one (a frame
+still encoding, or anything behind it) goes out in order from a sender thread.
 
 The node's session is the router (mode router, listening on 127.0.0.1, no multicast scouting), so
 the service connects to it and nothing else is needed on the machine.
@@ -28,6 +31,7 @@ import socket
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -86,12 +90,16 @@ class NodeStats:
 
 class SimNode:
     def __init__(self, sim: Simulation, session: zenoh.Session, tick_s: float = 0.02, key_style: str = "ros2dds",
-                 drive_timeout_s: float = 2.0, command_timeout_s: float = 0.25, safety_fresh_s: float = 0.25,
-                 realtime: bool = False, topics: dict | None = None, overlap: bool | None = None):
+                 drive_timeout_s: float = 30.0, command_timeout_s: float = 0.25, safety_fresh_s: float = 0.25,
+                 realtime: bool = False, topics: dict | None = None, overlap: bool | None = None,
+                 peer_alive: Callable[[], bool] | None = None):
         self.sim = sim
         self.session = session
         self.tick_s = tick_s
+        # Generous: a slow answer (numba compiling on a cold cache, a loaded machine) must not
+        # change the run; a service that is gone ends the wait at once through ``peer_alive``.
         self.drive_timeout_s = drive_timeout_s
+        self.peer_alive = peer_alive
         self.command_timeout_s = command_timeout_s
         self.safety_fresh_s = safety_fresh_s
         self.realtime = realtime
@@ -99,13 +107,17 @@ class SimNode:
         if overlap and not latency_covers_tick:
             raise ValueError(f"overlap needs the actuation latency ({sim.cfg.car.latency_s} s) >= the tick ({tick_s} s)")
         self.overlap = latency_covers_tick if overlap is None else overlap
-        # How many ticks of physics may run ahead of the drive command the node waits for: the
-        # command for tick t acts at t + latency, so steps before t + k * tick (k * tick <= latency)
-        # do not depend on it. Two ticks with the defaults: the camera frames (3 in 5 ticks) then
-        # spread over the ticks instead of all landing in the wait of the tick they fall in.
+        # How many clocks may go out ahead of the drive command the node waits for: the command
+        # for tick n acts at t_n + latency, so physics (and the samples) up to t_n + k * tick,
+        # k * tick <= latency, do not depend on it. Two with the defaults: while the service
+        # answers clock n, clocks n + 1 and n + 2 are already on their way, and the round trip
+        # is off the critical path.
         self.lookahead = int(math.floor(sim.cfg.car.latency_s / tick_s + 1e-9)) if self.overlap else 0
-        self._chunks: deque[list] = deque()  # payloads of the ticks computed ahead, oldest first
-        self._computed = 0  # ticks of physics stepped so far
+        self._clocks = 0  # clocks published so far (ticks 0 .. _clocks - 1)
+        self._queued_puts: deque[Future] = deque()  # puts queued on the sender, oldest first
+        # Samples waiting for their delivery tick (camera frames: capture + latency), by tick.
+        self._due: dict[int, list[tuple[Sample, Future | None]]] = {}
+        self._camera_latency = sim.cfg.camera.latency_s
         self.stats = NodeStats()
         self.topics = dict(TOPICS, **(topics or {}))
         style = make_style(key_style)
@@ -117,7 +129,7 @@ class SimNode:
                       for ch, (topic, codec) in self.topics.items() if ch not in ("drive", "safety")}
         self._cond = threading.Condition()
         self._drives: dict[int, Drive] = {}  # stamp in ns -> command, for ticks not yet consumed
-        self._safety: tuple[float, Drive] | None = None  # (sim time stamped, command)
+        self._safety: list[Drive] = []  # safety commands by stamp, the newest last
         self._subs = [
             style.subscriber(session, self.topics["drive"][0], DRIVE.typename, self._on_drive),
             style.subscriber(session, self.topics["safety"][0], DRIVE.typename, self._on_safety),
@@ -126,6 +138,9 @@ class SimNode:
         # LiDAR and the wait for the drive; the frames' order and random draws do not change.
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-camera")
         sim.render_on(self._worker)
+        # Puts that must wait (for a frame still encoding, or behind one) go out in order from
+        # here, so they never queue behind the camera's next render.
+        self._sender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-sender")
         self._last_cmd: tuple[float, float, float] = (-1e9, 0.0, 0.0)  # (sim time, speed, steer)
         self._t = 0.0
         self._started = False
@@ -158,89 +173,113 @@ class SimNode:
             return
         with self._cond:
             self.stats.safety += 1
-            # Freshness by the command's own stamp (the service's clock time), not by when it
-            # arrived, so a run does not depend on whether it came just before or after a tick.
-            self._safety = (min(d.stamp, self._t), d)
+            # Kept by the command's own stamp (the service's tick time), not by when it came:
+            # the tick it belongs to uses it, however far ahead the service has answered.
+            if d.stamp >= self._t - self.safety_fresh_s:
+                self._safety.append(d)
+                self._safety.sort(key=lambda c: c.stamp)
 
     # --- the loop ----------------------------------------------------------------------------------
     @property
     def t(self) -> float:
+        """Simulated time up to which drive commands are applied and the run is scored."""
         return self._t
 
-    def _encode(self, samples: list[Sample]) -> list[tuple[str, zenoh.ZBytes | Future]]:
-        # A frame still rendering on the worker is encoded there too, right after it (one worker,
-        # first in first out), so the main thread never waits for it before the drive comes.
-        # Payloads are wrapped in ZBytes here, ahead: put(ZBytes) of a 760 kB frame takes 0.09 ms,
-        # put(bytes) 0.23 ms, and the puts are what the service waits for.
-        return [(smp.channel, self._worker.submit(self._encode_one, smp) if smp.pending else
-                 self._encode_one(smp)) for smp in samples]
-
-    def _encode_one(self, smp: Sample) -> zenoh.ZBytes:
-        return zenoh.ZBytes(self._codecs[smp.channel].encode(smp.value))
-
-    def _publish(self, payloads: list[tuple[str, zenoh.ZBytes | Future]]) -> None:
-        published = self.stats.published
-        for channel, payload in payloads:
-            self._pubs[channel].put(payload.result() if isinstance(payload, Future) else payload)
-            published[channel] = published.get(channel, 0) + 1
-
     def tick(self) -> None:
-        """One lockstep tick: sensors due, clock t, drive stamped t, physics to t + tick."""
+        """One lockstep tick n: the clocks up to n + lookahead are out, take the drive stamped t_n,
+        and score up to t_n + tick."""
         if not self._started:
             self._started = True
             self._wall0 = time.perf_counter()
-            self._publish(self._encode(self.sim.start()))
-        t = self._t
-        if self.realtime:
-            delay = self._wall0 + t - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-        self._pubs["clock"].put(CLOCK.encode(t))
-        self.stats.published["clock"] = self.stats.published.get("clock", 0) + 1
+            self._fill(self.lookahead)
         n = self.stats.ticks
-        t_next = round((n + 1) * self.tick_s, 9)
-        # The command for tick t reaches the wheels only after the actuation latency, so physics
-        # and sensors up to t + lookahead * tick cannot depend on it: compute them, and their CDR
-        # payloads, while the service computes its answer. The run is the same as in strict order;
-        # only the puts (and the scoring) wait for the drive stamped t.
-        while self._computed < n + self.lookahead:
-            self._compute_chunk()
+        t = self._t
         want = round(t * 1e9)
         deadline = time.perf_counter() + self.drive_timeout_s
         with self._cond:
             while not any(abs(k - want) <= 1 for k in self._drives):
                 remaining = deadline - time.perf_counter()
-                if remaining <= 0:
+                if remaining <= 0 or (self.peer_alive is not None and not self.peer_alive()):
                     break
-                self._cond.wait(remaining)
+                self._cond.wait(min(remaining, 0.5))
             match = next((k for k in self._drives if abs(k - want) <= 1), None)
             drive = self._drives.pop(match) if match is not None else None
             self._drives = {k: v for k, v in self._drives.items() if k > want}
-            safety = self._safety
+            # The service sends a tick's safety command before its drive, so it is here too.
+            safety = next((c for c in reversed(self._safety) if c.stamp <= t + 1e-9), None)
+            del self._safety[:max(0, sum(1 for c in self._safety if c.stamp < t - self.safety_fresh_s))]
         if drive is None:
             self.stats.missed_ticks += 1
         else:
             self._last_cmd = (t, drive.speed, drive.steering_angle)
-        if safety is not None and t - safety[0] <= self.safety_fresh_s:
-            speed, steer = safety[1].speed, safety[1].steering_angle
+        if safety is not None and t - safety.stamp <= self.safety_fresh_s:
+            speed, steer = safety.speed, safety.steering_angle
         elif t - self._last_cmd[0] <= self.command_timeout_s:
             speed, steer = self._last_cmd[1], self._last_cmd[2]
         else:
             speed, steer = 0.0, self._last_cmd[2]
         self.sim.command(speed, steer, at=t)
         self.stats.ticks += 1
-        if self._computed < n + 1:
-            self._compute_chunk()
-        payloads = self._chunks.popleft()
+        # The drive for tick n was the last input physics up to t_{n+1+lookahead} needed.
+        self._fill(n + 1 + self.lookahead)
+        t_next = round((n + 1) * self.tick_s, 9)
         self.sim.commit(t_next)
         with self._cond:
             self._t = t_next
-        self._publish(payloads)
 
-    def _compute_chunk(self) -> None:
-        self._computed += 1
-        t_end = round(self._computed * self.tick_s, 9)
-        self._chunks.append(self._encode(self.sim.advance(t_end, hold=True)))
+    def _fill(self, last: int) -> None:
+        """Step physics to tick ``last``; before each tick's clock, put the samples due by then."""
+        while self._clocks <= last:
+            k = self._clocks
+            t_k = round(k * self.tick_s, 9)
+            for smp in self.sim.advance(t_k, hold=True) if k > 0 else self.sim.start():
+                self._schedule(smp, k)
+            if self.realtime:
+                delay = self._wall0 + t_k - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            for smp, encoded in self._due.pop(k, ()):
+                self._publish(smp, encoded)
+            self._put("clock", zenoh.ZBytes(CLOCK.encode(t_k)))
+            self._clocks += 1
+
+    def _schedule(self, smp: Sample, k: int) -> None:
+        """Queue a sample of tick k for the clock it must precede: its own, or for a camera frame
+        the first at or after capture + latency. A frame is encoded on the worker right after it
+        renders; its put waits for its slot, so the tick that first sees it never depends on how
+        fast the worker was."""
+        due = k
+        if smp.channel == "image":
+            due = max(k, math.ceil(round((smp.stamp + self._camera_latency) / self.tick_s, 6)))
+        encoded = self._worker.submit(self._encode, smp) if smp.pending else None
+        self._due.setdefault(due, []).append((smp, encoded))
+
+    def _publish(self, smp: Sample, encoded: Future | None) -> None:
+        self._put(smp.channel, encoded if encoded is not None else self._encode(smp))
+
+    def _put(self, channel: str, payload: zenoh.ZBytes | Future) -> None:
+        """Put now, or, while a frame is still encoding or puts wait for one, in order after them:
+        every put keeps its place in the stream."""
+        published = self.stats.published
+        published[channel] = published.get(channel, 0) + 1
+        self._reap()
+        if isinstance(payload, Future) and payload.done() and not self._queued_puts:
+            payload = payload.result()
+        if self._queued_puts or isinstance(payload, Future):
+            pub = self._pubs[channel]
+            self._queued_puts.append(self._sender.submit(
+                lambda: pub.put(payload.result() if isinstance(payload, Future) else payload)))
+        else:
+            self._pubs[channel].put(payload)
+
+    def _encode(self, smp: Sample) -> zenoh.ZBytes:
+        # Wrapped in ZBytes: put(ZBytes) of a 760 kB frame takes 0.09 ms, put(bytes) 0.23 ms.
+        return zenoh.ZBytes(self._codecs[smp.channel].encode(smp.value))
+
+    def _reap(self) -> None:
+        """Forget the finished queued puts; one that failed raises here, on the main thread."""
+        while self._queued_puts and self._queued_puts[0].done():
+            self._queued_puts.popleft().result()
 
     def wall_elapsed(self) -> float:
         return 0.0 if self._wall0 is None else time.perf_counter() - self._wall0
@@ -248,6 +287,7 @@ class SimNode:
     def close(self) -> None:
         self.sim.render_on(None)
         self._worker.shutdown(wait=True, cancel_futures=True)
+        self._sender.shutdown(wait=True, cancel_futures=True)
         for entity in [*self._subs, *self._pubs.values()]:
             with contextlib.suppress(Exception):  # closing anyway; the session may be gone
                 entity.undeclare()

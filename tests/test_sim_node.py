@@ -39,9 +39,11 @@ class Driver:
             self.subs.append(self.session.declare_subscriber(key, zenoh.handlers.Callback(
                 lambda s, c=codec, n=name: self._record(n, c.decode(s.payload.to_bytes()).stamp), indirect=False)))
 
-        self.pose = None
+        # Samples can come ahead of the clock that covers them; like the service, use at tick t
+        # only what is stamped up to t.
+        self.poses = []
         self.subs.append(self.session.declare_subscriber("pf/pose/odom", zenoh.handlers.Callback(
-            lambda s: setattr(self, "pose", ODOMETRY.decode(s.payload.to_bytes())), indirect=False)))
+            lambda s: self.poses.append(ODOMETRY.decode(s.payload.to_bytes())), indirect=False)))
 
     def _record(self, name, stamp):
         with self.lock:
@@ -54,7 +56,8 @@ class Driver:
             self.safety.put(DRIVE.encode(Drive(t, 0.0, 0.0)))
         if self.answer(t):
             # Steering from the latest pose, so the run depends on which samples came before t.
-            steer = 0.0 if self.pose is None else 0.3 * math.sin(3.0 * self.pose.x)
+            pose = next((p for p in reversed(self.poses) if p.stamp <= t + 1e-9), None)
+            steer = 0.0 if pose is None else 0.3 * math.sin(3.0 * pose.x)
             self.drive.put(DRIVE.encode(Drive(t, self.speed, steer)))
 
     def close(self):
@@ -99,16 +102,24 @@ def test_lockstep_with_a_client(setup):
     assert 1.4 < sim.car.state.x - 1.5 < 1.9
     seen = driver.seen
     counts = {k: sum(1 for n, _ in seen if n == k) for k in ("clock", "scan", "image", "odom", "pose")}
-    assert counts["clock"] == 100
-    assert counts["scan"] == counts["pose"] == 81  # 40 Hz over [0, 2]
-    assert counts["image"] == 61 and counts["odom"] == 101
-    # Every sample stamped <= t arrived before clock t (the tick sees them all).
-    last_clock = -1.0
+    # Drives 0..99 applied, clocks 0..102 out: the next tick's, and two more ahead of the drive it
+    # waits for (the 40 ms actuation latency). So every sensor's samples over [0, 2.04] s, but
+    # camera frames only up to 2.02 s: they arrive 20 ms after capture.
+    assert node.lookahead == 2 and sim.t == pytest.approx(2.04)
+    assert counts["clock"] == 103
+    assert counts["scan"] == counts["pose"] == 82  # 40 Hz
+    assert counts["odom"] == 103  # 50 Hz
+    assert counts["image"] == 61  # 30 Hz
+    # Each sample arrives between the clock before its delivery tick and that tick's clock: its
+    # own tick (the first at or after its stamp), or for a frame the first at or after stamp +
+    # 20 ms. That position alone decides which tick first sees it.
+    clocks = 0
     for name, stamp in seen:
         if name == "clock":
-            last_clock = stamp
-        else:
-            assert stamp > last_clock - 1e-9, (name, stamp, last_clock)
+            clocks += 1
+            continue
+        delay = 0.02 if name == "image" else 0.0
+        assert clocks == math.ceil(round((stamp + delay) / 0.02, 6)), (name, stamp, clocks)
 
 
 def test_missed_ticks_are_counted_and_the_car_stops(setup):
@@ -121,6 +132,17 @@ def test_missed_ticks_are_counted_and_the_car_stops(setup):
     driver.close()
     assert 50 <= node.stats.missed_ticks <= 51  # the very first answer may be slow to route
     assert sim.car.state.speed == 0.0  # the command expired 0.25 s after the last answer
+
+
+def test_a_gone_service_ends_the_wait_at_once(setup):
+    """The default wait for an answer is long (a slow tick must not change a run), but not when
+    the service is known to be gone."""
+    port, make = setup
+    sim, node = make(peer_alive=lambda: False)
+    assert node.drive_timeout_s >= 10
+    t0 = time.perf_counter()
+    node.tick()
+    assert time.perf_counter() - t0 < 1.0 and node.stats.missed_ticks == 1
 
 
 def test_corrupt_drive_is_dropped_and_counted(setup):
@@ -152,9 +174,10 @@ def test_safety_wins_while_fresh(setup):
 
 
 def test_overlapped_stepping_is_the_strictly_ordered_run(setup):
-    """Physics up to t + 2 ticks runs while the service computes tick t's answer; the actuation
-    latency (40 ms = 2 ticks of 20 ms) makes that exact: same path as waiting first. The scoring
-    (what the report sees) stops at the tick published last."""
+    """Clocks (and physics) up to t + 2 ticks go out while the service computes tick t's answer;
+    the actuation latency (40 ms = 2 ticks of 20 ms) makes that exact: same path, and the same
+    samples up to each tick, as waiting for each answer first. The scoring (what the report sees)
+    stops at the tick whose drive came last."""
     port, make = setup
     finals = []
     for overlap in (True, False):
@@ -165,11 +188,19 @@ def test_overlapped_stepping_is_the_strictly_ordered_run(setup):
         _wait_connected(driver)
         for _ in range(60):
             node.tick()
+        time.sleep(0.1)
         driver.close()
         assert node.stats.missed_ticks == 0
         assert sim.scored_t == node.t
-        assert sim.t == pytest.approx(node.t + (0.02 if overlap else 0.0))
+        assert sim.t == pytest.approx(node.t + (0.04 if overlap else 0.0))
         s = sim.scored_state
-        finals.append((s.x, s.y, s.yaw, s.speed, s.steer, list(sim.scorer.path), dict(node.stats.published)))
+        # Which tick first saw each sample (clocks before it), for all delivered in both runs.
+        positions, clocks = [], 0
+        for name, stamp in driver.seen:
+            clocks += name == "clock"
+            if stamp <= node.t - 0.02 + 1e-9:
+                positions.append((name, stamp, clocks))
+        upto = sorted(positions)
+        finals.append((s.x, s.y, s.yaw, s.speed, s.steer, list(sim.scorer.path), upto))
     assert finals[0] == finals[1]
     assert finals[0][4] != 0.0  # the pose-dependent steering did act
