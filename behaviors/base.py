@@ -20,6 +20,7 @@ from types import SimpleNamespace
 from typing import Any, ClassVar
 
 import py_trees
+from py_trees.blackboard import Blackboard
 from py_trees.common import Access
 
 from behaviors.proposals import Proposal
@@ -117,6 +118,13 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
 
     ``self.p`` holds the parameters (defaults applied); ``self.bb`` is the blackboard client with
     every declared key registered under its short name (``self.bb.scan``), remapped as the tree says.
+
+    :meth:`read` is on every tick's path (a city tick reads ~28 keys), and a py_trees client read
+    resolves the key's names and checks access each time. The client still holds the registration
+    (py_trees' key metadata, access declarations, displays), but a declared key's storage name is
+    resolved once, here, and read straight from the blackboard's storage: the same value, without
+    the per-read name resolution. :meth:`write` does the same for the keys declared writable. While
+    py_trees' activity stream is on, both go through the client so they are logged.
     """
 
     PARAMS: ClassVar[dict[str, Param]] = {}
@@ -129,6 +137,11 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         self.bb = self.attach_blackboard_client(name=name)
         for short, key in self.KEYS.items():
             self.bb.register_key(key=short, access=key.access, remap_to=remap.get(key.default, key.default))
+        remappings = self.bb.remappings  # the client's own record: absolute short name -> storage key
+        self._storage_key = {short: remappings[Blackboard.absolute_name(self.bb.namespace, short)]
+                             for short in self.KEYS}
+        self._writable_key = {short: name for short, name in self._storage_key.items()
+                              if self.KEYS[short].access in (Access.WRITE, Access.EXCLUSIVE_WRITE)}
         self.clock = None
         self.arbiter = None
         self.events = None
@@ -163,7 +176,19 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
 
     def read(self, short: str, default: Any = None) -> Any:
         """A key's value, or ``default`` while nothing has written it yet."""
-        return self.bb.get(short) if self.bb.exists(short) else default
+        key = self._storage_key.get(short)
+        if key is None or Blackboard.activity_stream is not None:  # undeclared (the client raises), or logged
+            return self.bb.get(short) if self.bb.exists(short) else default
+        # Blackboard.storage is looked up on each read: Blackboard.clear() empties it, a test may swap it
+        return Blackboard.storage.get(key, default)
+
+    def write(self, short: str, value: Any) -> None:
+        """Set a key declared writable (``self.bb.<short> = value``, without the per-write name resolution)."""
+        key = self._writable_key.get(short)
+        if key is None or Blackboard.activity_stream is not None:  # not writable (the client raises), or logged
+            setattr(self.bb, short, value)
+        else:
+            Blackboard.storage[key] = value
 
     def propose(self, speed: float, steering_angle: float, priority: int, reason: str) -> None:
         self.arbiter.propose(Proposal(float(speed), float(steering_angle), int(priority), reason, self.name))

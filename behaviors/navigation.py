@@ -31,7 +31,14 @@ from skills.maps import MapError, load_centerline, load_map
 from skills.planning import Planner, PlanningError
 from skills.pure_pursuit import PurePursuit
 from skills.three_part import three_part_path
-from skills.trajectory import arc_lengths, clean_polyline, nearest_point, slice_by_arc
+from skills.trajectory import (
+    arc_lengths,
+    clean_polyline,
+    heading_range,
+    is_degenerate,
+    nearest_point,
+    slice_by_arc,
+)
 
 LANE_OFFSET = 0.3175  # m right of the centerline, the original team's city lane (1/2 ft + tape)
 CORNER_BEHIND = 1.0  # m of path behind the car that still counts as "in the corner" (hold the corner speed)
@@ -78,30 +85,32 @@ class SelectGoal(RaceBehaviour):
             old = self.known_goals
             keep = 0 < len(old) <= len(goals) and [tuple(g) for g in goals[: len(old)]] == [tuple(g) for g in old]
             leg = min(leg, len(old)) if keep else 0
-            self.bb.leg_version = version
+            self.write("leg_version", version)
         self.known_goals = goals
-        self.bb.leg = leg
+        self.write("leg", leg)
         if not goals:
-            self.bb.goal = None
-            self.bb.state = self.feedback_message = "no goals"
+            self.write("goal", None)
+            self.feedback_message = "no goals"
+            self.write("state", self.feedback_message)
             return Status.FAILURE
         if leg >= len(goals):
-            self.bb.goal = None
-            self.bb.state = self.feedback_message = f"mission complete ({len(goals)} goals)"
+            self.write("goal", None)
+            self.feedback_message = f"mission complete ({len(goals)} goals)"
+            self.write("state", self.feedback_message)
             if self.completed_version != version:
                 self.completed_version = version
                 self.emit("mission_complete", goals=len(goals), version=version)
             return Status.FAILURE
         goal = (float(goals[leg][0]), float(goals[leg][1]))
-        self.bb.goal = goal
-        self.bb.state = f"leg {leg + 1}/{len(goals)}"
+        self.write("goal", goal)
+        self.write("state", f"leg {leg + 1}/{len(goals)}")
         self.feedback_message = f"leg {leg + 1}/{len(goals)} to {_fmt(goal)}"
         return Status.SUCCESS
 
 
 def _degenerate(pts: np.ndarray) -> bool:
     """Fewer than two distinct points (a slice of zero length)."""
-    return not bool((np.abs(np.diff(pts, axis=0)) > 1e-9).any())
+    return is_degenerate(pts, 1e-9)
 
 
 @register
@@ -160,7 +169,7 @@ class PlanPath(RaceBehaviour):
         self.failed_at = -math.inf
         self.failure = ""
         self.plans = 0
-        self.bb.path = None
+        self.write("path", None)
 
     def _free(self, xy) -> bool:
         m = self.planner.map
@@ -206,7 +215,7 @@ class PlanPath(RaceBehaviour):
             return Status.SUCCESS
         now = self.now()
         if token == self.failed_for and now - self.failed_at < self.p.retry_s:
-            self.bb.state = f"no route to {_fmt(goal)}"
+            self.write("state", f"no route to {_fmt(goal)}")
             self.feedback_message = self.failure
             return Status.FAILURE
         pose = self.read("pose")
@@ -216,17 +225,17 @@ class PlanPath(RaceBehaviour):
         try:
             route = self.route((pose.x, pose.y), pose.yaw, goal)
         except (PlanningError, ValueError) as exc:
-            self.bb.path = None
+            self.write("path", None)
             self.planned_for = None
             self.failed_for, self.failed_at = token, now
             self.failure = f"no route from {_fmt((pose.x, pose.y))} to {_fmt(goal)}: {exc}"
-            self.bb.state = f"no route to {_fmt(goal)}"
+            self.write("state", f"no route to {_fmt(goal)}")
             self.feedback_message = self.failure
             self.emit("no_path", goal=list(goal), start=[pose.x, pose.y], reason=str(exc))
             return Status.FAILURE
         self.plans += 1
         self.length = float(arc_lengths(route)[-1])
-        self.bb.path = route
+        self.write("path", route)
         self.planned_for, self.failed_for = token, None
         self.feedback_message = f"route {self.length:.1f} m to {_fmt(goal)}"
         self.emit("path_planned", goal=list(goal), length_m=round(self.length, 2), vertices=len(route))
@@ -293,6 +302,12 @@ class FollowPath(RaceBehaviour):
         self.cum = None
         self.progress = 0.0
         self.speed_cmd = 0.0
+        # Load (or compile) the numba kernels now, not in the first tick: a lockstep simulator waits
+        # for that tick's drive command only so long.
+        warm = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 1.0]])
+        self.pursuit.step(slice_by_arc(warm, 0.5, 2.0, arc_lengths(warm)), 0.0, 0.1, 0.0)
+        heading_range(warm)
+        _degenerate(warm)
 
     def _track(self, path: np.ndarray, x: float, y: float) -> float:
         """Arc position of the car on ``path``, searched near the last one."""
@@ -311,12 +326,7 @@ class FollowPath(RaceBehaviour):
     def _turn_near(self, s: float, reach: float) -> float:
         """The largest heading change (rad) on the path from ``CORNER_BEHIND`` before ``s`` to ``reach`` after."""
         ahead = slice_by_arc(self.path, max(0.0, s - CORNER_BEHIND), min(self.cum[-1], s + reach), self.cum)
-        d = np.diff(ahead, axis=0)
-        d = d[np.hypot(d[:, 0], d[:, 1]) > 1e-6]
-        if len(d) < 2:
-            return 0.0
-        h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-        return float(np.ptp(h))
+        return heading_range(ahead, 1e-6)
 
     def speed_for(self, s: float, remaining: float) -> float:
         p = self.p
@@ -340,7 +350,7 @@ class FollowPath(RaceBehaviour):
         remaining = float(self.cum[-1]) - s
         to_end = float(np.hypot(path[-1][0] - pose.x, path[-1][1] - pose.y))
         if to_end <= self.p.goal_tolerance and remaining <= self.p.goal_tolerance:
-            self.bb.reached = (self.read("leg_version"), self.read("leg", 0))
+            self.write("reached", (self.read("leg_version"), self.read("leg", 0)))
             self.feedback_message = f"goal reached ({to_end:.2f} m)"
             return Status.SUCCESS
         window = slice_by_arc(path, max(0.0, s - 0.5), min(float(self.cum[-1]), s + self.p.max_lookahead + 2.0),
@@ -381,7 +391,7 @@ class MarkGoalDone(RaceBehaviour):
             self.feedback_message = "goals changed before the leg was done"
             return Status.FAILURE
         goal = self.read("goal")
-        self.bb.leg = leg + 1
+        self.write("leg", leg + 1)
         total = len(self.read("goals") or [])
         self.feedback_message = f"goal {leg + 1}/{total} done"
         self.emit("goal_reached", leg=leg + 1, legs=total, goal=None if goal is None else list(goal))

@@ -9,7 +9,7 @@ from py_trees.common import Status
 
 from behaviors.base import Key, Param, RaceBehaviour
 from behaviors.registry import register
-from skills.safety import corridor_returns, stopping_distance
+from skills.safety import BeamDirections, corridor_returns, stopping_distance
 
 
 @register
@@ -44,10 +44,17 @@ class ObstacleAhead(RaceBehaviour):
         "odom": Key("/sensors/odom"),
     }
 
+    def setup(self, **kwargs) -> None:
+        super().setup(**kwargs)
+        # Load (or compile) the corridor kernel now, not in the first tick (a lockstep simulator
+        # waits for that tick's drive command only so long).
+        corridor_returns(np.ones(3), np.zeros(3), 0.1, 0.0, 0.0, BeamDirections().of(np.zeros(3)))
+
     def initialise(self) -> None:
         if not hasattr(self, "blocked_until"):
             self.blocked_until = -math.inf
             self.held_reach = 0.0
+            self.directions = BeamDirections()  # the LiDAR's beam cos/sin, kept between scans
 
     def update(self) -> Status:
         now = self.now()
@@ -62,7 +69,9 @@ class ObstacleAhead(RaceBehaviour):
         # While triggered, keep the reach the trigger had: braking shrinks the stopping distance, and
         # a corridor that shrank with it would release the car towards the obstacle in small creeps.
         reach = max(reach, self.held_reach) if now < self.blocked_until else reach
-        x = corridor_returns(scan.ranges, scan.angles, self.p.half_width, scan.range_min, self.p.lidar_x)
+        angles = scan.angles
+        x = corridor_returns(scan.ranges, angles, self.p.half_width, scan.range_min, self.p.lidar_x,
+                             self.directions.of(angles))
         hits = int(np.count_nonzero(x <= reach))
         if hits >= self.p.min_points:
             if now >= self.blocked_until:

@@ -3,6 +3,10 @@
 The goal point is where the lookahead circle around the car first crosses the path *ahead of the
 car's nearest point*, so a path that loops back near the car is never short-cut. A lookahead that
 grows with speed keeps fast driving stable; the 0.9 m default is what the original team used.
+
+The controller runs every tick on a short stretch of path, so the crossing search is one numba loop
+rather than a dozen numpy calls; it does numpy's operations in numpy's order, so the command is bit
+for bit what the array formulation gave (tests/test_pure_pursuit.py keeps it to check that).
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from skills.trajectory import clean_polyline, nearest_point, orient_for_heading
 
@@ -24,22 +29,42 @@ class PursuitCommand:
     segment: int  # index of the path segment nearest to the car
 
 
-def _circle_hits(a: np.ndarray, b: np.ndarray, c: np.ndarray, r: float) -> np.ndarray:
-    """Parameters t in [0, 1] where the segments a->b cross the circle (c, r); nan when none.
-
-    Returns an (N, 2) array: the entering and leaving crossing of each segment.
-    """
-    d = b - a
-    f = a - c
-    qa = np.einsum("ij,ij->i", d, d)
-    qb = 2 * np.einsum("ij,ij->i", f, d)
-    qc = np.einsum("ij,ij->i", f, f) - r * r
+@njit(cache=True, nogil=True)
+def _crossing(a0: float, a1: float, b0: float, b1: float, c0: float, c1: float, r: float,
+              t_min: float) -> float:
+    """The further parameter t in [max(0, t_min), 1] where segment a->b crosses the circle (c, r),
+    else NaN. The quadratic |a + t (b - a) - c|^2 = r^2 is solved with the operations, in the order,
+    of the array formulation this replaced (tests/test_pure_pursuit.py keeps it as the reference)."""
+    d0, d1 = b0 - a0, b1 - a1
+    f0, f1 = a0 - c0, a1 - c1
+    qa = d0 * d0 + d1 * d1
+    qb = 2 * (f0 * d0 + f1 * d1)
+    qc = (f0 * f0 + f1 * f1) - r * r
     disc = qb * qb - 4 * qa * qc
-    root = np.sqrt(np.maximum(disc, 0.0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.column_stack([(-qb - root) / (2 * qa), (-qb + root) / (2 * qa)])
-    t[(disc < 0)[:, None].repeat(2, axis=1) | (t < 0) | (t > 1) | ~np.isfinite(t)] = np.nan
-    return t
+    root = math.sqrt(disc if (disc >= 0.0 or math.isnan(disc)) else 0.0)
+    best = math.nan
+    if disc < 0:
+        return best
+    den = 2 * qa
+    if den == 0.0:  # a zero-length segment: numpy's t is inf or NaN, never a crossing
+        return best
+    for t in ((-qb - root) / den, (-qb + root) / den):
+        if t < 0 or t > 1 or not math.isfinite(t) or t < t_min:
+            continue
+        best = t if math.isnan(best) or t > best else best
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _lookahead_target(pts: np.ndarray, i: int, t_min: float, x: float, y: float, r: float) -> tuple[float, float]:
+    """Where the circle (x, y, r) first leaves the path ahead of segment i at t_min; the path's end
+    when it does not cross it."""
+    for k in range(i, pts.shape[0] - 1):
+        t = _crossing(pts[k, 0], pts[k, 1], pts[k + 1, 0], pts[k + 1, 1], x, y, r, t_min if k == i else -1.0)
+        if not math.isnan(t):
+            return pts[k, 0] + t * (pts[k + 1, 0] - pts[k, 0]), pts[k, 1] + t * (pts[k + 1, 1] - pts[k, 1])
+    n = pts.shape[0] - 1
+    return pts[n, 0], pts[n, 1]
 
 
 class PurePursuit:
@@ -70,31 +95,23 @@ class PurePursuit:
         pts = clean_polyline(path)
         if self.bidirectional:
             pts, _ = orient_for_heading(pts, (x, y), yaw)
-        car = np.array([x, y], dtype=float)
-        near = nearest_point(pts, car)
+        x, y = float(x), float(y)  # scalar float64 arithmetic below: the same roundings as on arrays
+        near = nearest_point(pts, (x, y))
         i = near.segment
-        seg = pts[i + 1] - pts[i]
-        cross = seg[0] * (y - near.point[1]) - seg[1] * (x - near.point[0])
+        cross = (pts[i + 1, 0] - pts[i, 0]) * (y - near.point[1]) - (pts[i + 1, 1] - pts[i, 1]) * (x - near.point[0])
         cte = math.copysign(near.distance, cross) if near.distance > 0 else 0.0
-        goal_dist = float(np.hypot(*(pts[-1] - car)))
+        goal_dist = float(np.hypot(pts[-1, 0] - x, pts[-1, 1] - y))  # libm's hypot (math.hypot rounds differently)
         # near the end *and* on the last segment: a path passing close to its own end is not done
         goal_reached = goal_dist <= self.goal_tolerance and i == len(pts) - 2
         radius = self.lookahead_for(speed)
-        # first crossing ahead of the nearest point: on segment i only beyond its projection
-        hits = _circle_hits(pts[i:-1], pts[i + 1:], car, radius)
-        hits[0][hits[0] < near.t] = np.nan
-        ahead = np.where(np.isfinite(hits).any(axis=1))[0]
-        if len(ahead):
-            k = ahead[0]
-            t = np.nanmax(hits[k])  # the leaving crossing is the one further along
-            target = pts[i + k] + t * (pts[i + k + 1] - pts[i + k])
-        else:
-            target = pts[-1]  # inside the circle near the end, or too far off: head for the end
-        dx, dy = target - car
+        # first crossing ahead of the nearest point (on segment i only beyond its projection), the
+        # leaving one; none: inside the circle near the end, or too far off: head for the end
+        tx, ty = _lookahead_target(pts, i, near.t, x, y, float(radius))
+        dx, dy = tx - x, ty - y
         c, s = math.cos(yaw), math.sin(yaw)
         lx, ly = c * dx + s * dy, -s * dx + c * dy  # target in the car frame
         ld2 = lx * lx + ly * ly
         curvature = 2.0 * ly / ld2 if ld2 > 1e-12 else 0.0
         steering = math.atan(self.wheelbase * curvature)
         steering = max(-self.max_steering, min(self.max_steering, steering))
-        return PursuitCommand(steering, target, cte, bool(goal_reached), i)
+        return PursuitCommand(steering, np.array([tx, ty]), cte, bool(goal_reached), i)

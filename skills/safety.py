@@ -4,11 +4,19 @@ Pure geometry on one scan, so the check can run on every scan, be tested on hand
 reused by the simulator's scorer. The corridor is the car's width plus a margin, straight ahead;
 its length is at least a fixed look-ahead and at least the stopping distance at the current speed
 (latency plus braking) plus a margin.
+
+The beam directions of a LiDAR never change, and their cosines and sines over 1081 beams are most
+of a check's cost: :class:`BeamDirections` keeps them between scans. numpy's cos and sin give each
+element the same value whether computed over all beams or over the valid ones only (checked in
+tests/test_safety.py), so the corridor is bit for bit the same with or without them.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 
 def stopping_distance(speed: float, decel: float = 6.0, latency: float = 0.1) -> float:
@@ -17,20 +25,59 @@ def stopping_distance(speed: float, decel: float = 6.0, latency: float = 0.1) ->
     return v * latency + v * v / (2.0 * decel)
 
 
+class BeamDirections:
+    """cos and sin of a scan's beam angles, computed again only when the angles change."""
+
+    def __init__(self) -> None:
+        self._angles: np.ndarray | None = None
+        self._cos_sin: tuple[np.ndarray, np.ndarray] | None = None
+
+    def of(self, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = np.asarray(angles)
+        # compared by value with a private copy (a microsecond), so no caller's array can go stale here
+        if self._angles is None or a.dtype != self._angles.dtype or not np.array_equal(a, self._angles):
+            self._angles = a.copy()
+            self._cos_sin = (np.cos(a), np.sin(a))
+        return self._cos_sin
+
+
 def corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: float,
-                     range_min: float = 0.0, x_offset: float = 0.0) -> np.ndarray:
+                     range_min: float = 0.0, x_offset: float = 0.0,
+                     directions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Distances ahead (m, from the car's origin) of the returns with x > 0 and |y| <= half_width.
 
     ``x_offset`` is the LiDAR's position ahead of the car's origin. Returns below ``range_min`` and
     non-finite ones are not returns (a driver's way of saying "nothing"), so they are ignored
-    rather than treated as obstacles at 0 m.
+    rather than treated as obstacles at 0 m. ``directions``: cos and sin of ``angles``
+    (:class:`BeamDirections`), for a caller that checks every scan of one LiDAR.
     """
     r = np.asarray(ranges, dtype=np.float64)
-    valid = np.isfinite(r) & (r >= range_min)
-    r, a = r[valid], np.asarray(angles)[valid]
-    x = r * np.cos(a) + x_offset
-    y = r * np.sin(a)
-    return x[(x > 0.0) & (np.abs(y) <= half_width)]
+    if directions is None:
+        valid = np.isfinite(r) & (r >= range_min)
+        a = np.asarray(angles)[valid]
+        return _in_corridor(r[valid], np.cos(a), np.sin(a), float(half_width), -math.inf, float(x_offset))
+    cos_a, sin_a = directions
+    if cos_a.dtype != np.float64 or cos_a.shape != r.shape:  # float32 angles, or the wrong beams
+        return corridor_returns(ranges, angles, half_width, range_min, x_offset)
+    return _in_corridor(r, cos_a, sin_a, float(half_width), float(range_min), float(x_offset))
+
+
+@njit(cache=True, nogil=True)
+def _in_corridor(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, half_width: float, range_min: float,
+                 x_offset: float) -> np.ndarray:
+    """x of the finite returns at or beyond ``range_min`` with x > 0 and |y| <= half_width, in beam
+    order; x = r cos + x_offset and y = r sin, rounded as numpy rounds them (no fused multiply-add)."""
+    out = np.empty(r.shape[0])
+    n = 0
+    for i in range(r.shape[0]):
+        ri = r[i]
+        if not (math.isfinite(ri) and ri >= range_min):
+            continue
+        x = ri * cos_a[i] + x_offset
+        if x > 0.0 and abs(ri * sin_a[i]) <= half_width:
+            out[n] = x
+            n += 1
+    return out[:n].copy()
 
 
 def corridor_clearance(ranges: np.ndarray, angles: np.ndarray, half_width: float,

@@ -7,28 +7,73 @@ at the intersection of their lines closes both (a mitred offset). All the 2x2 li
 are solved at once with Cramer's rule. Where consecutive segments are parallel or nearly so
 (straight on, U-turn, or a corner so sharp that the mitre would shoot far out) the join is
 bevelled instead: both offset end points are kept.
+
+A path follower calls ``clean_polyline``, ``slice_by_arc`` and ``nearest_point`` several times a
+tick on short stretches, where numpy's per-call overhead is most of the cost. Their loops are numba
+kernels doing the very floating-point operations numpy did, in the same order (libm ``hypot``,
+correctly rounded ``sqrt``, no fused multiply-add, numpy's clip and interp rules), so every result
+is bit for bit what the numpy formulation gave; tests/test_trajectory.py checks that against it.
+Sums whose order numpy chooses (pairwise) stay numpy calls.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def _clean_kernel(pts: np.ndarray, eps: float) -> tuple[np.ndarray, bool]:
+    """The points whose step from their predecessor is longer than ``eps`` (the first always), and
+    whether every coordinate is finite."""
+    n = pts.shape[0]
+    for i in range(n):
+        if not (math.isfinite(pts[i, 0]) and math.isfinite(pts[i, 1])):
+            return pts[:0].copy(), False
+    keep = np.ones(n, dtype=np.bool_)
+    m = 1 if n else 0
+    for i in range(1, n):
+        keep[i] = math.hypot(pts[i, 0] - pts[i - 1, 0], pts[i, 1] - pts[i - 1, 1]) > eps
+        m += keep[i]
+    out = np.empty((m, 2))
+    k = 0
+    for i in range(n):
+        if keep[i]:
+            out[k, 0] = pts[i, 0]
+            out[k, 1] = pts[i, 1]
+            k += 1
+    return out, True
 
 
 def clean_polyline(points: np.ndarray, eps: float = 1e-9) -> np.ndarray:
     """(N, 2) float points without consecutive duplicates; needs 2 distinct points."""
     pts = np.asarray(points, dtype=float)
-    if pts.ndim != 2 or pts.shape[1] != 2 or not np.isfinite(pts).all():
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"a polyline must be a finite (N, 2) array, got shape {pts.shape}")
+    out, finite = _clean_kernel(pts, float(eps))
+    if not finite:
         raise ValueError(f"a polyline must be a finite (N, 2) array, got shape {pts.shape}")
     if len(pts) == 0:
         raise ValueError("a polyline needs at least 2 distinct points, got 0")
-    keep = np.ones(len(pts), dtype=bool)
-    keep[1:] = np.hypot(*np.diff(pts, axis=0).T) > eps
-    pts = pts[keep]
-    if len(pts) < 2:
+    if len(out) < 2:
         raise ValueError("a polyline needs at least 2 distinct points")
-    return pts
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _degenerate_kernel(pts: np.ndarray, eps: float) -> bool:
+    for i in range(1, pts.shape[0]):
+        if abs(pts[i, 0] - pts[i - 1, 0]) > eps or abs(pts[i, 1] - pts[i - 1, 1]) > eps:
+            return False
+    return True
+
+
+def is_degenerate(points: np.ndarray, eps: float = 1e-9) -> bool:
+    """No coordinate changes by more than ``eps`` between consecutive points (a slice of zero length)."""
+    return bool(_degenerate_kernel(np.asarray(points, dtype=float), float(eps)))
 
 
 def offset_polyline(points: np.ndarray, d: float, miter_limit: float = 4.0) -> np.ndarray:
@@ -81,20 +126,43 @@ class Nearest:
     arc_length: float  # from points[0] along the polyline
 
 
+@njit(cache=True, nogil=True)
+def _clip(x: float, lo: float, hi: float) -> float:
+    """numpy's clip for floats: NaN stays NaN, else max(x, lo) then min(., hi), first operand on ties."""
+    if math.isnan(x):
+        return x
+    x = x if x > lo else lo
+    return x if x < hi else hi
+
+
+@njit(cache=True, nogil=True)
+def _nearest_kernel(pts: np.ndarray, px: float, py: float) -> tuple[int, float, float, float, float, np.ndarray]:
+    """(segment, t, projection x, y, distance, segment lengths) of the point nearest to (px, py):
+    the first of equal distances, or the first NaN one, as numpy's argmin."""
+    n = pts.shape[0] - 1
+    lengths = np.empty(max(n, 0))
+    best, best_t, best_x, best_y, best_d = -1, 0.0, 0.0, 0.0, 0.0
+    for k in range(n):
+        ax, ay = pts[k, 0], pts[k, 1]
+        sx, sy = pts[k + 1, 0] - ax, pts[k + 1, 1] - ay
+        len2 = sx * sx + sy * sy
+        t = _clip(((px - ax) * sx + (py - ay) * sy) / (len2 if len2 > 0 else 1.0), 0.0, 1.0)
+        qx, qy = ax + t * sx, ay + t * sy
+        d = math.hypot(qx - px, qy - py)
+        lengths[k] = math.sqrt(len2)
+        if best < 0 or (not math.isnan(best_d) and (d < best_d or math.isnan(d))):
+            best, best_t, best_x, best_y, best_d = k, t, qx, qy, d
+    return best, best_t, best_x, best_y, best_d, lengths
+
+
 def nearest_point(points: np.ndarray, p) -> Nearest:
-    """The closest point of the polyline to ``p`` (projection onto every segment at once)."""
+    """The closest point of the polyline to ``p`` (projection onto every segment)."""
     pts = np.asarray(points, dtype=float)
-    p = np.asarray(p, dtype=float)
-    a = pts[:-1]
-    seg = pts[1:] - a
-    len2 = np.einsum("ij,ij->i", seg, seg)
-    t = np.clip(np.einsum("ij,ij->i", p - a, seg) / np.where(len2 > 0, len2, 1.0), 0.0, 1.0)
-    proj = a + t[:, None] * seg
-    dist = np.hypot(*(proj - p).T)
-    i = int(np.argmin(dist))
-    lengths = np.sqrt(len2)
-    arc = float(lengths[:i].sum() + t[i] * lengths[i])
-    return Nearest(i, float(t[i]), proj[i], float(dist[i]), arc)
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
+        raise ValueError(f"nearest_point needs an (N >= 2, 2) polyline, got shape {pts.shape}")
+    i, t, qx, qy, d, lengths = _nearest_kernel(pts, float(p[0]), float(p[1]))
+    arc = float(lengths[:i].sum() + t * lengths[i])  # numpy's (pairwise) sum, as before
+    return Nearest(i, t, np.array([qx, qy]), d, arc)
 
 
 def orient_for_heading(points: np.ndarray, p, heading: float) -> tuple[np.ndarray, bool]:
@@ -116,16 +184,126 @@ def arc_lengths(points: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
 
 
+@njit(cache=True, nogil=True)
+def _interp_at(s: float, cum: np.ndarray, pts: np.ndarray) -> tuple[float, float]:
+    """numpy.interp of both coordinates at ``s`` (cum non-decreasing): the segment j with
+    cum[j] <= s < cum[j + 1], slope * (s - cum[j]) + fp[j], and numpy's special cases."""
+    n = cum.shape[0]
+    if math.isnan(s):
+        return s, s
+    if s < cum[0]:
+        return pts[0, 0], pts[0, 1]
+    if s > cum[n - 1]:
+        return pts[n - 1, 0], pts[n - 1, 1]
+    lo, hi = 0, n  # last j with cum[j] <= s
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if s >= cum[mid]:
+            lo = mid + 1
+        else:
+            hi = mid
+    j = lo - 1
+    if j == n - 1 or cum[j] == s:
+        return pts[j, 0], pts[j, 1]
+    out = np.empty(2)
+    for c in range(2):
+        slope = (pts[j + 1, c] - pts[j, c]) / (cum[j + 1] - cum[j])
+        v = slope * (s - cum[j]) + pts[j, c]
+        if math.isnan(v):
+            v = slope * (s - cum[j + 1]) + pts[j + 1, c]
+            if math.isnan(v) and pts[j, c] == pts[j + 1, c]:
+                v = pts[j, c]
+        out[c] = v
+    return out[0], out[1]
+
+
+@njit(cache=True, nogil=True)
+def _slice_kernel(pts: np.ndarray, cum: np.ndarray, s0: float, s1: float) -> np.ndarray:
+    top = cum[cum.shape[0] - 1]
+    a, b = _clip(s0, 0.0, top), _clip(s1, 0.0, top)
+    lo, hi = (b, a) if b < a else (a, b)  # Python's sorted(): stable on ties
+    inner = 0
+    for k in range(cum.shape[0]):
+        if cum[k] > lo and cum[k] < hi:
+            inner += 1
+    out = np.empty((inner + 2, 2))
+    out[0, 0], out[0, 1] = _interp_at(lo, cum, pts)
+    m = 1
+    for k in range(cum.shape[0]):
+        if cum[k] > lo and cum[k] < hi:
+            out[m, 0] = pts[k, 0]
+            out[m, 1] = pts[k, 1]
+            m += 1
+    out[m, 0], out[m, 1] = _interp_at(hi, cum, pts)
+    if s1 < s0:
+        return out[::-1].copy()
+    return out
+
+
 def slice_by_arc(points: np.ndarray, s0: float, s1: float, cum: np.ndarray | None = None) -> np.ndarray:
     """The part of the polyline between arc lengths s0 and s1 (reversed when s1 < s0).
 
     ``cum``: the polyline's :func:`arc_lengths`, for a caller that slices one path every tick."""
     pts = np.asarray(points, dtype=float)
-    if cum is None:
-        cum = arc_lengths(pts)
-    lo, hi = sorted((float(np.clip(s0, 0, cum[-1])), float(np.clip(s1, 0, cum[-1]))))
-    x = np.interp([lo, hi], cum, pts[:, 0])
-    y = np.interp([lo, hi], cum, pts[:, 1])
-    inner = pts[(cum > lo) & (cum < hi)]
-    out = np.vstack([[x[0], y[0]], inner, [x[1], y[1]]])
-    return out[::-1].copy() if s1 < s0 else out
+    cum = arc_lengths(pts) if cum is None else np.asarray(cum, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0 or cum.shape != (len(pts),):
+        raise ValueError(f"slice_by_arc needs an (N, 2) polyline and its N arc lengths, got shapes "
+                         f"{pts.shape} and {cum.shape}")
+    return _slice_kernel(pts, cum, float(s0), float(s1))
+
+
+@njit(cache=True, nogil=True)
+def _unwrapped_range(h: np.ndarray) -> float:
+    """np.ptp(np.unwrap(h)), the same operations in the same order."""
+    pi = math.pi
+    period = 2.0 * pi
+    lo = hi = h[0]
+    if math.isnan(h[0]):
+        return h[0]
+    acc = 0.0
+    for k in range(1, h.shape[0]):
+        dd = h[k] - h[k - 1]
+        m = np.fmod(dd - -pi, period)  # numpy's remainder: fmod (exact), then the sign of the divisor
+        if m != 0.0:
+            if (period < 0) != (m < 0):
+                m += period
+        else:
+            m = math.copysign(0.0, period)
+        ddmod = m + -pi
+        if ddmod == -pi and dd > 0:
+            ddmod = pi
+        ph = ddmod - dd
+        if abs(dd) < pi:
+            ph = 0.0
+        acc = ph if k == 1 else acc + ph
+        u = h[k] + acc
+        if math.isnan(u):
+            return u
+        lo = u if u < lo else lo
+        hi = u if u > hi else hi
+    return hi - lo
+
+
+@njit(cache=True, nogil=True)
+def _steps(pts: np.ndarray, min_length: float) -> np.ndarray:
+    """The (dx, dy) of the consecutive steps longer than ``min_length`` (hypot, as np.hypot)."""
+    n = pts.shape[0] - 1
+    keep = 0
+    out = np.empty((max(n, 0), 2))
+    for k in range(n):
+        dx, dy = pts[k + 1, 0] - pts[k, 0], pts[k + 1, 1] - pts[k, 1]
+        if math.hypot(dx, dy) > min_length:
+            out[keep, 0] = dx
+            out[keep, 1] = dy
+            keep += 1
+    return out[:keep]
+
+
+def heading_range(points: np.ndarray, min_step: float = 1e-6) -> float:
+    """How far (rad) the heading of the polyline swings: the range of its unwrapped step headings,
+    steps of ``min_step`` or less ignored; 0 with fewer than two steps."""
+    d = _steps(np.asarray(points, dtype=float), float(min_step))
+    if len(d) < 2:
+        return 0.0
+    # numpy's arctan2 (SIMD on some CPUs: not libm's), then unwrap and range in the kernel
+    return float(_unwrapped_range(np.arctan2(d[:, 1], d[:, 0])))

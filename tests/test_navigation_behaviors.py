@@ -345,6 +345,48 @@ def test_follow_proposes_at_mission_priority_and_holds_without_a_fresh_pose():
     assert rig.arbiter.decide().speed == 0.0
 
 
+def test_read_takes_the_remapped_key_and_logs_through_the_client_when_asked():
+    """RaceBehaviour.read goes to the blackboard storage directly; it must see what the client would."""
+    leaf = SelectGoal("select", remap={"/mission/goals": "/plan_b/goals"})
+    writer = py_trees.blackboard.Client(name="writer")
+    for key in ("/plan_b/goals", "/mission/goals", "/mission/leg"):
+        writer.register_key(key=key, access=Access.WRITE)
+    assert leaf.read("goals", "unset") == "unset" and leaf.read("leg", 7) == 7  # nothing written yet
+    writer.set("/mission/goals", [(9.0, 9.0)])
+    writer.set("/plan_b/goals", [(1.0, 2.0)])
+    writer.set("/mission/leg", None)
+    assert leaf.read("goals") == [(1.0, 2.0)] == leaf.bb.goals  # the remapped key, as the client reads it
+    assert leaf.read("leg", 7) is None  # written None is a value, not "unset"
+    with pytest.raises(AttributeError, match="does not have read/write access"):
+        leaf.read("scan")  # not declared: the client's own error
+    py_trees.blackboard.Blackboard.enable_activity_stream(100)
+    try:
+        assert leaf.read("goals") == [(1.0, 2.0)]
+        reads = [a for a in py_trees.blackboard.Blackboard.activity_stream.data if a.client_name == "select"]
+        assert reads and {(a.key, a.activity_type) for a in reads} == {("/plan_b/goals", "READ")}
+    finally:
+        py_trees.blackboard.Blackboard.disable_activity_stream()
+    py_trees.blackboard.Blackboard.storage.clear()  # what Blackboard.clear() does to the values
+    assert leaf.read("goals", "gone") == "gone"
+
+
+def test_write_sets_the_remapped_key_and_only_a_writable_one():
+    leaf = SelectGoal("select", remap={"/mission/state": "/status/text"})
+    leaf.write("state", "leg 1/2")
+    assert py_trees.blackboard.Blackboard.storage["/status/text"] == "leg 1/2" == leaf.bb.state
+    with pytest.raises(AttributeError, match="does not have write access"):
+        leaf.write("goals", [])  # declared read-only
+    py_trees.blackboard.Blackboard.enable_activity_stream(100)
+    try:
+        leaf.write("state", "leg 2/2")
+        writes = [(a.key, a.activity_type) for a in py_trees.blackboard.Blackboard.activity_stream.data
+                  if a.client_name == "select"]
+        assert writes == [("/status/text", "WRITE")]
+    finally:
+        py_trees.blackboard.Blackboard.disable_activity_stream()
+    assert leaf.read("state") == "leg 2/2"
+
+
 def _drive(follow, rig, path, start, tmax=30.0, occ=None):
     """Close the loop with the simulator's car: returns the trace (t, x, y, commanded speed, yaw)."""
     car_mod = pytest.importorskip("sim.car")

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from skills.pure_pursuit import PurePursuit
+from skills.trajectory import clean_polyline, nearest_point
 
 
 def simulate(pp, path, pose, speed, steps, dt=0.02):
@@ -61,3 +62,76 @@ def test_does_not_cut_a_hairpin_and_bidirectional():
     assert cmd.target[0] == pytest.approx(4.1)  # the reversed line, driving towards x = 0
     with pytest.raises(ValueError):
         PurePursuit(lookahead=0)
+
+
+# --- the numba crossing search against the array formulation it replaced, bit for bit --------------
+def _circle_hits(a, b, c, r):
+    """The previous implementation, verbatim: crossing parameters of segments a->b with circle (c, r)."""
+    d = b - a
+    f = a - c
+    qa = np.einsum("ij,ij->i", d, d)
+    qb = 2 * np.einsum("ij,ij->i", f, d)
+    qc = np.einsum("ij,ij->i", f, f) - r * r
+    disc = qb * qb - 4 * qa * qc
+    root = np.sqrt(np.maximum(disc, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.column_stack([(-qb - root) / (2 * qa), (-qb + root) / (2 * qa)])
+    t[(disc < 0)[:, None].repeat(2, axis=1) | (t < 0) | (t > 1) | ~np.isfinite(t)] = np.nan
+    return t
+
+
+def np_step(pp, path, x, y, yaw, speed):
+    """PurePursuit.step as it was (numpy arrays throughout)."""
+    pts = clean_polyline(path)
+    car = np.array([x, y], dtype=float)
+    near = nearest_point(pts, car)
+    i = near.segment
+    seg = pts[i + 1] - pts[i]
+    cross = seg[0] * (y - near.point[1]) - seg[1] * (x - near.point[0])
+    cte = math.copysign(near.distance, cross) if near.distance > 0 else 0.0
+    goal_dist = float(np.hypot(*(pts[-1] - car)))
+    goal_reached = goal_dist <= pp.goal_tolerance and i == len(pts) - 2
+    hits = _circle_hits(pts[i:-1], pts[i + 1:], car, pp.lookahead_for(speed))
+    hits[0][hits[0] < near.t] = np.nan
+    ahead = np.where(np.isfinite(hits).any(axis=1))[0]
+    if len(ahead):
+        k = ahead[0]
+        t = np.nanmax(hits[k])
+        target = pts[i + k] + t * (pts[i + k + 1] - pts[i + k])
+    else:
+        target = pts[-1]
+    dx, dy = target - car
+    c, s = math.cos(yaw), math.sin(yaw)
+    lx, ly = c * dx + s * dy, -s * dx + c * dy
+    ld2 = lx * lx + ly * ly
+    curvature = 2.0 * ly / ld2 if ld2 > 1e-12 else 0.0
+    steering = max(-pp.max_steering, min(pp.max_steering, math.atan(pp.wheelbase * curvature)))
+    return steering, target, cte, bool(goal_reached), i
+
+
+def test_step_matches_the_array_formulation_bit_for_bit():
+    rng = np.random.default_rng(11)
+    pp = PurePursuit(lookahead=0.4, speed_gain=0.3, max_lookahead=1.5)
+    checked = 0
+    for k in range(300):
+        n = int(rng.integers(2, 40))
+        heading = np.cumsum(rng.normal(0, rng.choice([0.05, 0.6]), n))
+        step = rng.choice([0.05, 0.3]) * rng.exponential(1.0, n) + 1e-3
+        path = np.cumsum(np.column_stack([step * np.cos(heading), step * np.sin(heading)]), axis=0)
+        path += rng.uniform(-20, 20, 2)
+        if k % 5 == 0:
+            path = np.round(path, 1)  # grid points: exact tangencies and ties
+        for _ in range(8):
+            x, y = path[rng.integers(n)] + rng.normal(0, rng.choice([0.0, 0.05, 0.5, 3.0]), 2)
+            yaw, speed = rng.uniform(-math.pi, math.pi), rng.uniform(0, 4)
+            try:
+                want = np_step(pp, path, x, y, yaw, speed)
+            except ValueError:
+                continue
+            cmd = pp.step(path, x, y, yaw, speed)
+            got = (cmd.steering, cmd.target, cmd.cross_track_error, cmd.goal_reached, cmd.segment)
+            assert got[0].hex() == want[0].hex() and got[2].hex() == want[2].hex()
+            assert [v.hex() for v in map(float, got[1])] == [v.hex() for v in map(float, want[1])]
+            assert got[3:] == want[3:]
+            checked += 1
+    assert checked > 2000

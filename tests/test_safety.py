@@ -10,7 +10,7 @@ from py_trees.common import Access, Status
 from behaviors.safety import ObstacleAhead
 from bridges.types import Odometry, Scan
 from racetree.clock import SimClock
-from skills.safety import corridor_clearance, stopping_distance
+from skills.safety import BeamDirections, corridor_clearance, corridor_returns, stopping_distance
 
 ANGLES = np.linspace(-3 * math.pi / 4, 3 * math.pi / 4, 1081)
 
@@ -119,3 +119,55 @@ def test_reach_is_held_while_stopped_so_the_car_does_not_creep(leaf):
         writer.set("/sensors/scan_received", t)
         writer.set("/sensors/odom", Odometry(t, 0, 0, 0, speed=0.0))
         assert tick(node) == Status.SUCCESS
+
+
+def np_corridor_returns(ranges, angles, half_width, range_min=0.0, x_offset=0.0):
+    """The previous numpy implementation, verbatim: the reference for the kernel."""
+    r = np.asarray(ranges, dtype=np.float64)
+    valid = np.isfinite(r) & (r >= range_min)
+    r, a = r[valid], np.asarray(angles)[valid]
+    x = r * np.cos(a) + x_offset
+    y = r * np.sin(a)
+    return x[(x > 0.0) & (np.abs(y) <= half_width)]
+
+
+def test_corridor_matches_the_numpy_formulation_bit_for_bit_with_and_without_cached_directions():
+    """Also: cos/sin over all beams, then the valid ones picked, equals cos/sin of the valid ones
+    (numpy may use SIMD kernels for them: a value must not depend on the element's position)."""
+    rng = np.random.default_rng(5)
+    dirs = BeamDirections()
+    for k in range(300):
+        n = int(rng.choice([1081, 1080, 720, 17]))
+        angles = ANGLES if n == 1081 else np.linspace(-2.3, 2.3, n)
+        if k % 10 == 0:
+            angles = angles.astype(np.float32)
+        ranges = rng.uniform(0.0, 12.0, n).astype(np.float32 if k % 2 else np.float64)
+        bad = rng.random(n) < rng.random()
+        ranges[bad] = rng.choice([np.inf, np.nan, 0.01], bad.sum())
+        hw, rmin, xo = rng.uniform(0.05, 1.0), rng.choice([0.0, 0.02]), rng.choice([0.0, 0.27])
+        want = np_corridor_returns(ranges, angles, hw, rmin, xo)
+        for got in (corridor_returns(ranges, angles, hw, rmin, xo),
+                    corridor_returns(ranges, angles, hw, rmin, xo, dirs.of(angles))):
+            assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
+
+
+def test_beam_directions_follow_the_angles():
+    dirs = BeamDirections()
+    a = np.linspace(-1.0, 1.0, 5)
+    first = dirs.of(a)
+    assert dirs.of(a.copy()) is first  # equal angles: kept
+    a[2] = 0.5  # the caller's array changed in place: not stale
+    np.testing.assert_array_equal(dirs.of(a)[0], np.cos(a))
+    np.testing.assert_array_equal(dirs.of(ANGLES)[1], np.sin(ANGLES))
+
+
+def test_obstacle_ahead_sees_a_scan_of_another_lidar(leaf):
+    node, writer, _ = leaf
+    writer.set("/sensors/scan", Scan(100.0, float(ANGLES[0]), float(ANGLES[1] - ANGLES[0]), 0.02, 30.0, wall_scan(9.0)))
+    writer.set("/sensors/scan_received", 100.0)
+    assert tick(node) == Status.FAILURE
+    narrow = np.linspace(-0.5, 0.5, 101)  # a different field of view: the cached directions are not reused
+    ranges = np.full(narrow.shape, np.inf, dtype=np.float32)
+    ranges[45:56] = 0.6 / np.cos(narrow[45:56])
+    writer.set("/sensors/scan", Scan(100.0, float(narrow[0]), float(narrow[1] - narrow[0]), 0.02, 30.0, ranges))
+    assert tick(node) == Status.SUCCESS
