@@ -157,7 +157,7 @@ def _proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def breakdown_rtf(seconds: float) -> dict:
+def breakdown_rtf(seconds: float, camera: bool = True) -> dict:
     """The city mission with the real service, the node in this process: where the wall time of a
     tick goes (the simulator stepping and rendering ahead, waiting for the drive, the puts) and how
     much CPU each process spends per simulated second (on two cores the sum bounds the factor)."""
@@ -179,7 +179,7 @@ def breakdown_rtf(seconds: float) -> dict:
             raise RuntimeError("the service did not come up")
         session.put("racetree/goals", json.dumps({"goals": [list(g) for g in goals], "mode": "replace"}))
         time.sleep(0.2)
-        sim = Simulation(world, SimConfig(seed=0, goals=tuple(goals)))
+        sim = Simulation(world, SimConfig(seed=0, goals=tuple(goals), camera_enabled=camera))
         node = SimNode(sim, session)
         phases = {"ahead": 0.0, "wait": 0.0, "put": 0.0}
 
@@ -192,8 +192,7 @@ def breakdown_rtf(seconds: float) -> dict:
             return wrapper
 
         sim.advance = timed("ahead", sim.advance)
-        node._encode = timed("ahead", node._encode)
-        node._publish = timed("put", node._publish)
+        node._publish = timed("put", node._publish)  # CDR encoding (but a frame's) and the put
         node._cond.wait = timed("wait", node._cond.wait)
         cpu0, svc0 = time.process_time(), _proc_cpu_s(proc.pid)
         node.tick()  # the first tick includes start-up work on both sides
@@ -336,10 +335,13 @@ def main() -> int:
         b = breakdown_rtf(args.seconds)
         print(f"node + the real service (city mission), measured per tick: x{b['rtf']:.1f} real time over "
               f"{b['sim_s']:.1f} s simulated; the node's main thread per 20 ms tick: stepping and sensors "
-              f"{b['ahead_ms_per_tick']:.2f} ms, waiting for a drive {b['wait_ms_per_tick']:.2f} ms, puts "
+              f"{b['ahead_ms_per_tick']:.2f} ms, waiting for a drive {b['wait_ms_per_tick']:.2f} ms, encoding and puts "
               f"{b['put_ms_per_tick']:.2f} ms, rest {b['other_ms_per_tick']:.2f} ms; CPU per simulated second: "
               f"simulator {b['sim_cpu_ms_per_sim_s']:.0f} ms, service {b['service_cpu_ms_per_sim_s']:.0f} ms; "
               f"missed ticks {b['missed_ticks']}")
+        b = breakdown_rtf(args.seconds, camera=False)
+        print(f"the same without the camera (what it costs): x{b['rtf']:.1f} real time; CPU per simulated second: "
+              f"simulator {b['sim_cpu_ms_per_sim_s']:.0f} ms, service {b['service_cpu_ms_per_sim_s']:.0f} ms")
     for world in ([] if args.skip_service else ["city", "track"]):
         s = service_rtf(world, args.seconds)
         if s is None:
