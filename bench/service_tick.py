@@ -39,7 +39,6 @@ from pathlib import Path
 
 import numpy as np
 import py_trees
-from py_trees.common import Access
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -48,13 +47,13 @@ from bridges.cdr import ODOMETRY, SCAN  # noqa: E402
 from racetree.arbiter import Arbiter, Decision  # noqa: E402
 from racetree.clock import SimClock  # noqa: E402
 from racetree.loader import load  # noqa: E402
+from racetree.service import input_writer  # noqa: E402
 from sim.cli import mission_goals  # noqa: E402
 from sim.engine import SimConfig, Simulation  # noqa: E402
 from sim.world import load_world, resolve_world  # noqa: E402
 
 TREE = ROOT / "trees" / "city_driving.yaml"
 TICK_S = 0.02  # the sim profile's 50 Hz
-SENSOR_CHANNELS = ("scan", "image", "odom", "pose")  # racetree/service.py
 CODECS = {"scan": SCAN, "odom": ODOMETRY, "pose": ODOMETRY}
 #: the modules the tick's CPU goes through that this bench compares, in import order
 FROZEN = ("skills.trajectory", "skills.pure_pursuit", "skills.safety", "behaviors.base", "behaviors.registry",
@@ -109,14 +108,7 @@ class Rig:
         self.clock.set(0.0)
         self.arbiter = Arbiter(self.clock)  # the sim profile's limits are the defaults
         self.tree = py_trees.trees.BehaviourTree(load(TREE, registry).build())
-        self.writer = py_trees.blackboard.Client(name="racetree.service")
-        for ch in SENSOR_CHANNELS:
-            for key in (f"/sensors/{ch}", f"/sensors/{ch}_received"):
-                self.writer.register_key(key=key, access=Access.WRITE)
-                self.writer.set(key, None)
-        for key, value in (("/mission/goals", []), ("/mission/goals_version", 0), ("/mission/state", "")):
-            self.writer.register_key(key=key, access=Access.WRITE)
-            self.writer.set(key, value)
+        self.writer = input_writer()
         self.tree.setup(timeout=15.0, clock=self.clock, arbiter=self.arbiter, events=None, profile=None)
         self.goals_version = 0
 

@@ -34,6 +34,20 @@ log = logging.getLogger("racetree")
 SENSOR_CHANNELS = ("scan", "image", "odom", "pose")
 
 
+def input_writer() -> py_trees.blackboard.Client:
+    """The client through which the service puts each tick's inputs on the blackboard: every
+    sensor and goal key registered for writing and set to its value before any input came."""
+    writer = py_trees.blackboard.Client(name="racetree.service")
+    for ch in SENSOR_CHANNELS:
+        for key in (f"/sensors/{ch}", f"/sensors/{ch}_received"):
+            writer.register_key(key=key, access=Access.WRITE)
+            writer.set(key, None)
+    for key, value in (("/mission/goals", []), ("/mission/goals_version", 0), ("/mission/state", "")):
+        writer.register_key(key=key, access=Access.WRITE)
+        writer.set(key, value)
+    return writer
+
+
 class Service:
     def __init__(self, spec: TreeSpec, profile: Profile, name: str = "racetree",
                  connect: list[str] | None = None, listen: list[str] | None = None, mode: str | None = None):
@@ -57,14 +71,7 @@ class Service:
 
         py_trees.blackboard.Blackboard.clear()  # one service per process owns the blackboard
         self.tree = py_trees.trees.BehaviourTree(spec.build())
-        self.writer = py_trees.blackboard.Client(name="racetree.service")
-        for ch in SENSOR_CHANNELS:
-            for key in (f"/sensors/{ch}", f"/sensors/{ch}_received"):
-                self.writer.register_key(key=key, access=Access.WRITE)
-                self.writer.set(key, None)
-        for key, value in (("/mission/goals", []), ("/mission/goals_version", 0), ("/mission/state", "")):
-            self.writer.register_key(key=key, access=Access.WRITE)
-            self.writer.set(key, value)
+        self.writer = input_writer()
 
         self.bus = Bus(profile, connect, listen, mode)
         self.events = Events(self.bus.json_publisher("events"), self.clock)
