@@ -16,7 +16,8 @@ nothing up to t_{k+2} depends on it: the node runs physics, and puts samples and
 hand, the round trip is off the critical path, and the run is bit-for-bit the one strict ordering
 gives (tests/test_sim_node.py checks it); only the scoring waits for each drive. Camera frames
 render and encode on a worker thread beside the physics; a put that has to wait for one (a frame
-still encoding, or anything behind it) goes out in order from a sender thread.
+still encoding, or anything behind it) stays in a backlog that the wait for the next drive puts
+out, in order, as the frame is done (:meth:`flush` puts it all out at once, e.g. at the end).
 
 The node's session is the router (mode router, listening on 127.0.0.1, no multicast scouting), so
 the service connects to it and nothing else is needed on the machine.
@@ -114,7 +115,7 @@ class SimNode:
         # is off the critical path.
         self.lookahead = int(math.floor(sim.cfg.car.latency_s / tick_s + 1e-9)) if self.overlap else 0
         self._clocks = 0  # clocks published so far (ticks 0 .. _clocks - 1)
-        self._queued_puts: deque[Future] = deque()  # puts queued on the sender, oldest first
+        self._backlog: deque[tuple[str, zenoh.ZBytes | Future]] = deque()  # puts behind a frame, in order
         # Samples waiting for their delivery tick (camera frames: capture + latency), by tick.
         self._due: dict[int, list[tuple[Sample, Future | None]]] = {}
         self._camera_latency = sim.cfg.camera.latency_s
@@ -138,9 +139,6 @@ class SimNode:
         # LiDAR and the wait for the drive; the frames' order and random draws do not change.
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-camera")
         sim.render_on(self._worker)
-        # Puts that must wait (for a frame still encoding, or behind one) go out in order from
-        # here, so they never queue behind the camera's next render.
-        self._sender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-sender")
         self._last_cmd: tuple[float, float, float] = (-1e9, 0.0, 0.0)  # (sim time, speed, steer)
         self._t = 0.0
         self._started = False
@@ -196,12 +194,17 @@ class SimNode:
         t = self._t
         want = round(t * 1e9)
         deadline = time.perf_counter() + self.drive_timeout_s
-        with self._cond:
-            while not any(abs(k - want) <= 1 for k in self._drives):
+        while True:  # the frames encoded meanwhile (they wake this wait) go out from here
+            self.flush()
+            with self._cond:
+                if any(abs(k - want) <= 1 for k in self._drives):
+                    break
                 remaining = deadline - time.perf_counter()
                 if remaining <= 0 or (self.peer_alive is not None and not self.peer_alive()):
                     break
-                self._cond.wait(min(remaining, 0.5))
+                if not (self._backlog and self._backlog[0][1].done()):
+                    self._cond.wait(min(remaining, 0.5))
+        with self._cond:
             match = next((k for k in self._drives if abs(k - want) <= 1), None)
             drive = self._drives.pop(match) if match is not None else None
             self._drives = {k: v for k, v in self._drives.items() if k > want}
@@ -251,35 +254,43 @@ class SimNode:
         due = k
         if smp.channel == "image":
             due = max(k, math.ceil(round((smp.stamp + self._camera_latency) / self.tick_s, 6)))
-        encoded = self._worker.submit(self._encode, smp) if smp.pending else None
+        encoded = None
+        if smp.pending:
+            encoded = self._worker.submit(self._encode, smp)
+            encoded.add_done_callback(self._wake)  # a wait for a drive puts it out
         self._due.setdefault(due, []).append((smp, encoded))
+
+    def _wake(self, _: Future) -> None:
+        with self._cond:
+            self._cond.notify_all()
 
     def _publish(self, smp: Sample, encoded: Future | None) -> None:
         self._put(smp.channel, encoded if encoded is not None else self._encode(smp))
 
     def _put(self, channel: str, payload: zenoh.ZBytes | Future) -> None:
-        """Put now, or, while a frame is still encoding or puts wait for one, in order after them:
-        every put keeps its place in the stream."""
+        """Put now, or, behind a frame still encoding, as soon as it is: every put keeps its
+        place in the stream."""
         published = self.stats.published
         published[channel] = published.get(channel, 0) + 1
-        self._reap()
-        if isinstance(payload, Future) and payload.done() and not self._queued_puts:
-            payload = payload.result()
-        if self._queued_puts or isinstance(payload, Future):
-            pub = self._pubs[channel]
-            self._queued_puts.append(self._sender.submit(
-                lambda: pub.put(payload.result() if isinstance(payload, Future) else payload)))
-        else:
+        self._backlog.append((channel, payload))
+        self.flush()
+
+    def flush(self, wait: bool = False) -> None:
+        """Put what the frames still encoding hold back, up to the first that is not done (with
+        ``wait``, all of it)."""
+        backlog = self._backlog
+        while backlog:
+            channel, payload = backlog[0]
+            if isinstance(payload, Future):
+                if not (wait or payload.done()):
+                    return
+                payload = payload.result()
+            backlog.popleft()
             self._pubs[channel].put(payload)
 
     def _encode(self, smp: Sample) -> zenoh.ZBytes:
         # Wrapped in ZBytes: put(ZBytes) of a 760 kB frame takes 0.09 ms, put(bytes) 0.23 ms.
         return zenoh.ZBytes(self._codecs[smp.channel].encode(smp.value))
-
-    def _reap(self) -> None:
-        """Forget the finished queued puts; one that failed raises here, on the main thread."""
-        while self._queued_puts and self._queued_puts[0].done():
-            self._queued_puts.popleft().result()
 
     def wall_elapsed(self) -> float:
         return 0.0 if self._wall0 is None else time.perf_counter() - self._wall0
@@ -287,7 +298,6 @@ class SimNode:
     def close(self) -> None:
         self.sim.render_on(None)
         self._worker.shutdown(wait=True, cancel_futures=True)
-        self._sender.shutdown(wait=True, cancel_futures=True)
         for entity in [*self._subs, *self._pubs.values()]:
             with contextlib.suppress(Exception):  # closing anyway; the session may be gone
                 entity.undeclare()

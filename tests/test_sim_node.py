@@ -94,6 +94,7 @@ def test_lockstep_with_a_client(setup):
     _wait_connected(driver)
     for _ in range(100):  # 2 s
         node.tick()
+    node.flush(wait=True)  # what is still held back behind a frame
     time.sleep(0.1)
     driver.close()
     assert node.stats.missed_ticks == 0 and node.stats.dropped == 0
@@ -188,6 +189,7 @@ def test_overlapped_stepping_is_the_strictly_ordered_run(setup):
         _wait_connected(driver)
         for _ in range(60):
             node.tick()
+        node.flush(wait=True)
         time.sleep(0.1)
         driver.close()
         assert node.stats.missed_ticks == 0
