@@ -118,6 +118,8 @@ def test_bad_inputs_exit_2(tmp_path, capsys):
     assert "has no default goals" in capsys.readouterr().err
     assert cli.run(_args(world=world, goals="3,3", tree=tmp_path / "none.yaml")) == 2
     assert "mission tree not found" in capsys.readouterr().err
+    assert cli.run(_args(world=world, goals="3,3", no_service=True, camera_latency=float("nan"))) == 2
+    assert "--camera-latency must be a number >= 0, got nan" in capsys.readouterr().err
 
 
 @pytest.mark.slow
