@@ -50,22 +50,23 @@ def driving_line(world: World) -> np.ndarray:
     return np.vstack([line, line[1:]])
 
 
+def timed(totals: dict[str, float], name: str, fn):
+    """``fn``, adding the wall time of each call to ``totals[name]``."""
+    def wrapper(*a, **kw):
+        t0 = time.perf_counter()
+        out = fn(*a, **kw)
+        totals[name] += time.perf_counter() - t0
+        return out
+    return wrapper
+
+
 # --- 1a: the engine alone --------------------------------------------------------------------------
 def engine_rtf(world: World, seconds: float) -> dict:
     sim = Simulation(world, SimConfig(seed=0))
     parts = {"lidar": 0.0, "camera": 0.0, "score": 0.0}
-
-    def timed(name, fn):
-        def wrapper(*a, **kw):
-            t0 = time.perf_counter()
-            out = fn(*a, **kw)
-            parts[name] += time.perf_counter() - t0
-            return out
-        return wrapper
-
-    sim.lidar.scan = timed("lidar", sim.lidar.scan)
-    sim.camera.render = timed("camera", sim.camera.render)
-    sim.scorer.update = timed("score", sim.scorer.update)
+    sim.lidar.scan = timed(parts, "lidar", sim.lidar.scan)
+    sim.camera.render = timed(parts, "camera", sim.camera.render)
+    sim.scorer.update = timed(parts, "score", sim.scorer.update)
     pp = PurePursuit(lookahead=1.0)
     path = driving_line(world)
     sim.start()
@@ -182,23 +183,14 @@ def breakdown_rtf(seconds: float, camera: bool = True) -> dict:
         sim = Simulation(world, SimConfig(seed=0, goals=tuple(goals), camera_enabled=camera))
         node = SimNode(sim, session)
         phases = {"ahead": 0.0, "wait": 0.0, "put": 0.0}
-
-        def timed(name, fn):
-            def wrapper(*a, **kw):
-                t0 = time.perf_counter()
-                out = fn(*a, **kw)
-                phases[name] += time.perf_counter() - t0
-                return out
-            return wrapper
-
-        sim.advance = timed("ahead", sim.advance)
-        node._publish = timed("put", node._publish)  # CDR encoding (but a frame's) and the put
-        node._cond.wait = timed("wait", node._cond.wait)
+        sim.advance = timed(phases, "ahead", sim.advance)
+        node._publish = timed(phases, "put", node._publish)  # CDR encoding (but a frame's) and the put
+        node._cond.wait = timed(phases, "wait", node._cond.wait)
         cpu0, svc0 = time.process_time(), _proc_cpu_s(proc.pid)
         node.tick()  # the first tick includes start-up work on both sides
         cpu0, svc0 = time.process_time(), _proc_cpu_s(proc.pid)
         wall0, t0 = node.wall_elapsed(), node.t
-        phases = dict.fromkeys(phases, 0.0)
+        phases.update(dict.fromkeys(phases, 0.0))  # the wrappers hold this very dict
         while not sim.scorer.done and node.t < seconds - 1e-9:
             node.tick()
         wall, sim_s = node.wall_elapsed() - wall0, node.t - t0

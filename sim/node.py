@@ -25,6 +25,7 @@ the service connects to it and nothing else is needed on the machine.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import json
 import math
@@ -174,8 +175,7 @@ class SimNode:
             # Kept by the command's own stamp (the service's tick time), not by when it came:
             # the tick it belongs to uses it, however far ahead the service has answered.
             if d.stamp >= self._t - self.safety_fresh_s:
-                self._safety.append(d)
-                self._safety.sort(key=lambda c: c.stamp)
+                bisect.insort(self._safety, d, key=lambda c: c.stamp)
 
     # --- the loop ----------------------------------------------------------------------------------
     @property
@@ -197,20 +197,18 @@ class SimNode:
         while True:  # the frames encoded meanwhile (they wake this wait) go out from here
             self.flush()
             with self._cond:
-                if any(abs(k - want) <= 1 for k in self._drives):
-                    break
+                match = next((k for k in self._drives if abs(k - want) <= 1), None)
                 remaining = deadline - time.perf_counter()
-                if remaining <= 0 or (self.peer_alive is not None and not self.peer_alive()):
+                if match is not None or remaining <= 0 or (self.peer_alive is not None and not self.peer_alive()):
                     break
                 if not (self._backlog and self._backlog[0][1].done()):
                     self._cond.wait(min(remaining, 0.5))
         with self._cond:
-            match = next((k for k in self._drives if abs(k - want) <= 1), None)
             drive = self._drives.pop(match) if match is not None else None
             self._drives = {k: v for k, v in self._drives.items() if k > want}
             # The service sends a tick's safety command before its drive, so it is here too.
             safety = next((c for c in reversed(self._safety) if c.stamp <= t + 1e-9), None)
-            del self._safety[:max(0, sum(1 for c in self._safety if c.stamp < t - self.safety_fresh_s))]
+            del self._safety[:sum(1 for c in self._safety if c.stamp < t - self.safety_fresh_s)]
         if drive is None:
             self.stats.missed_ticks += 1
         else:
