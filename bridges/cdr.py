@@ -8,6 +8,7 @@ malformed payload into :class:`DecodeError`, so the I/O layer can drop and count
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -48,12 +49,17 @@ TYPESTORE = _make_typestore()
 _T = TYPESTORE.types
 
 
-def _time(t: float):
+def _sec_nanosec(t: float) -> tuple[int, int]:
     sec = math.floor(t)
     nsec = int(round((t - sec) * 1e9))
     if nsec >= 1_000_000_000:
         sec, nsec = sec + 1, nsec - 1_000_000_000
-    return _T["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=nsec)
+    return int(sec), nsec
+
+
+def _time(t: float):
+    sec, nsec = _sec_nanosec(t)
+    return _T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
 
 
 def _header(stamp: float, frame_id: str):
@@ -113,6 +119,27 @@ def image_to_ros(image: Image):
         header=_header(image.stamp, image.frame_id), height=h, width=w, encoding="bgr8",
         is_bigendian=0, step=w * 3, data=pixels.reshape(-1),
     )
+
+
+def encode_image(image: Image) -> bytes:
+    """The CDR bytes of a bgr8 frame, as rosbags writes them (tests/test_cdr.py compares the two).
+
+    Written by hand because the frame is 760 kB: rosbags fills a fresh bytearray and ``bytes``
+    copies it again, 0.6 ms of the simulator's GIL a frame, against 0.1 ms for the header packed
+    here and the pixels joined behind it."""
+    pixels = np.ascontiguousarray(image.pixels, dtype=np.uint8)
+    if pixels.ndim != 3 or pixels.shape[2] != 3:
+        raise ValueError(f"a bgr8 frame is (height, width, 3), not {pixels.shape}")
+    h, w = pixels.shape[:2]
+    sec, nsec = _sec_nanosec(image.stamp)
+    frame_id = image.frame_id.encode() + b"\0"
+    head = bytearray(b"\x00\x01\x00\x00")  # CDR little endian; alignment counts from after it
+    head += struct.pack("<iII", sec, nsec, len(frame_id)) + frame_id
+    head += b"\0" * (-(len(head) - 4) % 4)
+    head += struct.pack("<III", h, w, 5) + b"bgr8\0" + b"\0"  # encoding, then is_bigendian = 0
+    head += b"\0" * (-(len(head) - 4) % 4)
+    head += struct.pack("<II", w * 3, pixels.nbytes)  # step, then the data's length
+    return b"".join((head, pixels.data))
 
 
 # Encodings a car's camera driver may publish (the ZED wrapper publishes bgra8) -> channels.
@@ -241,8 +268,11 @@ class Codec:
     typename: str
     to_ros: Callable[[Any], Any]
     from_ros: Callable[[Any], Any]
+    encoder: Callable[[Any], bytes] | None = None  # a faster route to the same bytes
 
     def encode(self, value: Any) -> bytes:
+        if self.encoder is not None:
+            return self.encoder(value)
         return serialize(self.to_ros(value), self.typename)
 
     def decode(self, payload: bytes | memoryview) -> Any:
@@ -275,7 +305,7 @@ def _check_finite(value: Any, typename: str) -> None:
 
 
 SCAN = Codec("sensor_msgs/msg/LaserScan", scan_to_ros, scan_from_ros)
-IMAGE = Codec("sensor_msgs/msg/Image", image_to_ros, image_from_ros)
+IMAGE = Codec("sensor_msgs/msg/Image", image_to_ros, image_from_ros, encode_image)
 ODOMETRY = Codec("nav_msgs/msg/Odometry", odometry_to_ros, odometry_from_ros)
 DRIVE = Codec("ackermann_msgs/msg/AckermannDriveStamped", drive_to_ros, drive_from_ros)
 POSE_ARRAY = Codec("geometry_msgs/msg/PoseArray", pose_list_to_ros, pose_list_from_ros)

@@ -167,6 +167,30 @@ def test_bgr8_image_is_a_view_not_a_copy():
     assert not pixels.flags.owndata and not pixels.flags.writeable  # a read-only view on the payload
 
 
+@pytest.mark.parametrize("frame_id", ["", "z", "ze", "zed", "zed_", "zed_left_camera_optical_frame"])
+@pytest.mark.parametrize("shape", [(4, 5), (1, 1), (3, 7), (376, 672)])
+def test_image_encoder_writes_rosbags_bytes(frame_id, shape):
+    """The hand-written image encoder against rosbags for every padding of the two strings."""
+    pixels = np.random.default_rng(sum(shape)).integers(0, 256, (*shape, 3), dtype=np.uint8)
+    for stamp, (sec, nsec) in [(STAMP, (1234, 250_000_000)), (0.0, (0, 0)), (12.999_999_999_7, (13, 0)),
+                               (67.123456789, (67, 123456789))]:
+        msg = T["sensor_msgs/msg/Image"](
+            header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
+                                            frame_id=frame_id),
+            height=shape[0], width=shape[1], encoding="bgr8", is_bigendian=0, step=shape[1] * 3,
+            data=pixels.reshape(-1))
+        assert cdr.IMAGE.encode(Image(stamp, pixels, frame_id)) == ros_bytes(msg, "sensor_msgs/msg/Image")
+    # A strided view (every other column) encodes its pixels, not its buffer.
+    wide = np.random.default_rng(1).integers(0, 256, (shape[0], 2 * shape[1], 3), dtype=np.uint8)
+    view = wide[:, ::2]
+    assert cdr.IMAGE.decode(cdr.IMAGE.encode(Image(STAMP, view, frame_id))).pixels.tolist() == view.tolist()
+
+
+def test_image_encoder_rejects_what_is_not_bgr8():
+    with pytest.raises(ValueError, match=r"\(height, width, 3\)"):
+        cdr.IMAGE.encode(Image(STAMP, np.zeros((4, 5), np.uint8)))
+
+
 @pytest.mark.parametrize("encoding,channels", [("rgb8", 3), ("bgra8", 4), ("rgba8", 4)])
 def test_other_colour_encodings_become_bgr(encoding, channels):
     bgr = PIXELS
