@@ -34,6 +34,17 @@ log = logging.getLogger("racetree")
 SENSOR_CHANNELS = ("scan", "image", "odom", "pose")
 
 
+def channels_read(channels: tuple[str, ...] = SENSOR_CHANNELS) -> tuple[str, ...]:
+    """The sensor channels whose value or receive time some behaviour on the blackboard reads.
+
+    The service subscribes to these only: a channel no leaf reads is not worth a byte of the
+    link. Behind zenoh-bridge-ros2dds an unsubscribed topic is not even routed off the car, and a
+    760 kB camera frame costs the service 0.3 ms to take in (copy, decode) whether read or not."""
+    meta = py_trees.blackboard.Blackboard.metadata
+    return tuple(ch for ch in channels
+                 if any(k in meta and meta[k].read for k in (f"/sensors/{ch}", f"/sensors/{ch}_received")))
+
+
 def input_writer() -> py_trees.blackboard.Client:
     """The client through which the service puts each tick's inputs on the blackboard: every
     sensor and goal key registered for writing and set to its value before any input came."""
@@ -79,7 +90,8 @@ class Service:
         self._publish_drive = self.bus.ros_publisher("drive")
         self._publish_safety = self.bus.ros_publisher("safety")
         self._publish_status = self.bus.json_publisher("status")
-        for ch in SENSOR_CHANNELS:
+        self.sensors = channels_read()
+        for ch in self.sensors:
             self.bus.subscribe_ros(ch, lambda v, ch=ch: self.inbox.put(ch, v),
                                    lambda reason, ch=ch: self._sensor_dropped(ch, reason))
         self.bus.subscribe_raw("goals", self._on_goal_message)
@@ -205,13 +217,15 @@ class Service:
             "ticks": self.runner.stats.summary(),
             "faults": self.faults,
             "sensors": self.inbox.summary(),
+            "sensors_unused": [ch for ch in SENSOR_CHANNELS if ch not in self.sensors],
             "recent_events": self.events.recent[-10:],
         }
 
     # --- life cycle -------------------------------------------------------------------------------
     def run(self, max_ticks: int | None = None, duration: float | None = None) -> None:
         self.state = "running"
-        self.events.emit("started", tree=self.spec.name, profile=self.profile.name, alive=self.alive_key)
+        self.events.emit("started", tree=self.spec.name, profile=self.profile.name, alive=self.alive_key,
+                         sensors=list(self.sensors))
         try:
             self.runner.run(self._stop, max_ticks=max_ticks, duration=duration)
         finally:

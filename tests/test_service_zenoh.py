@@ -16,10 +16,10 @@ import py_trees
 import pytest
 
 from bridges import cdr
-from bridges.types import Scan
+from bridges.types import Image, Scan
 from racetree.loader import load
 from racetree.profile import Profile
-from racetree.service import Service
+from racetree.service import Service, channels_read
 from tests.conftest import zenoh_session
 
 TREE = """
@@ -41,6 +41,22 @@ root:
       priority: idle
       reason: no goals
 """
+
+
+# The same tree behind a safety branch that reads the LiDAR (and odometry, for the speed).
+SCAN_TREE = TREE.replace("""  children:
+    - type: Sequence
+      name: Go""", """  children:
+    - type: Sequence
+      name: Safety
+      memory: false
+      children:
+        - type: ObstacleAhead
+        - type: Stop
+          priority: safety
+          reason: obstacle
+    - type: Sequence
+      name: Go""", 1)
 
 
 def wait_for(predicate, timeout=5.0, every=0.02):
@@ -72,6 +88,16 @@ def start_service(spec, endpoint, clock="wall", tick_hz=50.0):
 @pytest.fixture
 def running(tree_spec, router_endpoint):
     service, thread = start_service(tree_spec, router_endpoint)
+    yield service
+    service.stop()
+    thread.join(timeout=5)
+
+
+@pytest.fixture
+def running_scan(tmp_path, router_endpoint):
+    path = tmp_path / "scan_tree.yaml"
+    path.write_text(textwrap.dedent(SCAN_TREE))
+    service, thread = start_service(load(path), router_endpoint)
     yield service
     service.stop()
     thread.join(timeout=5)
@@ -128,7 +154,7 @@ def test_malformed_goals_are_rejected_on_events_and_mission_goes_on(running, cli
     wait_for(lambda: status(client)["goals"] == [[5.0, 6.0], [7.0, 8.0]])
 
 
-def test_corrupt_sensor_message_is_dropped_and_counted(running, client):
+def test_corrupt_sensor_message_is_dropped_and_counted(running_scan, client):
     events = Collector(client, "racetree/events", json.loads)
     time.sleep(0.2)
     client.put("scan", b"\x00\x01\x00\x00 definitely not a LaserScan")
@@ -142,6 +168,29 @@ def test_corrupt_sensor_message_is_dropped_and_counted(running, client):
     assert dropped[0]["channel"] == "scan"
     got = wait_for(lambda: py_trees.blackboard.Blackboard.get("/sensors/scan"))
     assert len(got.ranges) == 1081
+
+
+def test_only_the_sensors_the_tree_reads_are_subscribed(running_scan, client):
+    """SCAN_TREE reads the LiDAR and odometry: camera frames put on the car's key never reach it."""
+    assert running_scan.sensors == ("scan", "odom")
+    image = cdr.IMAGE.encode(Image(1.0, np.zeros((376, 672, 3), np.uint8)))
+    scan = cdr.SCAN.encode(Scan(1.0, -2.35, 0.0044, 0.02, 30.0, np.full(1081, 5.0, np.float32)))
+    for _ in range(3):
+        client.put("zed/zed_node/rgb/image_rect_color", image)
+        client.put("scan", scan)
+    wait_for(lambda: running_scan.inbox.summary().get("scan", {}).get("received") == 3)
+    time.sleep(0.2)  # each frame went out before a scan that has been counted
+    st = status(client)
+    assert "image" not in st["sensors"] and st["sensors"]["scan"]["received"] == 3
+    assert st["sensors_unused"] == ["image", "pose"]
+
+
+@pytest.mark.parametrize("tree,expected", [("city_driving", ("scan", "odom", "pose")),
+                                           ("track_racing", ("scan", "image", "odom", "pose"))])
+def test_the_shipped_trees_read_these_sensors(tree, expected):
+    py_trees.blackboard.Blackboard.clear()
+    load(Path(__file__).resolve().parents[1] / "trees" / f"{tree}.yaml").build()
+    assert channels_read() == expected
 
 
 def test_liveliness_and_clean_shutdown_publishes_stop(tree_spec, router_endpoint, client):
