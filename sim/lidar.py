@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from skills.maps import OccupancyMap
 from skills.raycast import RayCaster
@@ -53,24 +54,36 @@ class Lidar:
             _, theta, ranges = self._last  # never written in place below
         else:
             theta = yaw + self._rel
-            ranges = self.caster.cast(ox, oy, theta).astype(np.float64)
+            ranges = self.caster.cast_fan(ox, oy, yaw, self._rel).astype(np.float64)
             self._last = (key, theta, ranges)
-        if circles:
-            dx, dy = np.cos(theta), np.sin(theta)
-            for cx, cy, r in circles:
-                if math.hypot(cx - ox, cy - oy) - r > self.p.max_range:
-                    continue
-                ocx, ocy = ox - cx, oy - cy
-                b = ocx * dx + ocy * dy
-                c = ocx * ocx + ocy * ocy - r * r
-                disc = b * b - c
-                with np.errstate(invalid="ignore"):
-                    t = -b - np.sqrt(disc)
-                hit = (disc >= 0) & (t > 0)
-                ranges = np.where(hit & (t < ranges), t, ranges)
-        far = ranges >= self.p.max_range - 1e-6
-        if rng is not None and self.p.noise_std > 0:
-            ranges = ranges + rng.normal(0.0, self.p.noise_std, ranges.shape)
-        ranges = np.maximum(ranges, self.p.min_range)
-        ranges[far] = np.inf
-        return ranges.astype(np.float32)
+        near = [c for c in circles if math.hypot(c[0] - ox, c[1] - oy) - c[2] <= self.p.max_range]
+        cos_t, sin_t = (np.cos(theta), np.sin(theta)) if near else (_NONE, _NONE)
+        noisy = rng is not None and self.p.noise_std > 0
+        noise = rng.normal(0.0, self.p.noise_std, ranges.shape) if noisy else _NONE
+        out = np.empty(ranges.shape, dtype=np.float32)
+        _finish(ranges, cos_t, sin_t, np.array(near, dtype=np.float64).reshape(-1, 3), ox, oy, noise,
+                self.p.min_range, self.p.max_range, out)
+        return out
+
+
+_NONE = np.empty(0, dtype=np.float64)
+
+
+@njit(cache=True, nogil=True)
+def _finish(ranges, cos_t, sin_t, circles, ox, oy, noise, min_range, max_range, out):
+    """Pedestrians (circles, in order) over the map's ranges, then noise and the clamps: numpy's
+    arithmetic in numpy's order, so the scan is the one the array version gave, bit for bit."""
+    for k in range(ranges.size):
+        r = ranges[k]
+        for j in range(circles.shape[0]):
+            ocx, ocy, rad = ox - circles[j, 0], oy - circles[j, 1], circles[j, 2]
+            b = ocx * cos_t[k] + ocy * sin_t[k]
+            disc = b * b - (ocx * ocx + ocy * ocy - rad * rad)
+            if disc >= 0:
+                t = -b - math.sqrt(disc)
+                if t > 0 and t < r:
+                    r = t
+        far = r >= max_range - 1e-6
+        if noise.size:
+            r = r + noise[k]
+        out[k] = np.inf if far else np.float32(max(r, min_range))

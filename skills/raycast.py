@@ -68,6 +68,15 @@ def _cast_many(blocked, dist, lx, ly, th, max_cells, out):
         out[k] = _cast_one(blocked, dist, lx[k], ly[k], math.cos(th[k]), math.sin(th[k]), max_cells)
 
 
+@njit(cache=True, nogil=True)
+def _cast_fan(blocked, dist, lx, ly, yaw, rel, yaw0, res, max_range, max_cells, out):
+    """``cast`` for one origin: the beam angles are ``yaw + rel`` (the same float arithmetic)."""
+    for k in range(rel.size):
+        th = (yaw + rel[k]) - yaw0
+        cells = _cast_one(blocked, dist, lx, ly, math.cos(th), math.sin(th), max_cells)
+        out[k] = np.float32(min(cells * res, max_range))
+
+
 class RayCaster:
     """Ray casting on an OccupancyMap (occupied or unknown cells block)."""
 
@@ -115,3 +124,15 @@ class RayCaster:
         out *= res
         np.minimum(out, self.max_range, out=out)
         return out.astype(np.float32).reshape(shape)
+
+    def cast_fan(self, x: float, y: float, yaw: float, rel: np.ndarray) -> np.ndarray:
+        """The ranges ``cast(x, y, yaw + rel)`` returns, bit for bit, for a fan of rays from one
+        point (a LiDAR scan): one compiled call instead of a dozen array operations, each of which
+        would let go of the GIL and wait to take it back from the simulator's other threads."""
+        m = self.map
+        (c, s), res = m._cos_sin, m.resolution
+        dx, dy = float(x) - m.origin[0], float(y) - m.origin[1]
+        out = np.empty(len(rel), dtype=np.float32)
+        _cast_fan(self._blocked, self._dist, (c * dx + s * dy) / res, (-s * dx + c * dy) / res, float(yaw),
+                  np.ascontiguousarray(rel, dtype=np.float64), m.origin[2], res, self.max_range, self._max_cells, out)
+        return out

@@ -76,3 +76,53 @@ def test_a_repeated_pose_gives_the_scan_a_fresh_lidar_casts(room):
         fresh = Lidar(room.map, LidarParams(noise_std=0.01)).scan(*pose, circles, rng=np.random.default_rng(k))
         assert np.array_equal(got, fresh)
         got[:] = 0
+
+
+def _array_scan(lidar: Lidar, x, y, yaw, circles, rng):
+    """The scan as array operations, as sim.lidar computed it before its compiled pass (frozen):
+    runs are compared sample for sample across versions, so the compiled scan must equal it."""
+    p = lidar.p
+    ox, oy = lidar.origin(x, y, yaw)
+    theta = yaw + lidar._rel
+    ranges = lidar.caster.cast(ox, oy, theta).astype(np.float64)
+    if circles:
+        dx, dy = np.cos(theta), np.sin(theta)
+        for cx, cy, r in circles:
+            if math.hypot(cx - ox, cy - oy) - r > p.max_range:
+                continue
+            ocx, ocy = ox - cx, oy - cy
+            b = ocx * dx + ocy * dy
+            c = ocx * ocx + ocy * ocy - r * r
+            disc = b * b - c
+            with np.errstate(invalid="ignore"):
+                t = -b - np.sqrt(disc)
+            hit = (disc >= 0) & (t > 0)
+            ranges = np.where(hit & (t < ranges), t, ranges)
+    far = ranges >= p.max_range - 1e-6
+    if rng is not None and p.noise_std > 0:
+        ranges = ranges + rng.normal(0.0, p.noise_std, ranges.shape)
+    ranges = np.maximum(ranges, p.min_range)
+    ranges[far] = np.inf
+    return ranges.astype(np.float32)
+
+
+@pytest.mark.parametrize("noise_std", [0.0, 0.01])
+def test_scan_equals_the_array_version_bit_for_bit(noise_std):
+    """Along the city's lane, with two pedestrians near and far, and one behind a wall."""
+    from sim.world import resolve_world
+
+    world = load_world(resolve_world("city"))
+    lidar = Lidar(world.map, LidarParams(noise_std=noise_std))
+    lane = world.lane
+    rng_poses = np.random.default_rng(7)
+    for k in range(0, len(lane) - 1, max(1, len(lane) // 60)):
+        (x, y), (x2, y2) = lane[k], lane[k + 1]
+        yaw = math.atan2(y2 - y, x2 - x) + rng_poses.normal(0, 0.2)
+        circles = [(x + 1.5 * math.cos(yaw), y + 1.5 * math.sin(yaw), 0.25), (x - 3.0, y + 2.0, 0.3),
+                   (x + 40.0, y, 0.25)][: k % 4]
+        got = lidar.scan(x, y, yaw, circles, np.random.default_rng(k))
+        want = _array_scan(lidar, x, y, yaw, circles, np.random.default_rng(k))
+        assert got.dtype == np.float32 and got.tobytes() == want.tobytes(), k
+    ox, oy = lidar.origin(x, y, yaw)
+    assert lidar.caster.cast_fan(ox, oy, yaw, lidar._rel).tobytes() == \
+        lidar.caster.cast(ox, oy, yaw + lidar._rel).tobytes()
