@@ -121,25 +121,94 @@ def image_to_ros(image: Image):
     )
 
 
-def encode_image(image: Image) -> bytes:
-    """The CDR bytes of a bgr8 frame, as rosbags writes them (tests/test_cdr.py compares the two).
+class _Writer:
+    """Little-endian CDR, as rosbags writes it: each field aligned to its own size, counted from
+    after the 4-byte encapsulation header."""
 
-    Written by hand because the frame is 760 kB: rosbags fills a fresh bytearray and ``bytes``
-    copies it again, 0.6 ms of the simulator's GIL a frame, against 0.1 ms for the header packed
-    here and the pixels joined behind it."""
+    __slots__ = ("buf",)
+
+    def __init__(self):
+        self.buf = bytearray(b"\x00\x01\x00\x00")
+
+    def pack(self, fmt: struct.Struct, align: int, *values) -> None:
+        self.buf += b"\0" * (-(len(self.buf) - 4) % align)
+        self.buf += fmt.pack(*values)
+
+    def string(self, text: str) -> None:
+        raw = text.encode() + b"\0"
+        self.pack(_U32, 4, len(raw))
+        self.buf += raw
+
+    def header(self, stamp: float, frame_id: str) -> None:
+        self.pack(_TIME, 4, *_sec_nanosec(stamp))
+        self.string(frame_id)
+
+    def array(self, values: np.ndarray, dtype: str) -> None:
+        """A sequence: its length, then the elements (the length's 4-byte alignment suits float32)."""
+        data = np.ascontiguousarray(values, dtype=dtype)
+        self.pack(_U32, 4, data.size)
+        self.buf += b"\0" * (-(len(self.buf) - 4) % data.itemsize)
+        self.buf += data.tobytes()
+
+
+_U32, _TIME = struct.Struct("<I"), struct.Struct("<iI")
+_SCAN_FLOATS, _DRIVE_FLOATS = struct.Struct("<7f"), struct.Struct("<5f")
+_POSE, _TWIST = struct.Struct("<7d"), struct.Struct("<6d")
+_NO_COVARIANCE = bytes(36 * 8)
+
+# The sensor stream's codecs write their bytes by hand: through rosbags' message objects a
+# payload costs the simulator 2-10 us a sample of Python (more with cold caches in a run), and
+# 0.1-0.6 ms for a 760 kB frame, which rosbags fills into a fresh bytearray that bytes() then
+# copies. tests/test_cdr.py checks each against rosbags' bytes, field paddings included.
+
+
+def encode_image(image: Image) -> bytes:
     pixels = np.ascontiguousarray(image.pixels, dtype=np.uint8)
     if pixels.ndim != 3 or pixels.shape[2] != 3:
         raise ValueError(f"a bgr8 frame is (height, width, 3), not {pixels.shape}")
     h, w = pixels.shape[:2]
-    sec, nsec = _sec_nanosec(image.stamp)
-    frame_id = image.frame_id.encode() + b"\0"
-    head = bytearray(b"\x00\x01\x00\x00")  # CDR little endian; alignment counts from after it
-    head += struct.pack("<iII", sec, nsec, len(frame_id)) + frame_id
-    head += b"\0" * (-(len(head) - 4) % 4)
-    head += struct.pack("<III", h, w, 5) + b"bgr8\0" + b"\0"  # encoding, then is_bigendian = 0
-    head += b"\0" * (-(len(head) - 4) % 4)
-    head += struct.pack("<II", w * 3, pixels.nbytes)  # step, then the data's length
-    return b"".join((head, pixels.data))
+    out = _Writer()
+    out.header(image.stamp, image.frame_id)
+    out.pack(_U32, 4, h)
+    out.pack(_U32, 4, w)
+    out.string("bgr8")
+    out.buf.append(0)  # is_bigendian
+    out.pack(_U32, 4, w * 3)  # step
+    out.pack(_U32, 4, pixels.nbytes)
+    return b"".join((out.buf, pixels.data))
+
+
+def encode_scan(scan: Scan) -> bytes:
+    n = len(scan.ranges)
+    out = _Writer()
+    out.header(scan.stamp, scan.frame_id)
+    out.pack(_SCAN_FLOATS, 4, scan.angle_min, scan.angle_min + scan.angle_increment * (n - 1), scan.angle_increment,
+             0.0, scan.scan_time, scan.range_min, scan.range_max)
+    out.array(scan.ranges, "<f4")
+    out.pack(_U32, 4, 0)  # no intensities
+    return bytes(out.buf)
+
+
+def encode_odometry(odom: Odometry) -> bytes:
+    out = _Writer()
+    out.header(odom.stamp, odom.frame_id)
+    out.string(odom.child_frame_id)
+    out.pack(_POSE, 8, odom.x, odom.y, 0.0, 0.0, 0.0, math.sin(odom.yaw / 2), math.cos(odom.yaw / 2))
+    out.buf += np.asarray(odom.covariance, dtype="<f8").reshape(36).tobytes()
+    out.pack(_TWIST, 8, odom.speed, 0.0, 0.0, 0.0, 0.0, odom.yaw_rate)
+    out.buf += _NO_COVARIANCE
+    return bytes(out.buf)
+
+
+def encode_drive(d: Drive) -> bytes:
+    out = _Writer()
+    out.header(d.stamp, d.frame_id)
+    out.pack(_DRIVE_FLOATS, 4, d.steering_angle, d.steering_angle_velocity, d.speed, d.acceleration, d.jerk)
+    return bytes(out.buf)
+
+
+def encode_clock(t: float) -> bytes:
+    return b"\x00\x01\x00\x00" + _TIME.pack(*_sec_nanosec(t))
 
 
 # Encodings a car's camera driver may publish (the ZED wrapper publishes bgra8) -> channels.
@@ -304,12 +373,12 @@ def _check_finite(value: Any, typename: str) -> None:
         raise DecodeError(f"{typename} carries a non-finite value")
 
 
-SCAN = Codec("sensor_msgs/msg/LaserScan", scan_to_ros, scan_from_ros)
+SCAN = Codec("sensor_msgs/msg/LaserScan", scan_to_ros, scan_from_ros, encode_scan)
 IMAGE = Codec("sensor_msgs/msg/Image", image_to_ros, image_from_ros, encode_image)
-ODOMETRY = Codec("nav_msgs/msg/Odometry", odometry_to_ros, odometry_from_ros)
-DRIVE = Codec("ackermann_msgs/msg/AckermannDriveStamped", drive_to_ros, drive_from_ros)
+ODOMETRY = Codec("nav_msgs/msg/Odometry", odometry_to_ros, odometry_from_ros, encode_odometry)
+DRIVE = Codec("ackermann_msgs/msg/AckermannDriveStamped", drive_to_ros, drive_from_ros, encode_drive)
 POSE_ARRAY = Codec("geometry_msgs/msg/PoseArray", pose_list_to_ros, pose_list_from_ros)
-CLOCK = Codec("rosgraph_msgs/msg/Clock", clock_to_ros, clock_from_ros)
+CLOCK = Codec("rosgraph_msgs/msg/Clock", clock_to_ros, clock_from_ros, encode_clock)
 POSE_STAMPED = Codec("geometry_msgs/msg/PoseStamped", pose_stamped_to_ros, pose_stamped_from_ros)
 POSE_COV = Codec("geometry_msgs/msg/PoseWithCovarianceStamped", pose_cov_to_ros, pose_cov_from_ros)
 STRING = Codec("std_msgs/msg/String", *_scalar("std_msgs/msg/String", str))

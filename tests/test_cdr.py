@@ -186,6 +186,28 @@ def test_image_encoder_writes_rosbags_bytes(frame_id, shape):
     assert cdr.IMAGE.decode(cdr.IMAGE.encode(Image(STAMP, view, frame_id))).pixels.tolist() == view.tolist()
 
 
+@pytest.mark.parametrize("frame_id", ["", "l", "la", "las", "lase", "laser_frame"])
+def test_hand_written_encoders_write_rosbags_bytes(frame_id):
+    """Every codec with its own encoder against rosbags serializing its message object, for every
+    padding the strings leave before the fields that follow them."""
+    rng = np.random.default_rng(len(frame_id))
+    for k in range(20):
+        stamp = float(rng.uniform(0, 2e4)) if k else 0.0
+        ranges = rng.uniform(0.05, 12.0, int(rng.integers(1, 1082))).astype(np.float32)
+        ranges[rng.random(ranges.size) < 0.1] = np.inf
+        values = [
+            (cdr.SCAN, Scan(stamp, float(rng.uniform(-3, 0)), float(rng.uniform(1e-3, 1e-2)), 0.06, 10.0, ranges,
+                            frame_id, float(rng.uniform(0, 0.1)))),
+            (cdr.ODOMETRY, Odometry(stamp, *rng.normal(0, 30, 2), float(rng.uniform(-4, 4)), *rng.normal(0, 2, 2),
+                                    frame_id, frame_id[::-1] + "x" * k, rng.normal(0, 1, 36))),
+            (cdr.DRIVE, Drive(stamp, *rng.normal(0, 2, 5), frame_id)),
+            (cdr.CLOCK, stamp),
+        ]
+        for codec, value in values:
+            assert codec.encoder is not None
+            assert codec.encode(value) == cdr.serialize(codec.to_ros(value), codec.typename), (codec.typename, k)
+
+
 def test_image_encoder_rejects_what_is_not_bgr8():
     with pytest.raises(ValueError, match=r"\(height, width, 3\)"):
         cdr.IMAGE.encode(Image(STAMP, np.zeros((4, 5), np.uint8)))
