@@ -216,12 +216,9 @@ class Camera:
     def _draw_walls(self, img: np.ndarray, x: float, y: float, yaw: float) -> None:
         if self.caster is None:
             return
-        c, s = math.cos(yaw), math.sin(yaw)
         n, d = self._col_near, self._col_dir
-        ox, oy = x + c * n[:, 0] - s * n[:, 1], y + s * n[:, 0] + c * n[:, 1]
-        theta = yaw + self._col_angle
         limit = self.caster.max_range - 1e-3
-        dist = self.caster.cast(ox, oy, theta).astype(np.float64)
+        dist = self.caster.cast_rigid(x, y, yaw, n, self._col_angle).astype(np.float64)
         hit = dist < limit
         if not hit.any():
             return

@@ -40,6 +40,7 @@ class Lidar:
         self.p = params or LidarParams()
         self.caster = caster or RayCaster(occ_map, self.p.max_range)
         self._rel = (self.p.angle_min + self.p.angle_increment * np.arange(self.p.beams)).astype(np.float64)
+        self._mount = np.tile([self.p.mount_x, 0.0], (self.p.beams, 1))  # every beam leaves the same point
         self._last = None  # (pose, theta, map ranges) of the last scan: a car standing still casts once
 
     def origin(self, x: float, y: float, yaw: float) -> tuple[float, float]:
@@ -54,7 +55,7 @@ class Lidar:
             _, theta, ranges = self._last  # never written in place below
         else:
             theta = yaw + self._rel
-            ranges = self.caster.cast_fan(ox, oy, yaw, self._rel).astype(np.float64)
+            ranges = self.caster.cast_rigid(x, y, yaw, self._mount, self._rel).astype(np.float64)
             self._last = (key, theta, ranges)
         near = [c for c in circles if math.hypot(c[0] - ox, c[1] - oy) - c[2] <= self.p.max_range]
         cos_t, sin_t = (np.cos(theta), np.sin(theta)) if near else (_NONE, _NONE)

@@ -69,10 +69,17 @@ def _cast_many(blocked, dist, lx, ly, th, max_cells, out):
 
 
 @njit(cache=True, nogil=True)
-def _cast_fan(blocked, dist, lx, ly, yaw, rel, yaw0, res, max_range, max_cells, out):
-    """``cast`` for one origin: the beam angles are ``yaw + rel`` (the same float arithmetic)."""
-    for k in range(rel.size):
-        th = (yaw + rel[k]) - yaw0
+def _cast_rigid(blocked, dist, x, y, yaw, c, s, offsets, angles, frame, max_range, max_cells, out):
+    """``cast`` of rays fixed to a body at (x, y, yaw), with numpy's arithmetic in numpy's order:
+    ray k leaves ``offsets[k]`` (body frame) at ``angles[k]`` (body frame); ``frame`` is the
+    map's (origin x, origin y, cos, sin, yaw, resolution)."""
+    x0, y0, c0, s0, yaw0, res = frame
+    for k in range(angles.size):
+        ox = x + c * offsets[k, 0] - s * offsets[k, 1]
+        oy = y + s * offsets[k, 0] + c * offsets[k, 1]
+        dx, dy = ox - x0, oy - y0
+        lx, ly = (c0 * dx + s0 * dy) / res, (-s0 * dx + c0 * dy) / res
+        th = (yaw + angles[k]) - yaw0
         cells = _cast_one(blocked, dist, lx, ly, math.cos(th), math.sin(th), max_cells)
         out[k] = np.float32(min(cells * res, max_range))
 
@@ -97,6 +104,8 @@ class RayCaster:
             dist = np.full(blocked.shape, 1e9)
         self._dist = np.ascontiguousarray(dist, dtype=np.float64)
         self._max_cells = self.max_range / occ_map.resolution
+        c, s = occ_map._cos_sin
+        self._frame = (occ_map.origin[0], occ_map.origin[1], c, s, occ_map.origin[2], occ_map.resolution)
 
     @property
     def blocked(self) -> np.ndarray:
@@ -125,14 +134,13 @@ class RayCaster:
         np.minimum(out, self.max_range, out=out)
         return out.astype(np.float32).reshape(shape)
 
-    def cast_fan(self, x: float, y: float, yaw: float, rel: np.ndarray) -> np.ndarray:
-        """The ranges ``cast(x, y, yaw + rel)`` returns, bit for bit, for a fan of rays from one
-        point (a LiDAR scan): one compiled call instead of a dozen array operations, each of which
-        would let go of the GIL and wait to take it back from the simulator's other threads."""
-        m = self.map
-        (c, s), res = m._cos_sin, m.resolution
-        dx, dy = float(x) - m.origin[0], float(y) - m.origin[1]
-        out = np.empty(len(rel), dtype=np.float32)
-        _cast_fan(self._blocked, self._dist, (c * dx + s * dy) / res, (-s * dx + c * dy) / res, float(yaw),
-                  np.ascontiguousarray(rel, dtype=np.float64), m.origin[2], res, self.max_range, self._max_cells, out)
+    def cast_rigid(self, x: float, y: float, yaw: float, offsets: np.ndarray, angles: np.ndarray) -> np.ndarray:
+        """The float32 ranges ``cast`` gives, bit for bit, for rays fixed to a body at (x, y, yaw):
+        ray k leaves body point ``offsets[k]`` (N x 2) at body angle ``angles[k]`` (a LiDAR's
+        beams, a camera's columns). One compiled call instead of a dozen array operations,
+        each of which lets go of the GIL and then waits to take it back from the simulator's
+        other threads."""
+        out = np.empty(len(angles), dtype=np.float32)
+        _cast_rigid(self._blocked, self._dist, float(x), float(y), float(yaw), math.cos(yaw), math.sin(yaw),
+                    offsets, angles, self._frame, self.max_range, self._max_cells, out)
         return out

@@ -57,6 +57,27 @@ def test_rotated_and_shifted_origin():
     assert np.max(np.abs(got - analytic_box(lx, ly, lth))) <= RES
 
 
+@pytest.mark.parametrize("origin", [(0.0, 0.0, 0.0), (25.9, 48.5, 3.14)])
+def test_rays_fixed_to_a_body_equal_cast_bit_for_bit(origin):
+    """cast_rigid is cast with the body's pose applied as the simulator's array code applied it."""
+    occ_map = box_map(origin)
+    rc = RayCaster(occ_map, max_range=6.0)  # some rays end at max range
+    rng = np.random.default_rng(3)
+    offsets = rng.uniform(-0.4, 0.4, (300, 2))
+    angles = rng.uniform(-math.pi, math.pi, 300)
+    c0, s0 = math.cos(origin[2]), math.sin(origin[2])
+    for _ in range(20):
+        lx, ly, lyaw = rng.uniform(1.0, 9.0), rng.uniform(1.0, 7.0), rng.uniform(-math.pi, math.pi)
+        x, y, yaw = origin[0] + c0 * lx - s0 * ly, origin[1] + s0 * lx + c0 * ly, lyaw + origin[2]
+        c, s = math.cos(yaw), math.sin(yaw)
+        ox = x + c * offsets[:, 0] - s * offsets[:, 1]
+        oy = y + s * offsets[:, 0] + c * offsets[:, 1]
+        want = rc.cast(ox, oy, yaw + angles)
+        got = rc.cast_rigid(x, y, yaw, offsets, angles)
+        assert got.dtype == np.float32 and got.tobytes() == want.tobytes()
+    assert np.any(want == 6.0) and np.any(want < 6.0)
+
+
 def test_max_range_broadcast_and_edge_cases():
     rc = RayCaster(box_map(), max_range=2.0)
     beams = np.linspace(-math.pi, math.pi, 7)

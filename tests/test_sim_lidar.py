@@ -123,6 +123,3 @@ def test_scan_equals_the_array_version_bit_for_bit(noise_std):
         got = lidar.scan(x, y, yaw, circles, np.random.default_rng(k))
         want = _array_scan(lidar, x, y, yaw, circles, np.random.default_rng(k))
         assert got.dtype == np.float32 and got.tobytes() == want.tobytes(), k
-    ox, oy = lidar.origin(x, y, yaw)
-    assert lidar.caster.cast_fan(ox, oy, yaw, lidar._rel).tobytes() == \
-        lidar.caster.cast(ox, oy, yaw + lidar._rel).tobytes()
