@@ -2,7 +2,9 @@
 
 rosbags is an independent, maintained implementation of ROS 2 serialization that needs no ROS
 install; we only add the ackermann_msgs definitions it does not ship. Every decoder here turns any
-malformed payload into :class:`DecodeError`, so the I/O layer can drop and count it.
+malformed payload into :class:`DecodeError`, so the I/O layer can drop and count it. The messages
+of the sensor stream (scan, image, odometry, drive, clock) are encoded by hand, hundreds a
+simulated second; rosbags stays their reference (tests/test_cdr.py) and every other's encoder.
 """
 
 from __future__ import annotations

@@ -104,8 +104,8 @@ class RayCaster:
             dist = np.full(blocked.shape, 1e9)
         self._dist = np.ascontiguousarray(dist, dtype=np.float64)
         self._max_cells = self.max_range / occ_map.resolution
-        c, s = occ_map._cos_sin
-        self._frame = (occ_map.origin[0], occ_map.origin[1], c, s, occ_map.origin[2], occ_map.resolution)
+        x0, y0, yaw0 = occ_map.origin
+        self._frame = (x0, y0, math.cos(yaw0), math.sin(yaw0), yaw0, occ_map.resolution)  # as the map's own
 
     @property
     def blocked(self) -> np.ndarray:
@@ -140,7 +140,11 @@ class RayCaster:
         beams, a camera's columns). One compiled call instead of a dozen array operations,
         each of which lets go of the GIL and then waits to take it back from the simulator's
         other threads."""
-        out = np.empty(len(angles), dtype=np.float32)
+        offsets = np.ascontiguousarray(offsets, dtype=np.float64)
+        angles = np.ascontiguousarray(angles, dtype=np.float64)
+        if angles.ndim != 1 or offsets.shape != (angles.size, 2):
+            raise ValueError(f"offsets must be (N, 2) for N angles, got {offsets.shape} for {angles.shape}")
+        out = np.empty(angles.size, dtype=np.float32)
         _cast_rigid(self._blocked, self._dist, float(x), float(y), float(yaw), math.cos(yaw), math.sin(yaw),
                     offsets, angles, self._frame, self.max_range, self._max_cells, out)
         return out

@@ -76,6 +76,8 @@ def test_rays_fixed_to_a_body_equal_cast_bit_for_bit(origin):
         got = rc.cast_rigid(x, y, yaw, offsets, angles)
         assert got.dtype == np.float32 and got.tobytes() == want.tobytes()
     assert np.any(want == 6.0) and np.any(want < 6.0)
+    with pytest.raises(ValueError, match=r"offsets must be \(N, 2\)"):
+        rc.cast_rigid(x, y, yaw, offsets[:-1], angles)
 
 
 def test_max_range_broadcast_and_edge_cases():
