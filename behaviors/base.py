@@ -135,17 +135,23 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         self.p = SimpleNamespace(**self.resolve_params(params))
         remap = remap or {}
         self.bb = self.attach_blackboard_client(name=name)
-        for short, key in self.KEYS.items():
+        keys = self.keys_used()
+        for short, key in keys.items():
             self.bb.register_key(key=short, access=key.access, remap_to=remap.get(key.default, key.default))
         remappings = self.bb.remappings  # the client's own record: absolute short name -> storage key
         self._storage_key = {short: remappings[Blackboard.absolute_name(self.bb.namespace, short)]
-                             for short in self.KEYS}
+                             for short in keys}
         self._writable_key = {short: name for short, name in self._storage_key.items()
-                              if self.KEYS[short].access in (Access.WRITE, Access.EXCLUSIVE_WRITE)}
+                              if keys[short].access in (Access.WRITE, Access.EXCLUSIVE_WRITE)}
         self.clock = None
         self.arbiter = None
         self.events = None
         self.profile = None
+
+    def keys_used(self) -> dict[str, Key]:
+        """The declared keys this instance registers: all of ``KEYS``, unless its parameters pick
+        some (the service subscribes to the sensors whose keys some leaf reads)."""
+        return self.KEYS
 
     @classmethod
     def resolve_params(cls, params: dict[str, Any]) -> dict[str, Any]:

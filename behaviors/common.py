@@ -107,6 +107,10 @@ class SensorFresh(RaceBehaviour):
     }
     KEYS = {f"{s}_received": Key(f"/sensors/{s}_received") for s in SENSORS}
 
+    def keys_used(self) -> dict[str, Key]:
+        name = f"{self.p.sensor}_received"
+        return {name: self.KEYS[name]}
+
     def update(self) -> Status:
         received = self.read(f"{self.p.sensor}_received")
         if received is None:

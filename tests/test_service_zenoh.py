@@ -185,6 +185,15 @@ def test_only_the_sensors_the_tree_reads_are_subscribed(running_scan, client):
     assert st["sensors_unused"] == ["image", "pose"]
 
 
+def test_a_freshness_guard_subscribes_to_its_own_sensor_only(tmp_path):
+    path = tmp_path / "guarded.yaml"
+    path.write_text(TREE.replace("        - type: HaveGoals\n", "        - type: HaveGoals\n        - type: SensorFresh\n"
+                                 "          sensor: odom\n"))
+    py_trees.blackboard.Blackboard.clear()
+    load(path).build()
+    assert channels_read() == ("odom",)
+
+
 @pytest.mark.parametrize("tree,expected", [("city_driving", ("scan", "odom", "pose")),
                                            ("track_racing", ("scan", "image", "odom", "pose"))])
 def test_the_shipped_trees_read_these_sensors(tree, expected):
