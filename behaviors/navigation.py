@@ -108,11 +108,6 @@ class SelectGoal(RaceBehaviour):
         return Status.SUCCESS
 
 
-def _degenerate(pts: np.ndarray) -> bool:
-    """Fewer than two distinct points (a slice of zero length)."""
-    return is_degenerate(pts, 1e-9)
-
-
 @register
 class PlanPath(RaceBehaviour):
     """Plan the original team's three-part route to ``/mission/goal``; SUCCESS once a route exists.
@@ -200,7 +195,7 @@ class PlanPath(RaceBehaviour):
         route = np.vstack([p for p in (parts.part_a, lane[1:], parts.part_c[1:]) if len(p)])
         if lead is not None:
             route = np.vstack([lead, route])
-        if _degenerate(route):  # already on the goal
+        if is_degenerate(route):  # already on the goal
             return np.array([start, goal], dtype=float)
         return clean_polyline(route)
 
@@ -307,7 +302,7 @@ class FollowPath(RaceBehaviour):
         warm = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 1.0]])
         self.pursuit.step(slice_by_arc(warm, 0.5, 2.0, arc_lengths(warm)), 0.0, 0.1, 0.0)
         heading_range(warm)
-        _degenerate(warm)
+        is_degenerate(warm)
 
     def _track(self, path: np.ndarray, x: float, y: float) -> float:
         """Arc position of the car on ``path``, searched near the last one."""
@@ -318,7 +313,7 @@ class FollowPath(RaceBehaviour):
             self.speed_cmd = 0.0
         lo = max(0.0, self.progress - 1.0)
         window = slice_by_arc(path, lo, min(float(self.cum[-1]), self.progress + 3.0), self.cum)
-        if _degenerate(window):
+        if is_degenerate(window):
             return self.progress
         self.progress = lo + nearest_point(clean_polyline(window), (x, y)).arc_length
         return self.progress
@@ -355,7 +350,7 @@ class FollowPath(RaceBehaviour):
             return Status.SUCCESS
         window = slice_by_arc(path, max(0.0, s - 0.5), min(float(self.cum[-1]), s + self.p.max_lookahead + 2.0),
                               self.cum)
-        if _degenerate(window):
+        if is_degenerate(window):
             window = clean_polyline(path)[-2:]
         cmd = self.pursuit.step(clean_polyline(window), pose.x, pose.y, pose.yaw, pose.speed)
         self.speed_cmd = self.speed_for(s, remaining)

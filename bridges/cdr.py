@@ -132,8 +132,11 @@ class _Writer:
     def __init__(self):
         self.buf = bytearray(b"\x00\x01\x00\x00")
 
+    def align(self, size: int) -> None:
+        self.buf += b"\0" * (-(len(self.buf) - 4) % size)
+
     def pack(self, fmt: struct.Struct, align: int, *values) -> None:
-        self.buf += b"\0" * (-(len(self.buf) - 4) % align)
+        self.align(align)
         self.buf += fmt.pack(*values)
 
     def string(self, text: str) -> None:
@@ -149,7 +152,7 @@ class _Writer:
         """A sequence: its length, then the elements (the length's 4-byte alignment suits float32)."""
         data = np.ascontiguousarray(values, dtype=dtype)
         self.pack(_U32, 4, data.size)
-        self.buf += b"\0" * (-(len(self.buf) - 4) % data.itemsize)
+        self.align(data.itemsize)
         self.buf += data.tobytes()
 
 

@@ -351,6 +351,7 @@ class Camera:
             cv2.subtract(out, minus, dst=out)
         return out
 
+
 def _pt(u, v):
     return int(round(u * 16)), int(round(v * 16))
 

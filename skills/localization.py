@@ -49,7 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from skills.maps import OccupancyMap
+from skills.maps import FREE, OccupancyMap
 from skills.raycast import RayCaster, _cast_one
 
 
@@ -294,10 +294,7 @@ class MCL:
         angles = angle_min + idx * angle_increment
         ll, ll_wide, through = self.log_likelihood(ranges[idx], angles)
         # outside the map or inside a wall: impossible poses
-        rows, cols = self.map.world_to_cell(self.particles[:, 0], self.particles[:, 1])
-        inside = self.map.in_bounds(rows, cols)
-        ok = np.zeros(len(ll), dtype=bool)
-        ok[inside] = self.map.grid[rows[inside], cols[inside]] == 0
+        ok = self._on_free_cells(self.particles)
         ll = np.where(ok, ll, -np.inf)
         ll_wide = np.where(ok, ll_wide, -np.inf)
         # per-beam likelihood of the best hypothesis, smoothed over a few scans
@@ -340,6 +337,14 @@ class MCL:
             self.particles[slots, 2] = _wrap(self.particles[slots, 2])
             self.weights = np.full(n, 1.0 / n)
             self.probe_switches += 1
+
+    def _on_free_cells(self, poses: np.ndarray) -> np.ndarray:
+        """Which poses stand on a free cell of the map (outside it: not)."""
+        rows, cols = self.map.world_to_cell(poses[:, 0], poses[:, 1])
+        inside = self.map.in_bounds(rows, cols)
+        ok = np.zeros(len(poses), dtype=bool)
+        ok[inside] = self.map.grid[rows[inside], cols[inside]] == FREE
+        return ok
 
     def _resample_and_inject(self, ranges: np.ndarray, angles: np.ndarray) -> None:
         cfg = self.cfg
@@ -400,10 +405,7 @@ class MCL:
         if cfg.probe_reverse:  # the same corridor driven the other way sees a similar scan too
             cand = np.vstack([cand, np.column_stack([xy, np.full(uu.size, _wrap(est[2] + math.pi))])])
             uu = np.concatenate([uu, uu])
-        rows, cols = self.map.world_to_cell(cand[:, 0], cand[:, 1])
-        inside = self.map.in_bounds(rows, cols)
-        ok = np.zeros(len(cand), dtype=bool)
-        ok[inside] = self.map.grid[rows[inside], cols[inside]] == 0
+        ok = self._on_free_cells(cand)
         near = (np.abs(uu) <= 0.5) & (np.abs(_wrap(cand[:, 2] - est[2])) < 1.0)
         cand = cand[ok & ~near]  # the cloud itself covers its first half metre
         if len(cand) == 0:

@@ -41,10 +41,10 @@ def _crossing(a0: float, a1: float, b0: float, b1: float, c0: float, c1: float, 
     qb = 2 * (f0 * d0 + f1 * d1)
     qc = (f0 * f0 + f1 * f1) - r * r
     disc = qb * qb - 4 * qa * qc
-    root = math.sqrt(disc if (disc >= 0.0 or math.isnan(disc)) else 0.0)
     best = math.nan
     if disc < 0:
         return best
+    root = math.sqrt(disc)  # NaN stays NaN, as numpy's sqrt(maximum(disc, 0)) keeps it
     den = 2 * qa
     if den == 0.0:  # a zero-length segment: numpy's t is inf or NaN, never a crossing
         return best
