@@ -6,7 +6,9 @@ Peers, on the same payload bytes: rosbags' ``deserialize_cdr`` alone (what a use
 gets: a message object, no plain types, no validation), and ``bridges.cdr`` decode (rosbags'
 deserialize + conversion to ``bridges.types`` + checks). The ratio is the price of the conversion
 and the checks; the budget share is the decode time over the sensor's frame period (40 Hz LiDAR:
-25 ms, 30 Hz camera: 33.3 ms). Encoding (the simulator's side) is printed too.
+25 ms, 30 Hz camera: 33.3 ms). Encoding (the simulator's side) is printed too, and then for every
+codec with a hand-written encoder against rosbags serializing the same message (its peer, the
+reference the tests hold it to), interleaved value by value.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bridges import cdr  # noqa: E402
-from bridges.types import Image, Scan  # noqa: E402
+from bridges.types import Drive, Image, Odometry, Scan  # noqa: E402
 
 
 def median_us(fn, repeats: int) -> float:
@@ -80,6 +82,23 @@ def main() -> None:
     for name, size, plain, ours, ratio, share, enc in rows:
         print(f"{name:34} {size:8d} {plain:9.1f} {ours:9.1f} {ratio:6.2f} {share:7.3f}% {enc:9.1f}")
     print("budget = bridges decode time / frame period (LaserScan 40 Hz = 25 ms, Image 30 Hz = 33.3 ms)")
+
+    print(f"\nencode, microseconds, median of 5 interleaved rounds of {n // 5} runs each (a frame: "
+          f"{max(200, n // 10) // 5}): rosbags (to_ros + serialize_cdr + bytes) against bridges.cdr's hand-written "
+          f"encoder")
+    print(f"{'message':34} {'rosbags':>9} {'bridges':>9} {'speed-up':>9}")
+    values = [("LaserScan 1081 beams", cdr.SCAN, scan), ("Image 672x376 bgr8", cdr.IMAGE, image),
+              ("Odometry", cdr.ODOMETRY, Odometry(1.0, 1.0, 2.0, 0.3, 1.0, 0.1, "odom", "base_link")),
+              ("AckermannDriveStamped", cdr.DRIVE, Drive(1.0, 1.0, 0.1)), ("Clock", cdr.CLOCK, 1.02)]
+    for name, codec, value in values:
+        reps = max(200, n // 10) if codec is cdr.IMAGE else n
+        peer = []
+        ours = []
+        for _ in range(5):  # interleaved rounds: the machine's load moves both alike
+            peer.append(median_us(lambda c=codec, v=value: cdr.serialize(c.to_ros(v), c.typename), reps // 5))
+            ours.append(median_us(lambda c=codec, v=value: c.encode(v), reps // 5))
+        p, o = statistics.median(peer), statistics.median(ours)
+        print(f"{name:34} {p:9.1f} {o:9.1f} {p / o:8.1f}x")
 
 
 if __name__ == "__main__":
