@@ -162,9 +162,9 @@ _POSE, _TWIST = struct.Struct("<7d"), struct.Struct("<6d")
 _NO_COVARIANCE = bytes(36 * 8)
 
 # The sensor stream's codecs write their bytes by hand: through rosbags' message objects a
-# payload costs the simulator 2-10 us a sample of Python (more with cold caches in a run), and
-# 0.1-0.6 ms for a 760 kB frame, which rosbags fills into a fresh bytearray that bytes() then
-# copies. tests/test_cdr.py checks each against rosbags' bytes, field paddings included.
+# payload costs the simulator 2-3x the time (bench/codecs.py; more with cold caches in a run),
+# and a 760 kB frame goes into a fresh bytearray that bytes() then copies again, up to 0.6 ms
+# when the pages are new. tests/test_cdr.py checks each against rosbags' bytes, paddings included.
 
 
 def encode_image(image: Image) -> bytes:
