@@ -22,28 +22,7 @@ import zenoh
 
 from bridges import cdr
 from bridges.keystyle import in_order, make_style
-from racetree.profile import Profile
-
-
-def zenoh_config(profile: Profile, connect: list[str] | None = None, listen: list[str] | None = None,
-                 mode: str | None = None) -> zenoh.Config:
-    """The session config: the profile's Zenoh file (TLS, ACL, ...) first, then its settings on top."""
-    z = profile.zenoh
-    conf = zenoh.Config.from_file(z.config_file) if z.config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode or z.mode))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
-    endpoints = connect if connect is not None else z.connect
-    if endpoints:
-        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
-    endpoints = listen if listen is not None else z.listen
-    if endpoints:
-        conf.insert_json5("listen/endpoints", json.dumps(endpoints))
-    if z.namespace and profile.key_style == "ros2dds":
-        # ros2dds keys are plain names, so Zenoh's own namespace prefixes them (as the bridge's
-        # `namespace` option does); rmw_zenoh keys start with the domain, so its style places the
-        # namespace inside the key and the JSON keys get the prefix from the Bus.
-        conf.insert_json5("namespace", json.dumps(z.namespace))
-    return conf
+from racetree.profile import Profile, zenoh_config  # noqa: F401  (re-exported: the session config lives with the profile)
 
 
 @dataclass

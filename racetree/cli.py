@@ -268,7 +268,7 @@ def _client_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--namespace", metavar="NS", help="the service's namespace (keys are prefixed NS/)")
 
 
-def build_parser(with_sim: bool = True) -> argparse.ArgumentParser:
+def build_parser(with_sim: bool = True, command: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="racetree",
         description="Behavior-tree orchestration for small autonomous racecars over Zenoh.",
@@ -327,13 +327,35 @@ def build_parser(with_sim: bool = True) -> argparse.ArgumentParser:
         sub.add_parser("sim", help=sim_help, add_help=False)
     p = sub.add_parser("demo", help="the default simulated mission (what `make demo` runs)")
     p.set_defaults(func=cmd_demo)
+    _mount_modules(sub, command)
     return parser
+
+
+# Commands kept in modules of their own, imported only when the command line asks for one.
+MODULE_COMMANDS = {
+    "deploy": ("racetree.deploy.cli", "install, upgrade, roll back or inspect racetree on a car over ssh"),
+    "security": ("racetree.security", "generate the CA, certificates, passwords and access control for a car"),
+    "deadman": ("racetree.deadman", "on the car: put stops on the safety key while the service is not driving"),
+}
+
+
+def _mount_modules(sub, command: str | None) -> None:
+    import importlib
+
+    for name, (module, help_text) in MODULE_COMMANDS.items():
+        if command != name:
+            sub.add_parser(name, help=help_text, add_help=False)
+            continue
+        mod = importlib.import_module(module)
+        p = sub.add_parser(name, help=help_text, description=mod.__doc__.split("\n\n")[0])
+        mod.add_arguments(p)
+        p.set_defaults(func=mod.run)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     command = next((a for a in argv if not a.startswith("-")), None)
-    parser = build_parser(with_sim=command == "sim")
+    parser = build_parser(with_sim=command == "sim", command=command)
     args = parser.parse_args(argv)
     try:
         return args.func(args)

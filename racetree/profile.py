@@ -6,6 +6,7 @@ differs. ``racetree run --profile NAME`` looks in racetree/profiles/ first, then
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -177,3 +178,28 @@ def _keys(file: str, node: yaml.Node, profile: Profile, problems: list[Diagnosti
             problems.append(Diagnostic.at(file, value_node, f"key for '{channel}' must be a plain Zenoh key, got {key!r}"))
             continue
         profile.keys[channel] = key.strip("/")
+
+
+def zenoh_config(profile: Profile, connect: list[str] | None = None, listen: list[str] | None = None,
+                 mode: str | None = None):
+    """The session config (a ``zenoh.Config``): the profile's Zenoh file (TLS, ACL, ...) first, then
+    its settings on top. Here rather than in the service's bus so the deadman, which must not share
+    the service's code path, builds its session the same way."""
+    import zenoh  # only the processes that open a session pay for it
+
+    z = profile.zenoh
+    conf = zenoh.Config.from_file(z.config_file) if z.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode or z.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
+    endpoints = connect if connect is not None else z.connect
+    if endpoints:
+        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
+    endpoints = listen if listen is not None else z.listen
+    if endpoints:
+        conf.insert_json5("listen/endpoints", json.dumps(endpoints))
+    if z.namespace and profile.key_style == "ros2dds":
+        # ros2dds keys are plain names, so Zenoh's own namespace prefixes them (as the bridge's
+        # `namespace` option does); rmw_zenoh keys start with the domain, so its style places the
+        # namespace inside the key and the JSON keys get the prefix from the Bus.
+        conf.insert_json5("namespace", json.dumps(z.namespace))
+    return conf

@@ -1,0 +1,81 @@
+"""How fast the deadman stops the car: SIGKILL of a driving service, and a killed router.
+
+    .venv/bin/python bench/deadman.py [--kills 20] [--router-kills 5] [--zenohd PATH]
+
+Real processes on loopback (tests/deadman_rig.py): a router (a Python router session, or zenohd
+with ``--zenohd``), ``racetree run`` driving at 1 m/s, ``racetree deadman``, and an observer that
+timestamps what arrives on the safety key. Per kill: SIGKILL the service, time until the first stop
+arrives at the observer, restart the service, wait until it drives and the deadman has let go.
+Router kills: SIGKILL the router, time until the deadman logged ``router_lost`` (its stops cannot
+leave the car without a router; journald keeps the log), restart it, time until the first stop
+reaches the observer, then until the car is released again. Prints p50/p99/max and the load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tests.deadman_rig import Rig  # noqa: E402
+
+
+def pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
+
+
+def line(name: str, values: list[float]) -> str:
+    ms = [v * 1000 for v in values]
+    return (f"{name:<44} n={len(ms):<3} p50 {statistics.median(ms):7.1f} ms  p99 {pct(ms, 0.99):7.1f} ms  "
+            f"max {max(ms):7.1f} ms")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--kills", type=int, default=20)
+    ap.add_argument("--router-kills", type=int, default=5)
+    ap.add_argument("--zenohd", type=Path, help="use this zenohd as the router (default: a Python router)")
+    args = ap.parse_args()
+    kill, lost, back = [], [], []
+    with tempfile.TemporaryDirectory() as tmp, Rig(Path(tmp), args.zenohd) as rig:
+        rig.wait_driving()
+        for i in range(args.kills):
+            t = rig.kill_service()
+            latency = rig.first_stop_after(t)
+            if latency is None:
+                print(f"kill {i}: NO STOP within 3 s", file=sys.stderr)
+                return 1
+            kill.append(latency)
+            rig.start_service()
+            rig.wait_driving()
+        for i in range(args.router_kills):
+            wall = rig.kill_router()
+            noticed = rig.router_lost_after(wall)
+            if noticed is None:
+                print(f"router kill {i}: the deadman did not notice within 3 s", file=sys.stderr)
+                return 1
+            lost.append(noticed)
+            rig.start_router()
+            up = time.monotonic()
+            first = rig.first_stop_after(up, timeout=10)
+            if first is not None:
+                back.append(first)
+            rig.wait_driving()
+    load = os.getloadavg()
+    print(f"deadman latency, {'zenohd' if args.zenohd else 'Python router'}; load average {load[0]:.2f} {load[1]:.2f}")
+    print(line("SIGKILL service -> stop on safety key", kill))
+    print(line("SIGKILL router -> deadman logs router_lost", lost))
+    if back:
+        print(line("router back -> first stop on safety key", back))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
