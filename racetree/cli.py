@@ -164,10 +164,12 @@ def cmd_run(args) -> int:
 def _client_session(args):
     import zenoh
 
-    conf = zenoh.Config()
+    secured = getattr(args, "zenoh_config", None)  # TLS and credentials (racetree security init)
+    conf = zenoh.Config.from_file(secured) if secured else zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps(args.connect or [DEFAULT_ENDPOINT]))
+    if args.connect or not secured:
+        conf.insert_json5("connect/endpoints", json.dumps(args.connect or [DEFAULT_ENDPOINT]))
     if args.namespace:
         conf.insert_json5("namespace", json.dumps(args.namespace))
     try:
@@ -266,6 +268,8 @@ def _client_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", metavar="EP",
                    help=f"Zenoh endpoint of a router or of the service (default {DEFAULT_ENDPOINT}); repeatable")
     p.add_argument("--namespace", metavar="NS", help="the service's namespace (keys are prefixed NS/)")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh client config with TLS and credentials, e.g. clients/operator-NAME.json5 from `racetree security init`")
 
 
 def build_parser(with_sim: bool = True, command: str | None = None) -> argparse.ArgumentParser:

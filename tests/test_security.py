@@ -102,6 +102,8 @@ def secured_car(tmp_path_factory):
         service = subprocess.Popen(_cli("run", str(d / "tree.yaml"), "--profile", str(d / "profile.yaml"),
                                         "--connect", endpoint, "--quiet"), cwd=REPO, stdout=subprocess.DEVNULL,
                                    stderr=open(d / "service.log", "wb"))  # noqa: SIM115
+        with zenoh.open(_config(layout, "operator-alice", endpoint)) as operator:
+            assert _wait_for(lambda: _service_status(operator) is not None, 30), (d / "service.log").read_text()
         yield {"layout": layout, "endpoint": endpoint, "dir": d, "service": service}
     finally:
         for proc in (service, router):
@@ -171,8 +173,6 @@ def test_only_the_service_drives_and_only_operators_send_goals(secured_car):
         drive = Recorder(car, DRIVE_KEY)
         events = Recorder(operator, "racetree/events")
         bob_sees = Recorder(observer, "racetree/**")
-        assert _wait_for(lambda: any(json.loads(p)["type"] == "started" for p in events.payloads("racetree/events"))
-                         or _service_status(operator) is not None, 20), "the secured service did not come up"
         for session in (operator, observer, stolen):
             session.put(DRIVE_KEY, _drive(3.0))
         observer.put("racetree/goals", json.dumps({"goals": [[9, 9]]}))
@@ -275,3 +275,16 @@ def test_the_same_with_zenoh_cli_as_the_client(secured_car, tmp_path):
         watcher.close()
         operator.close()
     assert os.path.exists(secured_car["dir"] / "zenohd.log")
+
+
+def test_racetree_goal_with_an_operator_config_is_accepted_and_an_observer_is_not_heard(secured_car):
+    layout, ep = secured_car["layout"], secured_car["endpoint"]
+
+    def goal(identity: str) -> subprocess.CompletedProcess:
+        return subprocess.run(_cli("goal", "6,7", "--zenoh-config", str(layout.client_config(identity)), "--connect", ep,
+                                   "--wait", "3"), capture_output=True, text=True, cwd=REPO, timeout=60)
+
+    ok = goal("operator-alice")
+    assert ok.returncode == 0 and json.loads(ok.stdout)["type"] == "goal_accepted", ok.stdout + ok.stderr
+    refused = goal("observer-bob")
+    assert refused.returncode == 1 and "no service answered" in refused.stderr, refused.stdout + refused.stderr
