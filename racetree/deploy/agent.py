@@ -223,7 +223,7 @@ def install(root: Path, bundle: Path) -> dict:
     _link(root / "current", target)
     _prune(root)
     restart(root, mgr, units_before)
-    return {**status(root), "ready": wait_ready(root)}
+    return _ready_status(root)
 
 
 def _script(path: Path, text: str) -> None:
@@ -271,6 +271,11 @@ def wait_ready(root: Path, timeout: float = 90.0) -> bool:
     return False
 
 
+def _ready_status(root: Path) -> dict:
+    ready = wait_ready(root)  # first: the status then shows the token it waited for
+    return {**status(root), "ready": ready}
+
+
 def rollback(root: Path) -> dict:
     prev, cur = root / "previous", root / "current"
     if not prev.is_symlink() or not prev.resolve().is_dir():
@@ -281,7 +286,7 @@ def rollback(root: Path) -> dict:
     _link(cur, old_previous)
     _link(prev, old_current)
     restart(root, manager(root), units_before)
-    return {**status(root), "ready": wait_ready(root)}
+    return _ready_status(root)
 
 
 def _proc_release(pid: int | None) -> str | None:
@@ -348,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
             result = rollback(root)
         elif args.command == "start":
             restart(root)
-            result = {**status(root), "ready": wait_ready(root)}
+            result = _ready_status(root)
         elif args.command == "stop":
             manager(root).stop(_units(root))
             result = status(root)
