@@ -18,6 +18,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	bash scripts/build_zenoh_bridge.sh   # zenohd + ros2dds plugin for the bridge tests; cached, once per machine
+	bash scripts/deploy_test_deps.sh     # openssh-server + the car's wheels for the deploy tests; cached, once per machine
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
 

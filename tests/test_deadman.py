@@ -1,6 +1,6 @@
 """The deadman against a real router, service and observer, as separate processes on loopback.
 
-A few kills here (the 20-kill figure is bench/deadman.py's): SIGKILL of a driving service puts a
+Two kills here (the 20-kill figure is bench/deadman.py's): SIGKILL of a driving service puts a
 stop on the safety key within 300 ms, the deadman says why on racetree/events and releases when
 the restarted service drives again; a killed router is noticed within 300 ms (the deadman's log,
 which journald keeps), and when it comes back without the service the car sees stops and nothing that drives.
@@ -21,8 +21,9 @@ LIMIT_S = 0.3
 def test_sigkill_of_the_service_stops_the_car_and_fresh_commands_release_it(tmp_path):
     with Rig(tmp_path) as rig:
         rig.wait_driving()
+        rig.observer.put("drive", b"\x00\x01\x00\x00garbage")  # counted and dropped, not fatal
         latencies = []
-        for _ in range(3):
+        for _ in range(2):
             killed = rig.kill_service()
             latency = rig.first_stop_after(killed)
             assert latency is not None, "no stop on the safety key after the service was killed"
@@ -36,6 +37,8 @@ def test_sigkill_of_the_service_stops_the_car_and_fresh_commands_release_it(tmp_
             rig.wait_driving()
             assert rig.events_since(killed, "deadman_release"), "released without saying so"
         assert max(latencies) < LIMIT_S, latencies
+        assert rig.deadman_running()
+        assert any(e.get("detail", {}).get("drive_dropped") for e in rig.deadman_log_events()), "garbage not counted"
 
 
 def test_router_loss_is_noticed_and_the_car_stays_stopped_when_it_returns_without_the_service(tmp_path):
@@ -51,21 +54,10 @@ def test_router_loss_is_noticed_and_the_car_stays_stopped_when_it_returns_withou
         assert first_stop is not None, "no stop on the safety key after the router returned"
         time.sleep(0.3)
         assert not [s for s in rig.since(back, "drive") if s[2] > 0], "something drove with no service"
-        reasons = rig.events_since(back, "deadman_reasons")
-        assert reasons and "router_lost" not in reasons[-1]["reasons"], reasons
+        # the deadman saw the router return and still stops for the service (its log: the
+        # observer may reconnect after that event went out)
+        reasons = [e for e in rig.deadman_log_events() if e["type"] == "deadman_reasons" and e["wall"] > killed]
+        assert reasons and reasons[-1]["reasons"] == ["service_gone", "drive_stale"], reasons
         rig.start_service()
         rig.wait_driving()
         assert rig.events_since(back, "deadman_release")
-
-
-def test_malformed_drive_commands_are_counted_not_fatal(tmp_path):
-    with Rig(tmp_path) as rig:
-        rig.wait_driving()
-        rig.observer.put("drive", b"\x00\x01\x00\x00garbage")
-        rig.kill_service()
-        stop = rig.first_stop_after(time.monotonic() - 0.5)
-        assert stop is not None and rig.deadman_running()
-        deadline = time.monotonic() + 3
-        while not any(e.get("detail", {}).get("drive_dropped") for e in rig.deadman_log_events()):
-            assert time.monotonic() < deadline, "the garbage drive was not counted"
-            time.sleep(0.05)

@@ -26,6 +26,7 @@ import secrets
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -220,7 +221,16 @@ def plan(opts: Options, out: Path) -> tuple[dict, list[Step]]:
     source = f" from {opts.wheelhouse} (no index)" if opts.wheelhouse else " from the package index (pip's cache first)"
 
     def build_wheel() -> None:
-        _pip("wheel", "--quiet", "--no-deps", *_index_args(opts), "--wheel-dir", str(wheels), str(PROJECT))
+        # From a clean copy of the sources: an in-tree build/ keeps files of deleted modules.
+        with tempfile.TemporaryDirectory(prefix="racetree-src-") as tmp:
+            src = Path(tmp) / "src"
+            shutil.copytree(PROJECT, src, ignore=shutil.ignore_patterns(
+                ".git", ".venv", "build", "out", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis"))
+            args = ["wheel", "--quiet", "--no-deps", *_index_args(opts), "--wheel-dir", str(wheels), str(src)]
+            try:  # with this environment's setuptools when it has a recent one: no build env to set up
+                _pip(*args[:3], "--no-build-isolation", *args[3:])
+            except DeployError:
+                _pip(*args)
 
     def collect() -> None:
         _pip("download", "--quiet", *_index_args(opts), *_platform_args(opts), "--dest", str(wheels),
