@@ -39,6 +39,8 @@ def supervise(unit_file: Path, state_dir: Path) -> int:
         stopping.set()
         if child and child[0].poll() is None:
             child[0].terminate()
+            # TimeoutStopSec=5, as the unit says: then SIGKILL
+            threading.Timer(5.0, lambda p=child[0]: p.poll() is None and p.kill()).start()
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
@@ -63,11 +65,6 @@ def supervise(unit_file: Path, state_dir: Path) -> int:
             break
         restarts += 1
         stopping.wait(unit.restart_sec)
-    if child and child[0].poll() is None:
-        try:
-            child[0].wait(5)
-        except subprocess.TimeoutExpired:
-            child[0].kill()
     state.update(pid=None, state="inactive" if stopping.is_set() else "failed")
     write_state(state_path, state)
     return 0
