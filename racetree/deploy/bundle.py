@@ -37,6 +37,7 @@ import yaml
 
 from racetree import security
 from racetree.deploy import units as unit_files
+from racetree.loader import load as load_tree
 from racetree.profile import load_profile
 
 PROJECT = Path(__file__).resolve().parents[2]
@@ -204,6 +205,7 @@ def plan(opts: Options, out: Path) -> tuple[dict, list[Step]]:
     for t in trees:
         if not t.is_file():
             raise DeployError(f"no tree file {t}")
+        load_tree(t).build()  # a tree with errors stops here (FILE:LINE:COL), not on the car
     if opts.security:  # fail now, not half-way
         wrong = security.keys_mismatch(security.load_manifest(opts.security), load_profile(opts.profile).keys)
         if wrong:

@@ -95,8 +95,13 @@ def _report(status: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from racetree.diagnostics import InputError
+
     try:
         return _run(args)
+    except InputError as exc:  # a tree or profile with errors: FILE:LINE:COL, exit 2 as everywhere
+        print(exc, file=sys.stderr)
+        return 2
     except (DeployError, RemoteError) as exc:
         print(f"racetree deploy: {exc}", file=sys.stderr)
         return 1
