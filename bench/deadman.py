@@ -7,8 +7,9 @@ with ``--zenohd``), ``racetree run`` driving at 1 m/s, ``racetree deadman``, and
 timestamps what arrives on the safety key. Per kill: SIGKILL the service, time until the first stop
 arrives at the observer, restart the service, wait until it drives and the deadman has let go.
 Router kills: SIGKILL the router, time until the deadman logged ``router_lost`` (its stops cannot
-leave the car without a router; journald keeps the log), restart it, time until the first stop
-reaches the observer, then until the car is released again. Prints p50/p99/max and the load.
+leave the car without a router; journald keeps the log); SIGKILL the service too, restart the
+router, time from its port being open until the first stop reaches the observer (which retries
+every 20 ms, so the figure is the deadman's reconnection); restart the service. Prints p50/p99/max and the load.
 """
 
 from __future__ import annotations
@@ -62,11 +63,15 @@ def main() -> int:
                 print(f"router kill {i}: the deadman did not notice within 3 s", file=sys.stderr)
                 return 1
             lost.append(noticed)
+            rig.kill_service()  # and the service with it: the car must be held when the router returns
             rig.start_router()
             up = time.monotonic()
             first = rig.first_stop_after(up, timeout=10)
-            if first is not None:
-                back.append(first)
+            if first is None:
+                print(f"router kill {i}: no stop after the router returned", file=sys.stderr)
+                return 1
+            back.append(first)
+            rig.start_service()
             rig.wait_driving()
     load = os.getloadavg()
     print(f"deadman latency, {'zenohd' if args.zenohd else 'Python router'}; load average {load[0]:.2f} {load[1]:.2f}")

@@ -111,7 +111,8 @@ class Rig:
         conf.insert_json5("mode", '"client"')
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
-        conf.insert_json5("connect/timeout_ms", "-1")  # after a router restart, keep trying
+        conf.insert_json5("connect/timeout_ms", "-1")  # after a router restart, keep trying, often
+        conf.insert_json5("connect/retry", '{"period_init_ms": 20, "period_max_ms": 50, "period_increase_factor": 1.0}')
         self.observer = zenoh.open(conf)
         for key, kind in (("drive", "drive"), ("vesc/low_level/input/safety", "safety")):
             self.observer.declare_subscriber(key, lambda s, kind=kind: self._on_drive(kind, s))

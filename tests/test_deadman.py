@@ -3,7 +3,8 @@
 Two kills here (the 20-kill figure is bench/deadman.py's): SIGKILL of a driving service puts a
 stop on the safety key within 300 ms, the deadman says why on racetree/events and releases when
 the restarted service drives again; a killed router is noticed within 300 ms (the deadman's log,
-which journald keeps), and when it comes back without the service the car sees stops and nothing that drives.
+which journald keeps), and when it comes back without the service the car sees a stop within 300 ms and
+nothing that drives.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ def test_router_loss_is_noticed_and_the_car_stays_stopped_when_it_returns_withou
         back = time.monotonic()
         first_stop = rig.first_stop_after(back, timeout=10)
         assert first_stop is not None, "no stop on the safety key after the router returned"
+        assert first_stop < LIMIT_S, f"the deadman's first stop came {first_stop:.3f} s after the router returned"
         time.sleep(0.3)
         assert not [s for s in rig.since(back, "drive") if s[2] > 0], "something drove with no service"
         # the deadman saw the router return and still stops for the service (its log: the
