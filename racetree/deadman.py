@@ -69,6 +69,7 @@ class Deadman:
         self.period = 1.0 / rate_hz
         self._log = log
         self.watch = Watch()
+        self.wake = threading.Event()
         self.stopped_since: float | None = None  # monotonic start of the current stop
         self.stopped_wall: float | None = None
         self.reasons: tuple[str, ...] = ()
@@ -113,6 +114,8 @@ class Deadman:
                 self.watch.alive.add(key)
             else:
                 self.watch.alive.discard(key)
+        if sample.kind != zenoh.SampleKind.PUT:
+            self.wake.set()  # the service is gone: decide now, not at the next period
 
     # --- one period -------------------------------------------------------------------------
     def current_reasons(self, now: float) -> tuple[str, ...]:
@@ -172,7 +175,8 @@ class Deadman:
             print(f"deadman: event not published: {exc}", file=self._log, flush=True)
 
     def run(self, stop: threading.Event) -> None:
-        """Step at the mux's rate until ``stop`` is set, on a fixed schedule (no drift)."""
+        """Step at the mux's rate until ``stop`` is set, on a fixed schedule (no drift), and at
+        once when the service's token goes (``wake``); set ``wake`` after ``stop`` to end it."""
         next_at = time.monotonic()
         while not stop.is_set():
             self.step()
@@ -180,7 +184,9 @@ class Deadman:
             delay = next_at - time.monotonic()
             if delay < -self.period:  # fell behind (a stalled machine): do not burst to catch up
                 next_at, delay = time.monotonic(), 0.0
-            stop.wait(max(delay, 0.0))
+            if self.wake.wait(max(delay, 0.0)):
+                self.wake.clear()
+                next_at = time.monotonic()
 
     def close(self) -> None:
         self.session.close()
@@ -216,8 +222,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"racetree deadman: cannot open a session: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+
+    def on_signal(*_) -> None:
+        stop.set()
+        deadman.wake.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
     print(f"racetree deadman: watching {deadman.alive_key} and {profile.key('drive')}; stops go to "
           f"{profile.key('safety')} at {args.rate:g} Hz", file=sys.stderr, flush=True)
     try:
