@@ -24,6 +24,7 @@ from pathlib import Path
 import zenoh
 
 from bridges import cdr
+from tests.conftest import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 DRIVE_TREE = "name: drive\nroot:\n  type: ConstantDrive\n  speed: 1.0\n"
@@ -43,12 +44,6 @@ session = zenoh.open(conf)
 print("router up", flush=True)
 threading.Event().wait()
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_port(port: int, timeout: float) -> None:
@@ -192,19 +187,11 @@ class Rig:
 
     def kill_service(self) -> float:
         """SIGKILL the driving service; returns the monotonic time the signal was sent."""
-        assert self.service is not None
-        t = time.monotonic()
-        os.kill(self.service.pid, signal.SIGKILL)
-        self.service.wait()
-        return t
+        return _kill(self.service, time.monotonic)
 
     def kill_router(self) -> float:
         """SIGKILL the router; returns the wall time (the deadman's log is in wall time)."""
-        assert self.router is not None
-        t = time.time()
-        os.kill(self.router.pid, signal.SIGKILL)
-        self.router.wait()
-        return t
+        return _kill(self.router, time.time)
 
     def deadman_log_events(self) -> list[dict]:
         """The deadman's events as it logged them (journald's copy: it has them with no router too)."""
@@ -223,3 +210,11 @@ class Rig:
                     return e["t"] - wall
             time.sleep(0.01)
         return None
+
+
+def _kill(proc: subprocess.Popen | None, clock) -> float:
+    assert proc is not None
+    t = clock()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    return t
