@@ -9,7 +9,9 @@ arrives at the observer, restart the service, wait until it drives and the deadm
 Router kills: SIGKILL the router, time until the deadman logged ``router_lost`` (its stops cannot
 leave the car without a router; journald keeps the log); SIGKILL the service too, restart the
 router, time from its port being open until the first stop reaches the observer (which retries
-every 20 ms, so the figure is the deadman's reconnection); restart the service. Prints p50/p99/max and the load.
+every 20 ms, so the figure is the deadman's reconnection); restart the service. The router and the
+deadman run with the deployed units' ``Nice=`` (as root) unless ``--default-priority``; the
+observer, standing for the mux's side, runs at the default priority either way. Prints p50/p99/max and the load.
 """
 
 from __future__ import annotations
@@ -43,9 +45,11 @@ def main() -> int:
     ap.add_argument("--kills", type=int, default=20)
     ap.add_argument("--router-kills", type=int, default=5)
     ap.add_argument("--zenohd", type=Path, help="use this zenohd as the router (default: a Python router)")
+    ap.add_argument("--default-priority", action="store_true",
+                    help="run the router and deadman at the default priority, not the units' Nice= values")
     args = ap.parse_args()
     kill, lost, back = [], [], []
-    with tempfile.TemporaryDirectory() as tmp, Rig(Path(tmp), args.zenohd) as rig:
+    with tempfile.TemporaryDirectory() as tmp, Rig(Path(tmp), args.zenohd, not args.default_priority) as rig:
         rig.wait_driving()
         for i in range(args.kills):
             t = rig.kill_service()
@@ -74,7 +78,9 @@ def main() -> int:
             rig.start_service()
             rig.wait_driving()
     load = os.getloadavg()
-    print(f"deadman latency, {'zenohd' if args.zenohd else 'Python router'}; load average {load[0]:.2f} {load[1]:.2f}")
+    nice = "default priority" if args.default_priority else "the units' Nice= (router -5, deadman -10)"
+    print(f"deadman latency, {'zenohd' if args.zenohd else 'Python router'}, {nice}; "
+          f"load average {load[0]:.2f} {load[1]:.2f}")
     print(line("SIGKILL service -> stop on safety key", kill))
     print(line("SIGKILL router -> deadman logs router_lost", lost))
     if back:

@@ -24,6 +24,8 @@ from pathlib import Path
 import zenoh
 
 from bridges import cdr
+from racetree.deploy.supervise import apply_nice
+from racetree.deploy.units import DEADMAN_NICE, ROUTER_NICE
 from tests.conftest import free_port
 
 REPO = Path(__file__).resolve().parents[1]
@@ -58,12 +60,14 @@ def wait_port(port: int, timeout: float) -> None:
 
 
 class Rig:
-    def __init__(self, workdir: Path, zenohd: Path | None = None):
+    def __init__(self, workdir: Path, zenohd: Path | None = None, prioritised: bool = True):
         self.dir = Path(workdir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.zenohd = zenohd
+        # the deployed units' Nice= for the router and the deadman (root only, as on the car)
+        self.prioritised = prioritised and os.geteuid() == 0
         (self.dir / "drive.yaml").write_text(DRIVE_TREE)
         (self.dir / "profile.yaml").write_text(PROFILE)
         self.router: subprocess.Popen | None = None
@@ -76,10 +80,12 @@ class Rig:
         self._env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
 
     # --- processes ---------------------------------------------------------------------------
-    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+    def _spawn(self, name: str, argv: list[str], nice: int = 0) -> subprocess.Popen:
         log = open(self.dir / f"{name}.log", "ab")  # noqa: SIM115 (the child owns it)
+        nice = nice if self.prioritised else 0
         try:
-            return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=self._env, cwd=self.dir)
+            return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=self._env, cwd=self.dir,
+                                    preexec_fn=(lambda: apply_nice(nice)) if nice else None)
         finally:
             log.close()
 
@@ -88,9 +94,9 @@ class Rig:
             conf = self.dir / "zenohd.json5"
             conf.write_text(json.dumps({"mode": "router", "listen": {"endpoints": [self.endpoint]},
                                         "scouting": {"multicast": {"enabled": False}}}))
-            self.router = self._spawn("router", [str(self.zenohd), "-c", str(conf)])
+            self.router = self._spawn("router", [str(self.zenohd), "-c", str(conf)], ROUTER_NICE)
         else:
-            self.router = self._spawn("router", [sys.executable, "-c", ROUTER_SCRIPT, self.endpoint])
+            self.router = self._spawn("router", [sys.executable, "-c", ROUTER_SCRIPT, self.endpoint], ROUTER_NICE)
         wait_port(self.port, 20)
 
     def start_service(self) -> None:
@@ -99,7 +105,7 @@ class Rig:
 
     def start_deadman(self) -> None:
         self.deadman = self._spawn("deadman", [sys.executable, "-m", "racetree", "deadman", "--profile", "profile.yaml",
-                                               "--connect", self.endpoint])
+                                               "--connect", self.endpoint], DEADMAN_NICE)
 
     def connect_observer(self) -> None:
         conf = zenoh.Config()

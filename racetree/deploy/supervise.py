@@ -10,6 +10,7 @@ child's start time and the restart count; SIGTERM stops the child (SIGKILL after
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -20,6 +21,13 @@ import time
 from pathlib import Path
 
 from racetree.deploy.units import parse
+
+
+def apply_nice(nice: int) -> None:
+    """``Nice=`` as systemd applies it. Raising priority needs root (or CAP_SYS_NICE); without it
+    the unit runs at the default priority rather than not at all."""
+    with contextlib.suppress(PermissionError):
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
 
 
 def write_state(path: Path, state: dict) -> None:
@@ -50,7 +58,8 @@ def supervise(unit_file: Path, state_dir: Path) -> int:
     while not stopping.is_set():
         with open(state_dir / f"{unit.name}.log", "ab") as log:
             proc = subprocess.Popen(unit.exec_start, cwd=unit.working_directory, stdout=log, stderr=subprocess.STDOUT,
-                                    env={**os.environ, **unit.environment}, start_new_session=True)
+                                    env={**os.environ, **unit.environment}, start_new_session=True,
+                                    preexec_fn=(lambda: apply_nice(unit.nice)) if unit.nice else None)
         child[:] = [proc]
         state.update(pid=proc.pid, state="active", started=time.time(), restarts=restarts)
         write_state(state_path, state)

@@ -17,6 +17,9 @@ from pathlib import Path
 
 ROUTER, SERVICE, DEADMAN = "racetree-zenohd", "racetree", "racetree-deadman"
 ORDER = (ROUTER, DEADMAN, SERVICE)  # start order; stop in reverse
+# The stop path (router -> deadman -> router -> mux) must not wait behind the service or the
+# drivers when the car's CPUs are saturated: bench/deadman.py measures the difference.
+DEADMAN_NICE, ROUTER_NICE = -10, -5
 
 
 @dataclass
@@ -31,6 +34,7 @@ class Unit:
     restart: str = "on-failure"
     restart_sec: float = 1.0
     user: str | None = None
+    nice: int = 0  # below 0: scheduled ahead of the rest when the car's CPUs are busy
 
     def text(self) -> str:
         lines = ["[Unit]", f"Description={self.description}", "StartLimitIntervalSec=0"]
@@ -43,6 +47,8 @@ class Unit:
         lines += [f"Environment={_quote(f'{k}={v}')}" for k, v in sorted(self.environment.items())]
         if self.user:
             lines.append(f"User={self.user}")
+        if self.nice:
+            lines.append(f"Nice={self.nice}")
         lines += [f"Restart={self.restart}", f"RestartSec={self.restart_sec:g}", "KillSignal=SIGTERM",
                   "TimeoutStopSec=5", "StandardOutput=journal", "StandardError=journal",
                   f"SyslogIdentifier={self.name}", "", "[Install]", "WantedBy=multi-user.target", ""]
@@ -81,7 +87,7 @@ def parse(path: Path) -> Unit:
             env[k] = v
     return Unit(name=Path(path).stem, description=one("Description"), exec_start=shlex.split(one("ExecStart")),
                 working_directory=one("WorkingDirectory", "/"), environment=env, restart=one("Restart", "no"),
-                restart_sec=float(one("RestartSec", "1").rstrip("s")))
+                restart_sec=float(one("RestartSec", "1").rstrip("s")), nice=int(one("Nice", "0")))
 
 
 def car_units(root: str, tree: str, router: list[str] | None, router_env: dict[str, str],
@@ -97,13 +103,13 @@ def car_units(root: str, tree: str, router: list[str] | None, router_env: dict[s
     after = []
     if router is not None:
         units.append(Unit(ROUTER, "Zenoh router with the ROS 2 bridge (racetree)", router, cur,
-                          {"RUST_LOG": "info", **router_env}, user=user))
+                          {"RUST_LOG": "info", **router_env}, user=user, nice=ROUTER_NICE))
         after = [ROUTER]
     deadman = [racetree, "deadman", "--profile", f"{cur}/profile.yaml", "--name", name]
     if deadman_config:
         deadman += ["--zenoh-config", deadman_config]
     units.append(Unit(DEADMAN, "racetree deadman: stops the car when the service is not driving it", deadman, cur,
-                      env, after=after, wants=after, restart_sec=0.5, user=user))
+                      env, after=after, wants=after, restart_sec=0.5, user=user, nice=DEADMAN_NICE))
     service = [racetree, "run", f"{cur}/trees/{tree}", "--profile", f"{cur}/profile.yaml", "--name", name, "--quiet"]
     units.append(Unit(SERVICE, "racetree behaviour-tree service", service, cur, env,
                       after=[*after, DEADMAN], wants=[*after, DEADMAN], user=user))
