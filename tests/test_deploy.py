@@ -147,6 +147,9 @@ def test_dry_run_prints_every_step_and_writes_nothing(rig, tmp_path):
     assert "would write the bundle" in result.stdout and not bundle.exists()
     bad = deploy(rig, "--tree", str(rig["dir"] / "missing.yaml"), "--dry-run", check=False)
     assert bad.returncode == 1 and "no tree file" in bad.stderr
+    nothing = deploy(rig, "--status", check=False)
+    assert nothing.returncode == 1 and "nothing is installed under" in nothing.stderr, nothing.stderr
+    assert not rig["root"].exists()
 
 
 def test_install_upgrade_rollback_and_restart_over_ssh(rig):

@@ -161,6 +161,7 @@ def _drive(speed: float) -> bytes:
     return cdr.DRIVE.encode(Drive(time.time(), speed, 0.0))
 
 
+@pytest.mark.slow
 def test_only_the_service_drives_and_only_operators_send_goals(secured_car):
     layout, ep = secured_car["layout"], secured_car["endpoint"]
     car = zenoh.open(_config(layout, DEADMAN, ep))  # watches the drive key, as the car's mux input would
@@ -202,6 +203,7 @@ def _service_status(session: zenoh.Session) -> dict | None:
     return None
 
 
+@pytest.mark.slow
 def test_clients_without_the_cas_certificate_or_credentials_cannot_connect(secured_car):
     layout, ep = secured_car["layout"], secured_car["endpoint"]
     init(secured_car["dir"] / "other_ca", operators=["mallory"])  # a CA of their own
@@ -233,6 +235,7 @@ def test_clients_without_the_cas_certificate_or_credentials_cannot_connect(secur
             pytest.fail(f"{mutate.__name__}: connected")
 
 
+@pytest.mark.slow
 def test_the_same_with_zenoh_cli_as_the_client(secured_car, tmp_path):
     if not ZENOH_CLI.exists():
         pytest.skip("zenoh-cli is not installed (the dev extra has it)")
@@ -277,6 +280,7 @@ def test_the_same_with_zenoh_cli_as_the_client(secured_car, tmp_path):
     assert os.path.exists(secured_car["dir"] / "zenohd.log")
 
 
+@pytest.mark.slow
 def test_racetree_goal_with_an_operator_config_is_accepted_and_an_observer_is_not_heard(secured_car):
     layout, ep = secured_car["layout"], secured_car["endpoint"]
 

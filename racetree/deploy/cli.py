@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import tempfile
 from pathlib import Path
@@ -68,7 +69,11 @@ def _car(args) -> Car:
 
 
 def _agent(opts: Options, command: str) -> list[str]:
-    return [f"{opts.root}/current/bin/python", "-m", "racetree.deploy.agent", command, "--root", opts.root]
+    """The car-side agent of the current release, or a clear word when nothing is installed."""
+    python = shlex.quote(f"{opts.root}/current/bin/python")
+    return ["sh", "-c", f"test -x {python} || {{ echo 'nothing is installed under {opts.root} "
+                        f"(no current release)' >&2; exit 3; }}; exec {python} -m racetree.deploy.agent {command} "
+                        f"--root {shlex.quote(opts.root)}"]
 
 
 def _print_steps(steps: list[Step]) -> None:
@@ -119,7 +124,7 @@ def _run(args) -> int:
             out, code = car.run(argv, stream=True), 0
         except RemoteError as exc:
             if not exc.stdout.strip().startswith("{"):
-                raise
+                raise DeployError(str(exc)) from None
             out, code = exc.stdout, 1
         status = json.loads(out)
         print(json.dumps(status, indent=2))
@@ -148,7 +153,7 @@ def _run(args) -> int:
                       Step(f"on the car: sh {incoming}/install.sh: make envs/<deps> unless there, install "
                            f"releases/{meta['release']}, point current at it (the old one becomes previous), "
                            "(re)start the units with systemd or, without it, supervised processes", None),
-                      Step(f"report: {' '.join(_agent(opts, 'status'))}", None)])
+                      Step(f"report: {opts.root}/current/bin/python -m racetree.deploy.agent status", None)])
         return 0
     facts = car.probe()
     opts.python, opts.machine = facts["python"], facts["machine"]

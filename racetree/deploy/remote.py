@@ -44,7 +44,7 @@ class Car:
         result = subprocess.run(self.command(argv), stdout=subprocess.PIPE, stderr=None if stream else subprocess.PIPE,
                                 stdin=stdin, text=True)
         if result.returncode:
-            detail = "" if stream else f": {(result.stderr or '').strip()}"
+            detail = " (its output is above)" if stream else f": {(result.stderr or '').strip()}"
             raise RemoteError(f"on {self.host}: `{shlex.join(argv)}` exited {result.returncode}{detail}", result.stdout)
         return result.stdout
 
