@@ -48,16 +48,18 @@ def main() -> int:
     ap.add_argument("--default-priority", action="store_true",
                     help="run the router and deadman at the default priority, not the units' Nice= values")
     args = ap.parse_args()
-    kill, lost, back = [], [], []
+    kill, decided, lost, back = [], [], [], []
     with tempfile.TemporaryDirectory() as tmp, Rig(Path(tmp), args.zenohd, not args.default_priority) as rig:
         rig.wait_driving()
         for i in range(args.kills):
+            wall = time.time()
             t = rig.kill_service()
             latency = rig.first_stop_after(t)
             if latency is None:
                 print(f"kill {i}: NO STOP within 3 s", file=sys.stderr)
                 return 1
             kill.append(latency)
+            decided.append(rig.stop_logged_after(wall) - wall)
             rig.start_service()
             rig.wait_driving()
         for i in range(args.router_kills):
@@ -82,6 +84,7 @@ def main() -> int:
     print(f"deadman latency, {'zenohd' if args.zenohd else 'Python router'}, {nice}; "
           f"load average {load[0]:.2f} {load[1]:.2f}")
     print(line("SIGKILL service -> stop on safety key", kill))
+    print(line("SIGKILL service -> deadman decides (its log)", decided))
     print(line("SIGKILL router -> deadman logs router_lost", lost))
     if back:
         print(line("router back -> first stop on safety key", back))

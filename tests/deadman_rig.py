@@ -207,6 +207,16 @@ class Rig:
                 events.append(json.loads(line))
         return events
 
+    def stop_logged_after(self, wall: float, timeout: float = 3.0) -> float:
+        """Wall time of the deadman's first logged ``deadman_stop`` after ``wall``."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for e in self.deadman_log_events():
+                if e["type"] == "deadman_stop" and e["wall"] >= wall - 0.001:
+                    return e["t"]
+            time.sleep(0.01)
+        raise TimeoutError(f"the deadman logged no stop after {wall}")
+
     def router_lost_after(self, wall: float, timeout: float = 3.0) -> float | None:
         """Seconds from ``wall`` to the deadman's logged decision that the router is lost, or None."""
         end = time.monotonic() + timeout
