@@ -121,7 +121,10 @@ class Rig:
 
     def _on_drive(self, kind: str, sample) -> None:
         now = time.monotonic()
-        speed = cdr.DRIVE.decode(sample.payload.to_bytes()).speed
+        try:
+            speed = cdr.DRIVE.decode(sample.payload.to_bytes()).speed
+        except cdr.DecodeError:  # the tests' own garbage
+            return
         with self.lock:
             self.samples.append((now, kind, speed))
 

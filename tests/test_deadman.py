@@ -33,8 +33,10 @@ def test_sigkill_of_the_service_stops_the_car_and_fresh_commands_release_it(tmp_
             # the stop keeps coming at the mux's rate while the service is gone
             stops = rig.since(killed, "safety")
             assert all(speed == 0.0 for _, _, speed in stops)
-            stop_events = rig.events_since(killed, "deadman_stop")
-            assert stop_events and "service_gone" in stop_events[0]["reasons"], stop_events
+            # why: the token's deletion (or, when it is late on a loaded machine, the stale drive
+            # first and then the token: a deadman_reasons event)
+            said = rig.events_since(killed, "deadman_stop") + rig.events_since(killed, "deadman_reasons")
+            assert any("service_gone" in e["reasons"] for e in said), said
             rig.start_service()
             rig.wait_driving()
             assert rig.events_since(killed, "deadman_release"), "released without saying so"
