@@ -94,6 +94,8 @@ def cmd_render(args) -> int:
 # --- run ---------------------------------------------------------------------------------------
 
 def _progress_line(status: dict) -> str:
+    if status.get("waiting_for"):
+        return f"[{status['clock']}] {status['state']}: {status['hint']}"
     t = status["ticks"]
     d = status["drive"]
     tick = f"{t.get('median_ms', 0):.2f}/{t.get('max_ms', 0):.1f} ms" if "median_ms" in t else "-"
@@ -327,6 +329,9 @@ def build_parser(with_sim: bool = True) -> argparse.ArgumentParser:
         sub.add_parser("sim", help=sim_help, add_help=False)
     p = sub.add_parser("demo", help="the default simulated mission (what `make demo` runs)")
     p.set_defaults(func=cmd_demo)
+    from racetree import tools  # view, record, replay, nodes, schema
+
+    tools.add_commands(sub)
     return parser
 
 

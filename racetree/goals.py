@@ -69,7 +69,7 @@ def parse_goal_message(payload: bytes, max_goals: int = 100) -> GoalCommand:
         if not (math.isfinite(x) and math.isfinite(y)):
             raise GoalError(f"goal {i} is not finite: {g}")
         if abs(x) > MAX_ABS_COORD_M or abs(y) > MAX_ABS_COORD_M:
-            raise GoalError(f"goal {i} is {max(abs(x), abs(y)):.0f} m from the map origin (limit {MAX_ABS_COORD_M:.0f} m)")
+            raise GoalError(f"goal {i} is {max(abs(x), abs(y)):.3g} m from the map origin (limit {MAX_ABS_COORD_M:.0f} m)")
         points.append((x, y))
     return GoalCommand(mode, tuple(points))
 

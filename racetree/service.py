@@ -28,10 +28,15 @@ from racetree.clock import SimClock, WallClock
 from racetree.loader import TreeSpec
 from racetree.profile import Profile
 from racetree.runner import Runner
+from racetree.scene import scene_from_tree
+from racetree.snapshot import TreeSnapshots
 
 log = logging.getLogger("racetree")
 
 SENSOR_CHANNELS = ("scan", "image", "odom", "pose")
+WAITING_HINT = {"clock": "the profile ticks on simulated time and no message came on the 'clock' key yet: start "
+                         "the simulator (racetree sim), replay a recording (racetree replay), or run on wall "
+                         "time with --profile local (or a car profile); goals wait until the first tick"}
 
 
 def channels_read(channels: tuple[str, ...] = SENSOR_CHANNELS) -> tuple[str, ...]:
@@ -100,6 +105,7 @@ class Service:
         if isinstance(self.clock, SimClock):
             self.bus.subscribe_ros("clock", self.clock.receive, lambda reason: self._sensor_dropped("clock", reason))
         self.bus.json_queryable("status", self.status)
+        self._attach_snapshots()
         self.tree.setup(timeout=15.0, clock=self.clock, arbiter=self.arbiter, events=self.events, profile=profile)
         self.alive_key = self.bus.declare_alive(name)
 
@@ -120,6 +126,9 @@ class Service:
             self._reject_goal(str(exc))
             return
         self._goal_queue.put(command)
+        if self.waiting_for():
+            self.events.emit("goal_queued", reason=f"waiting for {self.waiting_for()}: the goals apply at the "
+                             "first tick", hint=WAITING_HINT[self.waiting_for()])
 
     def _on_clicked_goals(self, poses) -> None:
         points = tuple((x, y) for x, y, _ in poses.poses)
@@ -169,6 +178,9 @@ class Service:
         if summary != self._last_summary:
             self._last_summary = summary
             self._publish_status(self.status())
+        snapshot = self.snapshots.after_tick(self.runner.stats.count + 1, self.clock.now(), decision)
+        if snapshot is not None:
+            self._publish_tree(snapshot)
 
     def _send(self, decision: Decision) -> None:
         drive = Drive(self.clock.now(), decision.speed, decision.steering_angle)
@@ -196,13 +208,21 @@ class Service:
         return (self.state, root.status.value, tip.name if tip else None, self.goals_version,
                 self._mission_state(), self.decision.source, self.decision.reason)
 
+    def waiting_for(self) -> str | None:
+        """What the service waits for before its first tick (None once it ticks)."""
+        if self.state == "running" and isinstance(self.clock, SimClock) and not self.clock.started:
+            return "clock"
+        return None
+
     def status(self) -> dict:
         tip = self.tree.tip()
         d = self.decision
+        waiting = self.waiting_for()
         return {
             "name": self.name,
             "tree": self.spec.name,
-            "state": self.state,
+            "state": f"waiting for {waiting}" if waiting else self.state,
+            **({"waiting_for": waiting, "hint": WAITING_HINT[waiting]} if waiting else {}),
             "clock": "sim" if self.clock.sim else "wall",
             "time": round(self.clock.now(), 4),
             "uptime_s": round(time.monotonic() - self._started_wall, 2),
@@ -226,10 +246,36 @@ class Service:
         self.state = "running"
         self.events.emit("started", tree=self.spec.name, profile=self.profile.name, alive=self.alive_key,
                          sensors=list(self.sensors))
+        watchdog = threading.Timer(2.0, self._say_waiting)
+        watchdog.daemon = True
+        watchdog.start()
         try:
             self.runner.run(self._stop, max_ticks=max_ticks, duration=duration)
         finally:
+            watchdog.cancel()
             self.shutdown()
+
+    def _say_waiting(self) -> None:
+        """Tell the events key (and the status) once when the first tick is late, and why."""
+        waiting = self.waiting_for()
+        if waiting:
+            self.events.emit("waiting", waiting_for=waiting, hint=WAITING_HINT[waiting])
+            self._publish_status(self.status())
+
+    # --- snapshots (racetree/tree, racetree/scene; docs/viewer.md) --------------------------------
+    def _attach_snapshots(self) -> None:
+        self.snapshots = TreeSnapshots(self.tree, service=self.name, tree_name=self.spec.name)
+        self.tree.visitors.append(self.snapshots)
+        self._publish_tree = self.bus.json_publisher("tree")
+        self.bus.json_queryable("tree", self.snapshots.full_snapshot)
+        self._scene: dict | None = None
+        self.bus.json_queryable("scene", self.scene)
+
+    def scene(self) -> dict:
+        """The map and centerline of the tree's leaves, loaded at the first query (a viewer may never ask)."""
+        if self._scene is None:
+            self._scene = {"service": self.name, **scene_from_tree(self.tree.root)}
+        return self._scene
 
     def stop(self) -> None:
         """Ask a running service to stop (thread- and signal-safe)."""
