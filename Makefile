@@ -18,6 +18,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	bash scripts/build_zenoh_bridge.sh   # zenohd + ros2dds plugin for the bridge tests; cached, once per machine
+	bash scripts/install_chromium.sh     # Debian's chromium for the viewer's browser test; apt, once per machine
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
 

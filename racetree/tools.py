@@ -11,6 +11,7 @@ import json
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 EXIT_OK, EXIT_FAIL, EXIT_INPUT = 0, 1, 2
@@ -56,10 +57,18 @@ def cmd_view(args) -> int:
             print(f"racetree view: {exc}", file=sys.stderr)
             return EXIT_INPUT
     endpoints = args.connect or [DEFAULT_ENDPOINT]
-    try:
-        hub = Hub(_profile(args.profile), endpoints, args.namespace, keep_s=args.keep, world_scene=world)
-    except Exception as exc:  # zenoh.ZError: no router there
-        return _connect_error("view", endpoints, exc)
+    profile = _profile(args.profile)
+    deadline = time.monotonic() + args.wait
+    while True:
+        try:
+            hub = Hub(profile, endpoints, args.namespace, keep_s=args.keep, world_scene=world)
+            break
+        except Exception as exc:  # zenoh.ZError: no router there (yet)
+            if time.monotonic() >= deadline:
+                return _connect_error("view", endpoints, exc)
+            print(f"racetree view: waiting for a Zenoh router at {', '.join(endpoints)} "
+                  f"(up to {args.wait:g} s)", file=sys.stderr, flush=True)
+            time.sleep(1.0)
     stop = _until_signal()
     try:
         if args.tty:
@@ -180,6 +189,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default="127.0.0.1", help="HTTP address (default 127.0.0.1; 0.0.0.0 for the network)")
     p.add_argument("--world", metavar="FILE", help="a world file whose lights, signs and goals the map draws")
     p.add_argument("--keep", type=float, default=300.0, metavar="S", help="seconds of history to rewind (300)")
+    p.add_argument("--wait", type=float, default=30.0, metavar="S", help="wait this long for the router (30 s)")
     p.add_argument("--tty", action="store_true", help="draw the tree in this terminal instead")
     p.add_argument("--service", metavar="ID", help="--tty: the service to show (NS/NAME; default the first seen)")
     p.add_argument("--every", type=float, default=0.5, metavar="S", help="--tty: redraw period (0.5 s)")

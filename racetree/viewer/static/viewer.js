@@ -57,14 +57,15 @@ async function loadScene() {
 
 // --- frames -------------------------------------------------------------------------------------
 async function refresh() {
-  if (!state.service || state.busy) return;
-  state.busy = true;
+  if (!state.service) return;
+  if (state.busy) { state.again = true; return; }  // a poll is in flight: fetch again when it is back
+  state.busy = true; state.again = false;
   try {
     const q = state.live ? "" : `&index=${state.index}`;
     const frame = await getJSON(`/api/frame?service=${encodeURIComponent(state.service)}${q}`);
     if (frame.service === state.service) { state.frame = frame; render(); }
   } catch (e) { /* the server restarts or the service is gone: the next poll tries again */ }
-  finally { state.busy = false; }
+  finally { state.busy = false; if (state.again) refresh(); }
 }
 
 function render() {
