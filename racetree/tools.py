@@ -103,7 +103,8 @@ def cmd_record(args) -> int:
 
     endpoints = args.connect or [DEFAULT_ENDPOINT]
     try:
-        recorder = Recorder(args.file, _profile(args.profile), endpoints, args.namespace, _channels(args.keys))
+        recorder = Recorder(args.file, _profile(args.profile), endpoints, args.namespace, _channels(args.keys),
+                            json_schemas="channel" if args.jsonschema else "metadata")
     except RecordingError as exc:
         print(f"racetree record: {exc}", file=sys.stderr)
         return EXIT_INPUT
@@ -130,6 +131,8 @@ def cmd_replay(args) -> int:
         return EXIT_INPUT
     endpoints = args.connect or [DEFAULT_ENDPOINT]
     stop = _until_signal()
+    if args.wait_for:
+        print(f"racetree replay: waiting for a liveliness token on {args.wait_for}", file=sys.stderr, flush=True)
     try:
         sent = replay(args.file, endpoints, rate=args.rate, keys=_channels(args.keys), namespace=args.namespace,
                       stop=stop, listen=args.listen or None, wait_for=args.wait_for)
@@ -201,6 +204,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--keys", metavar="K,K", help="channels (scan, image, odom, pose, clock, drive, safety, "
                    "clicked_goals, goals, status, tree, events) or key expressions; default all")
     p.add_argument("--duration", type=float, metavar="S", help="stop after this many wall seconds")
+    p.add_argument("--jsonschema", action="store_true", help="give the JSON channels jsonschema schema records "
+                   "(Foxglove types them; rosbags then cannot open the file). Default: schemaless JSON channels, "
+                   "their schemas in the metadata record racetree.json_schemas")
     p.set_defaults(func=cmd_record)
 
     p = sub.add_parser("replay", help="put an MCAP recording back onto Zenoh with its timing")

@@ -23,7 +23,7 @@ import zenoh
 
 from sim.camera import CameraParams
 from sim.engine import SimConfig, Simulation
-from sim.node import SimNode, free_port, router_config
+from sim.node import SimNode, client_config, free_port, router_config
 from sim.world import WorldError, load_world, resolve_world
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,6 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--startup-timeout", type=float, default=60.0,
                         help="wall seconds to wait for the service's liveliness token")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument("--record", metavar="FILE.mcap",
+                        help="record the run's Zenoh traffic to this MCAP file (racetree record)")
 
 
 def parse_goals(text: str) -> list[tuple[float, float]]:
@@ -166,7 +168,12 @@ def run(args: argparse.Namespace) -> int:
     session = zenoh.open(router_config(port))
     proc = None
     node = None
+    recorder = None
     try:
+        if args.record:
+            recorder = _start_recorder(args.record, port, args.startup_timeout)
+            if recorder is None:
+                return 1
         if tree is not None:
             cmd = [sys.executable, "-m", "racetree", "run", str(tree), "--profile", args.profile,
                    "--connect", f"tcp/127.0.0.1:{port}"]
@@ -220,9 +227,27 @@ def run(args: argparse.Namespace) -> int:
         return 0 if report["completed"] else 1
     finally:
         _stop(proc)
+        _stop(recorder)  # after the service, so its last status and snapshot are in the file
         if node is not None:
             node.close()
         session.close()
+
+
+def _start_recorder(path: str, port: int, timeout: float) -> subprocess.Popen | None:
+    """``racetree record`` as a process of its own (the simulator never imports racetree), started
+    before the service and waited for (its liveliness token), so the file holds the whole run."""
+    cmd = [sys.executable, "-m", "racetree", "record", path, "--connect", f"tcp/127.0.0.1:{port}"]
+    proc = subprocess.Popen(cmd, stdout=sys.stderr, cwd=str(ROOT))
+    deadline = time.monotonic() + timeout
+    with zenoh.open(client_config(port)) as probe:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if any(r.ok is not None for r in probe.liveliness().get("racetree/recorder/*", timeout=0.5)):
+                return proc
+            time.sleep(0.1)
+    print(f"sim: the recorder {'exited' if proc.poll() is not None else 'did not start'} (racetree record {path})",
+          file=sys.stderr)
+    _stop(proc)
+    return None
 
 
 def _progress(node: SimNode) -> None:
