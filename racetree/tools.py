@@ -146,8 +146,15 @@ def cmd_replay(args) -> int:
 # --- nodes / schema ---------------------------------------------------------------------------------
 
 def cmd_nodes(args) -> int:
-    from racetree.catalog import catalog, format_kind
+    from racetree.catalog import catalog, format_kind, markdown_leaves, update_doc
 
+    if args.update_doc:
+        changed = update_doc(args.update_doc)
+        print(f"{args.update_doc}: {'updated' if changed else 'already up to date'}", file=sys.stderr)
+        return EXIT_OK
+    if args.markdown:
+        print(markdown_leaves())
+        return EXIT_OK
     kinds = catalog()
     if args.name:
         kind = kinds.get(args.name)
@@ -224,6 +231,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("nodes", help="the catalogue of node types: parameters and blackboard keys")
     p.add_argument("name", nargs="?", metavar="NAME", help="one node type in full")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--markdown", action="store_true", help="the leaf table of docs/trees.md")
+    p.add_argument("--update-doc", metavar="FILE", help="rewrite FILE's generated leaf table (docs/trees.md)")
     p.set_defaults(func=cmd_nodes)
 
     p = sub.add_parser("schema", help="JSON Schema of the tree file format (for editors)")
