@@ -64,7 +64,7 @@ def parse_goal_message(payload: bytes, max_goals: int = 100) -> GoalCommand:
     points = []
     for i, g in enumerate(goals):
         if not (isinstance(g, list) and len(g) == 2 and all(_is_number(c) for c in g)):
-            raise GoalError(f"goal {i} must be [x, y] with two numbers, got {json.dumps(g)}")
+            raise GoalError(f"goal {i} must be [x, y] with two numbers, got {_excerpt(g)}")
         x, y = float(g[0]), float(g[1])
         if not (math.isfinite(x) and math.isfinite(y)):
             raise GoalError(f"goal {i} is not finite: {g}")
@@ -76,6 +76,12 @@ def parse_goal_message(payload: bytes, max_goals: int = 100) -> GoalCommand:
 
 def goal_message(goals: list[tuple[float, float]], mode: str = "replace") -> bytes:
     return json.dumps({"goals": [[float(x), float(y)] for x, y in goals], "mode": mode}).encode()
+
+
+def _excerpt(value, limit: int = 60) -> str:
+    """A value as JSON, cut to ``limit`` characters: a rejection is read by a person."""
+    text = json.dumps(value)
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text)} characters)"
 
 
 def _is_number(v) -> bool:
