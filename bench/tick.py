@@ -9,6 +9,13 @@
    service's Runner (timing and stats per tick) to show the runner's own overhead.
 2. Goal-to-blackboard latency: a real service on a loopback Zenoh router, goals put by a separate
    client session; latency is from the put to the tick that applied it (wall clock, same machine).
+3. Snapshot cost (``--snapshot-seconds``, 0 skips it): the city tree (trees/city_driving.yaml) on the
+   inputs of an in-process city run (bench/service_tick.py's recording: the simulator's samples
+   through their CDR codecs, in lockstep), ticked twice per input, interleaved: as the service
+   ticks it without snapshots, and with racetree.snapshot.TreeSnapshots attached as the service
+   attaches it - the visitor on every ticked node, the change check after the tick, and on a change
+   the snapshot built, JSON-encoded and put on a Zenoh publisher. Both trees must decide alike.
+   Prints the mean and median tick (CPU of the tick's thread) and the ratio with/without.
 """
 
 from __future__ import annotations
@@ -147,12 +154,74 @@ def bench_goal_latency(samples: int) -> dict:
             "p99_ms": round(lat[int(0.99 * (len(lat) - 1))], 2), "max_ms": round(lat[-1], 2)}
 
 
+def bench_snapshots(seconds: float, seed: int = 0) -> dict:
+    import zenoh
+
+    from bench.service_tick import Rig, _decision_key
+    from bench.service_tick import record as record_city
+    from racetree.snapshot import TreeSnapshots
+
+    recording = record_city(None, seconds, seed)
+    plain, snapped = Rig(None), Rig(None)
+    snaps = TreeSnapshots(snapped.tree, "bench", "city_driving")
+    snapped.tree.visitors.append(snaps)
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    pub = session.declare_publisher("racetree/tree", encoding=zenoh.Encoding.APPLICATION_JSON)
+    times: dict[str, list[float]] = {"plain": [], "snapshots": []}
+    sizes: list[int] = []
+
+    def tick_plain(k, tick):
+        t0 = time.thread_time()
+        decision, _ = plain.tick(tick.t, tick.inputs, tick.goals)
+        times["plain"].append(time.thread_time() - t0)
+        return decision
+
+    def tick_snapped(k, tick):  # what racetree.service.Service._tick adds: after_tick, then publish
+        t0 = time.thread_time()
+        decision, _ = snapped.tick(tick.t, tick.inputs, tick.goals)
+        snap = snaps.after_tick(k + 1, tick.t, decision)
+        if snap is not None:  # JSON text, as the service puts it
+            pub.put(snap)
+            sizes.append(len(snap))
+        times["snapshots"].append(time.thread_time() - t0)
+        return decision
+
+    for k, tick in enumerate(recording):
+        order = (tick_plain, tick_snapped) if k % 2 == 0 else (tick_snapped, tick_plain)
+        out = [f(k, tick) for f in order]
+        if _decision_key(out[0]) != _decision_key(out[1]):
+            raise SystemExit(f"tick {k}: the tree with snapshots decided otherwise")
+    pub.undeclare()
+    session.close()
+    mean = {k: statistics.fmean(v) * 1e6 for k, v in times.items()}
+    med = {k: statistics.median(v) * 1e6 for k, v in times.items()}
+    return {"ticks": len(recording), "snapshots": snaps.count, "mean_bytes": round(statistics.fmean(sizes)),
+            "nodes": len(snaps.nodes), **{f"{k}_mean_us": round(v, 2) for k, v in mean.items()},
+            **{f"{k}_median_us": round(v, 2) for k, v in med.items()},
+            "mean_ratio": round(mean["snapshots"] / mean["plain"], 3),
+            "median_ratio": round(med["snapshots"] / med["plain"], 3)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=20000)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--goals", type=int, default=200)
+    parser.add_argument("--snapshot-seconds", type=float, default=80.0,
+                        help="simulated seconds of the city run for the snapshot cost (0: skip)")
+    parser.add_argument("--only-snapshots", action="store_true", help="run part 3 alone")
     args = parser.parse_args()
+    if args.snapshot_seconds > 0:
+        s = bench_snapshots(args.snapshot_seconds)
+        print(f"snapshots of the city tree ({s['nodes']} nodes), {s['ticks']} ticks, {s['snapshots']} snapshots "
+              f"published (mean {s['mean_bytes']} B), CPU per tick:")
+        print(f"  without snapshots       mean {s['plain_mean_us']:8.2f} us   median {s['plain_median_us']:8.2f} us")
+        print(f"  with snapshots          mean {s['snapshots_mean_us']:8.2f} us   median {s['snapshots_median_us']:8.2f} us")
+        print(f"  ratio                   mean {s['mean_ratio']:.3f}   median {s['median_ratio']:.3f}   (target < 1.10)")
+    if args.only_snapshots:
+        return
     t = bench_ticks(args.ticks, args.repeats)
     print(f"tree of {t['nodes']} nodes, median per tick over {args.repeats} x {args.ticks} ticks:")
     print(f"  hand-built py_trees     {t['hand_us']:8.2f} us")

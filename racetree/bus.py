@@ -163,6 +163,12 @@ class Bus:
         self._handles.append(pub)
         return lambda obj: pub.put(json.dumps(obj, separators=(",", ":")))
 
+    def json_text_publisher(self, channel: str) -> Callable[[str], None]:
+        """For JSON already encoded (racetree.snapshot joins its text from cached parts)."""
+        pub = self.session.declare_publisher(self.json_key(channel), encoding=zenoh.Encoding.APPLICATION_JSON)
+        self._handles.append(pub)
+        return pub.put
+
     def json_queryable(self, channel: str, answer: Callable[[], dict]) -> None:
         key = self.json_key(channel)
 

@@ -266,7 +266,7 @@ class Service:
     def _attach_snapshots(self) -> None:
         self.snapshots = TreeSnapshots(self.tree, service=self.name, tree_name=self.spec.name)
         self.tree.visitors.append(self.snapshots)
-        self._publish_tree = self.bus.json_publisher("tree")
+        self._publish_tree = self.bus.json_text_publisher("tree")
         self.bus.json_queryable("tree", self.snapshots.full_snapshot)
         self._scene: dict | None = None
         self.bus.json_queryable("scene", self.scene)

@@ -22,6 +22,7 @@ Sensor keys (``/sensors/*``) change every tick and are never a reason to publish
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from typing import Any
 
@@ -141,11 +142,11 @@ class TreeSnapshots(py_trees.visitors.VisitorBase):
         self.tree_name = tree_name
         self.detail_period = detail_period
         self.nodes: list[py_trees.behaviour.Behaviour] = []
-        self._id: dict[Any, str] = {}
+        self._id: dict[int, str] = {}  # by id(node): py_trees' uuid ids hash and compare in Python, 10x slower
         self._guards: list[py_trees.behaviour.Behaviour] = []
 
         def walk(node):
-            self._id[node.id] = str(len(self.nodes) + 1)  # pre-order: the same ids for the same tree
+            self._id[id(node)] = str(len(self.nodes) + 1)  # pre-order: the same ids for the same tree
             self.nodes.append(node)
             if getattr(node, "condition_tree", None) is not None:
                 self._guards.append(node)
@@ -153,49 +154,52 @@ class TreeSnapshots(py_trees.visitors.VisitorBase):
                 walk(kid)
 
         walk(tree.root)
-        self._static: list[tuple[dict, dict]] = []
+        # The static part of each behaviour as JSON text, with the two places the dynamic part goes
+        # (status, feedback): a snapshot is then joined from strings, not encoded from dicts.
+        self._static: list[tuple[str, str]] = []
         for node in self.nodes:
             category = _category(node)
             kind = type(node).__name__
-            static = {"id": self._id[node.id], "name": node.name,
-                      "colour": COLOURS.get(kind, COLOURS.get(category, "#555555")),
-                      "children": [self._id[k.id] for k in children_of(node)]}
+            head = {"id": self._id[id(node)], "name": node.name,
+                    "colour": COLOURS.get(kind, COLOURS.get(category, "#555555")),
+                    "children": [self._id[id(k)] for k in children_of(node)]}
             data = {"Type": f"{type(node).__module__}.{kind}", "Kind": category,
                     "Parameters": _parameters(node), "Keys": _keys(node)}
-            self._static.append((static, data))
+            self._static.append((f'{_dumps(head["id"])}:{_dumps(head)[:-1]},"status":"',
+                                 f'","data":{_dumps(data)[:-1]},"Feedback":'))
         self.visited: list[str] = []
         self.count = 0  # snapshots made
         self._last_trigger: Any = None
         self._last_details: Any = None
         self._last_detail_time = -math.inf
         self._board: dict[str, Any] = {}  # the values the last snapshot saw, by storage key
-        self._last: dict | None = None
+        self._last: str | None = None
 
     # --- the visitor: runs on every ticked node -------------------------------------------------
     def initialise(self) -> None:
         self.visited = []
 
     def run(self, behaviour: py_trees.behaviour.Behaviour) -> None:
-        self.visited.append(behaviour.id)
+        self.visited.append(id(behaviour))
 
     # --- per tick ---------------------------------------------------------------------------------
     def _visited_path(self) -> list[str]:
         ids = self._id
         path = [ids[u] for u in self.visited if u in ids]
         for guard in self._guards:  # a guard ticks its condition itself, unseen by the visitor
-            if ids[guard.id] in path:
-                path += [ids[n.id] for n in guard.condition_tree.iterate() if n.status != Status.INVALID]
+            if ids[id(guard)] in path:
+                path += [ids[id(n)] for n in guard.condition_tree.iterate() if n.status != Status.INVALID]
         return sorted(set(path), key=int)  # in the tree's pre-order, root first
 
-    def after_tick(self, tick: int, time: float, decision) -> dict | None:
-        """The snapshot of this tick if the tree's state changed since the last one, else None."""
-        statuses = tuple(n.status for n in self.nodes)
+    def after_tick(self, tick: int, time: float, decision) -> str | None:
+        """The snapshot of this tick (JSON text) if the tree's state changed since the last one, else None."""
+        statuses = tuple([n.status for n in self.nodes])
         path = tuple(self.visited)
         trigger = (statuses, path, decision.source, decision.reason, decision.priority)
         if trigger == self._last_trigger:
             if time - self._last_detail_time < self.detail_period:
                 return None
-            details = (tuple(n.feedback_message for n in self.nodes), self._board_changed())
+            details = (tuple([n.feedback_message for n in self.nodes]), self._board_changed())
             if details == self._last_details:
                 return None
         return self._make(tick, time, decision, trigger)
@@ -208,7 +212,7 @@ class TreeSnapshots(py_trees.visitors.VisitorBase):
                 return True
         return False
 
-    def _make(self, tick: int, time: float, decision, trigger) -> dict:
+    def _make(self, tick: int, time: float, decision, trigger) -> str:
         storage = Blackboard.storage
         changed = {}
         for key, value in storage.items():
@@ -218,35 +222,27 @@ class TreeSnapshots(py_trees.visitors.VisitorBase):
                 changed[key] = summarise(value)
                 self._board[key] = value
         self._last_trigger = trigger
-        self._last_details = (tuple(n.feedback_message for n in self.nodes), False)
+        self._last_details = (tuple([n.feedback_message for n in self.nodes]), False)
         self._last_detail_time = time
         self.count += 1
         snap = self._snapshot(tick, time, decision, changed)
         self._last = snap
         return snap
 
-    def _snapshot(self, tick: int, time: float, decision, changed: dict) -> dict:
-        behaviours = {}
-        for node, (static, data) in zip(self.nodes, self._static, strict=True):
-            behaviours[static["id"]] = {**static, "status": node.status.value,
-                                        "data": {**data, "Feedback": node.feedback_message}}
-        return {
-            "changed": True,
-            "service": self.service,
-            "tree": self.tree_name,
-            "tick": tick,
-            "time": round(time, 4),
-            "root": "1",
-            "visited_path": self._visited_path(),
-            "behaviours": behaviours,
-            "decision": {"speed": round(decision.speed, 4), "steering_angle": round(decision.steering_angle, 4),
-                         "priority": decision.priority, "source": decision.source, "reason": decision.reason},
-            "blackboard": {"changed": changed},
-        }
+    def _snapshot(self, tick: int, time: float, decision, changed: dict) -> str:
+        quote = json.encoder.encode_basestring_ascii  # C; a feedback message is a str
+        behaviours = ",".join(f"{head}{node.status.value}{data}{quote(str(node.feedback_message))}}}}}"
+                              for node, (head, data) in zip(self.nodes, self._static, strict=True))
+        decision = {"speed": round(decision.speed, 4), "steering_angle": round(decision.steering_angle, 4),
+                    "priority": decision.priority, "source": decision.source, "reason": decision.reason}
+        return (f'{{"changed":true,"service":{_dumps(self.service)},"tree":{_dumps(self.tree_name)},'
+                f'"tick":{int(tick)},"time":{_dumps(round(time, 4))},"root":"1",'
+                f'"visited_path":{_dumps(self._visited_path())},"behaviours":{{{behaviours}}},'
+                f'"decision":{_dumps(decision)},"blackboard":{{"changed":{_dumps(changed)}}}}}')
 
     def full_snapshot(self) -> dict:
         """The latest snapshot with every blackboard key (sensors summarised too), for a late joiner."""
-        snap = dict(self._last) if self._last is not None else None
+        snap = json.loads(self._last) if self._last is not None else None
         if snap is None:
             return {"changed": False, "service": self.service, "tree": self.tree_name, "tick": 0, "time": 0.0,
                     "root": "1", "visited_path": [], "behaviours": {}, "decision": None,
@@ -258,6 +254,9 @@ class TreeSnapshots(py_trees.visitors.VisitorBase):
 
 
 _MISSING = object()
+
+
+_dumps = json.JSONEncoder(separators=(",", ":")).encode  # one encoder: json.dumps(separators=) makes one a call
 
 
 

@@ -41,7 +41,8 @@ def ticking(path=REPO / "trees" / "city_driving.yaml"):
         clock.set(t)
         tree.tick()
         state["tick"] += 1
-        return snaps.after_tick(state["tick"], t, arbiter.decide())
+        text = snaps.after_tick(state["tick"], t, arbiter.decide())
+        return None if text is None else json.loads(text)
 
     return tree, writer, snaps, tick
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import REPO, free_port
+from tests.test_snapshot import big_tree
 
 CHROMIUM = shutil.which("chromium")
 pytestmark = [pytest.mark.slow,
@@ -122,6 +123,28 @@ def test_view_shows_the_live_tree_the_moving_car_and_details(tmp_path: Path):
                 page.wait_for_function("document.getElementById('when').textContent.startsWith('live')")
                 page.screenshot(path=str(tmp_path / "viewer.png"))
                 assert (tmp_path / "viewer.png").stat().st_size > 10_000
+
+                # A second service on the same network, in its own namespace, with a 200-node tree.
+                big = tmp_path / "big.yaml"
+                big.write_text(big_tree(33))
+                second = subprocess.Popen([sys.executable, "-m", "racetree", "run", str(big), "--profile", "local",
+                                           "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
+                                           "--namespace", "car2", "--quiet"], cwd=REPO,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                try:
+                    page.click("#services button[data-id='car2/racetree']", timeout=30_000)
+                    page.wait_for_function("document.querySelectorAll('#tree .node').length === 200", timeout=20_000)
+                    assert page.eval_on_selector_all("#services button", "bs => bs.map(b => b.dataset.id)") == \
+                        ["racetree", "car2/racetree"]
+                    assert statuses(page)["Branch 0"] == "RUNNING"
+                    page.click("#tree .node[data-name='Drive 7']")  # a leaf far in the wide tree
+                    page.wait_for_function("document.getElementById('details').innerText.includes('Drive 7')")
+                    took = page.evaluate("""() => { const t0 = performance.now(); state.drawnKey = null; render();
+                        return performance.now() - t0; }""")
+                    assert took < 500, f"drawing the 200-node tree took {took:.0f} ms"
+                    page.screenshot(path=str(tmp_path / "viewer-200.png"))
+                finally:
+                    stop(second)
             finally:
                 context.close()
     finally:

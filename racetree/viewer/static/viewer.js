@@ -12,6 +12,8 @@ const state = {
 const $ = (id) => document.getElementById(id);
 const esc = (s) => String(s).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c]));
 const fmt = (v, n = 2) => (typeof v === "number" ? v.toFixed(n) : "-");
+// Simulated time is seconds since the run began; wall time is seconds since the epoch: a clock time.
+const when = (t) => (typeof t !== "number" ? "-" : t > 1e8 ? new Date(t * 1000).toLocaleTimeString() : `${t.toFixed(2)} s`);
 const short = (v, n = 160) => { const s = JSON.stringify(v); return s && s.length > n ? s.slice(0, n) + "\u2026" : s; };
 
 async function getJSON(url) {
@@ -73,7 +75,7 @@ function render() {
   renderBanner(f.status);
   if (!f.snapshot) { $("drive").textContent = "waiting for the first snapshot on racetree/tree"; return; }
   const snap = f.snapshot;
-  $("clock").textContent = `t ${fmt(snap.time, 2)} s \u00B7 tick ${snap.tick}`;
+  $("clock").textContent = `t ${when(snap.time)} \u00B7 tick ${snap.tick}`;
   renderDrive(snap.decision, f.status);
   const key = `${f.index}/${f.count}/${snap.tick}/${[...state.collapsed].join(",")}/${state.selected}`;
   if (key !== state.drawnKey) { renderTree(snap); state.drawnKey = key; }
@@ -185,7 +187,7 @@ function renderDetails() {
 function renderEvents(events) {
   $("events").innerHTML = (events || []).slice().reverse().map((e) => {
     const { t, wall, type, ...rest } = e;
-    return `<li><b>${fmt(t, 2)}</b> ${esc(type)} ${esc(short(rest, 200))}</li>`;
+    return `<li><b>${when(t)}</b> ${esc(type)} ${esc(short(rest, 200))}</li>`;
   }).join("");
 }
 
@@ -197,7 +199,7 @@ function renderTimeline() {
   $("live").classList.toggle("on", state.live);
   const span = f.times ? f.times[1] - f.times[0] : 0;
   $("when").textContent = state.live ? `live \u00B7 ${f.count} snapshots over ${fmt(span, 1)} s`
-    : `t ${fmt(f.snapshot.time, 2)} s \u00B7 snapshot ${f.index + 1}/${f.count}`;
+    : `t ${when(f.snapshot.time)} \u00B7 snapshot ${f.index + 1}/${f.count}`;
 }
 
 $("timeline").addEventListener("input", (ev) => {
