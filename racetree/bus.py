@@ -170,7 +170,11 @@ class Bus:
         return pub.put
 
     def json_queryable(self, channel: str, answer: Callable[[], dict]) -> None:
-        key = self.json_key(channel)
+        self.json_queryable_at(self.profile.key(channel), answer)
+
+    def json_queryable_at(self, key: str, answer: Callable[[], dict]) -> None:
+        """Answer gets on ``key`` (namespaced as the channels are) with ``answer()``, as JSON."""
+        key = self._json_prefix + key
 
         def reply(query: zenoh.Query) -> None:
             query.reply(key, json.dumps(answer(), separators=(",", ":")), encoding=zenoh.Encoding.APPLICATION_JSON)

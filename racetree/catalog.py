@@ -8,6 +8,7 @@ it into a JSON Schema.
 
 from __future__ import annotations
 
+import inspect
 import math
 import re
 from pathlib import Path
@@ -58,10 +59,18 @@ def kind_entry(kind: Kind) -> dict[str, Any]:
     return entry
 
 
-def catalog() -> dict[str, dict[str, Any]]:
+def shipped_registry() -> dict[str, type]:
+    """The leaves of the behaviors package (a test or a plug-in may register more in its process),
+    by module and then in the order they are written there, whatever order imported them."""
     from behaviors.registry import default_registry
 
-    return {name: kind_entry(kind) for name, kind in all_kinds(default_registry()).items()}
+    leaves = [cls for cls in default_registry().values() if cls.__module__.split(".")[0] == "behaviors"]
+    leaves.sort(key=lambda cls: (cls.__module__, inspect.getsourcelines(cls)[1]))
+    return {cls.__name__: cls for cls in leaves}
+
+
+def catalog() -> dict[str, dict[str, Any]]:
+    return {name: kind_entry(kind) for name, kind in all_kinds(shipped_registry()).items()}
 
 
 def _range(p: dict) -> str:

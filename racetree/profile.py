@@ -29,7 +29,6 @@ CHANNELS: dict[str, tuple[str, str]] = {
     "goals": ("racetree/goals", "json"),
     "status": ("racetree/status", "json"),
     "tree": ("racetree/tree", "json"),
-    "scene": ("racetree/scene", "json"),
     "events": ("racetree/events", "json"),
     "alive": ("racetree/alive", "liveliness"),
 }

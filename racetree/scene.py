@@ -19,6 +19,10 @@ import yaml
 
 from skills.maps import FREE, OCCUPIED, MapError, load_centerline, load_map
 
+#: the service's scene queryable (namespaced like every racetree key; not a profile channel: static,
+#: asked for once, never remapped)
+SCENE_KEY = "racetree/scene"
+
 
 def map_picture(map_yaml: str | Path) -> dict[str, Any]:
     """A map_server map as a PNG (top row = largest y) with what it takes to place it."""

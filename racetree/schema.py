@@ -75,9 +75,9 @@ def kind_schema(kind: Kind) -> dict[str, Any]:
 
 
 def tree_schema() -> dict[str, Any]:
-    from behaviors.registry import default_registry
+    from racetree.catalog import shipped_registry
 
-    kinds = all_kinds(default_registry())
+    kinds = all_kinds(shipped_registry())
     defs: dict[str, Any] = {name: kind_schema(kind) for name, kind in kinds.items()}
     defs["include"] = {"type": "object", "required": ["include"], "additionalProperties": False,
                        "description": "another tree file's root node (path relative to this file)",

@@ -28,7 +28,7 @@ from racetree.clock import SimClock, WallClock
 from racetree.loader import TreeSpec
 from racetree.profile import Profile
 from racetree.runner import Runner
-from racetree.scene import scene_from_tree
+from racetree.scene import SCENE_KEY, scene_from_tree
 from racetree.snapshot import TreeSnapshots
 
 log = logging.getLogger("racetree")
@@ -269,7 +269,7 @@ class Service:
         self._publish_tree = self.bus.json_text_publisher("tree")
         self.bus.json_queryable("tree", self.snapshots.full_snapshot)
         self._scene: dict | None = None
-        self.bus.json_queryable("scene", self.scene)
+        self.bus.json_queryable_at(SCENE_KEY, self.scene)
 
     def scene(self) -> dict:
         """The map and centerline of the tree's leaves, loaded at the first query (a viewer may never ask)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import json
 from pathlib import Path
 
@@ -20,7 +21,11 @@ SHIPPED_TREES = sorted((REPO / "trees").rglob("*.yaml"))
 
 def test_docs_trees_md_lists_the_leaves_as_declared():
     doc = (REPO / "docs" / "trees.md").read_text()
-    assert markdown_leaves() in doc, "docs/trees.md is out of step: run `racetree nodes --update-doc docs/trees.md`"
+    want = markdown_leaves()
+    start, end = doc.find(want.splitlines()[0]), doc.find(want.splitlines()[-1])
+    have = doc[start:end + len(want.splitlines()[-1])] if start >= 0 <= end else ""
+    diff = "\n".join(difflib.unified_diff(have.splitlines(), want.splitlines(), "docs/trees.md", "declared", lineterm=""))
+    assert have == want, f"docs/trees.md is out of step: run `racetree nodes --update-doc docs/trees.md`\n{diff}"
 
 
 def test_catalogue_has_every_registered_leaf_with_its_parameters_and_keys():

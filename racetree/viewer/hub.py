@@ -25,6 +25,7 @@ import zenoh
 
 from bridges import cdr
 from racetree.profile import Profile
+from racetree.scene import SCENE_KEY
 
 POSE_HZ = 10.0  # poses kept per clock second (the trail); scans
 SCAN_HZ = 4.0
@@ -114,7 +115,7 @@ class Hub:
     def _fetch_scene(self, view: ServiceView) -> None:
         prefix = f"{view.namespace}/" if view.namespace and not self.namespace else ""
         try:
-            replies = list(self.session.get(prefix + self.profile.key("scene"), timeout=2.0))
+            replies = list(self.session.get(prefix + SCENE_KEY, timeout=2.0))
         except Exception:  # session closing
             return
         for reply in replies:
