@@ -84,6 +84,7 @@ class Service:
         self._last_summary: Any = None
         self._stop = threading.Event()
         self._started_wall = time.monotonic()
+        self._said_waiting = False
 
         py_trees.blackboard.Blackboard.clear()  # one service per process owns the blackboard
         self.tree = py_trees.trees.BehaviourTree(spec.build())
@@ -126,7 +127,7 @@ class Service:
             self._reject_goal(str(exc))
             return
         self._goal_queue.put(command)
-        if self.waiting_for():
+        if self._said_waiting and self.waiting_for():  # a simulator puts goals just before its first clock
             self.events.emit("goal_queued", reason=f"waiting for {self.waiting_for()}: the goals apply at the "
                              "first tick", hint=WAITING_HINT[self.waiting_for()])
 
@@ -259,6 +260,7 @@ class Service:
         """Tell the events key (and the status) once when the first tick is late, and why."""
         waiting = self.waiting_for()
         if waiting:
+            self._said_waiting = True
             self.events.emit("waiting", waiting_for=waiting, hint=WAITING_HINT[waiting])
             self._publish_status(self.status())
 

@@ -171,10 +171,10 @@ def test_a_service_waiting_for_clock_says_so_and_a_viewer_joins_late(sim_service
     status = json.loads(next(r for r in client.get("car1/racetree/status", timeout=2.0) if r.ok).ok.payload.to_bytes())
     assert status["state"] == "waiting for clock" and status["waiting_for"] == "clock"
     assert "--profile local" in status["hint"] and "racetree sim" in status["hint"]
+    wait_for(lambda: [e for e in events if e["type"] == "waiting"], timeout=4.0)
     client.put("car1/racetree/goals", json.dumps({"goals": [[1.0, 2.0]]}))
     queued = wait_for(lambda: [e for e in events if e["type"] == "goal_queued"])
     assert "waiting for clock" in queued[0]["reason"]
-    wait_for(lambda: [e for e in events if e["type"] == "waiting"], timeout=4.0)
 
     for k in range(1, 30):  # the clock comes: the service ticks, the goal applies
         client.put("car1/clock", CLOCK.encode(k * 0.02))

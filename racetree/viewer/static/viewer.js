@@ -178,8 +178,10 @@ function renderDetails() {
     ["feedback", esc(data.Feedback || "")]];
   for (const [k, v] of Object.entries(data.Parameters || {})) rows.push([`param ${esc(k)}`, esc(short(v))]);
   const keys = data.Keys || { read: [], write: [] };
-  for (const k of keys.read || []) rows.push([`reads ${esc(k)}`, esc(short(board[k]))]);
-  for (const k of keys.write || []) rows.push([`writes ${esc(k)}`, esc(short(board[k]))]);
+  // Sensor values change every tick and are not in snapshots (the map draws pose and scan).
+  const value = (k) => (k in board ? esc(short(board[k])) : k.startsWith("/sensors/") ? '<span class="muted">sensor, live on the map</span>' : "-");
+  for (const k of keys.read || []) rows.push([`reads ${esc(k)}`, value(k)]);
+  for (const k of keys.write || []) rows.push([`writes ${esc(k)}`, value(k)]);
   el.className = "";
   el.innerHTML = `<table id="details-table">${rows.map(([k, v]) => `<tr><td>${k}</td><td>${v}</td></tr>`).join("")}</table>`;
 }
