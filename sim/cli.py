@@ -112,12 +112,12 @@ def _wait_alive(session: zenoh.Session, proc: subprocess.Popen | None, timeout: 
     return None
 
 
-def _stop(proc: subprocess.Popen | None) -> None:
+def _stop(proc: subprocess.Popen | None, timeout: float = 5.0) -> None:
     if proc is None or proc.poll() is not None:
         return
     proc.send_signal(signal.SIGINT)
     try:
-        proc.wait(timeout=5)
+        proc.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
@@ -227,7 +227,8 @@ def run(args: argparse.Namespace) -> int:
         return 0 if report["completed"] else 1
     finally:
         _stop(proc)
-        _stop(recorder)  # after the service, so its last status and snapshot are in the file
+        _stop(recorder, timeout=120)  # after the service, so its last status and snapshot are in the file;
+        # the recorder finishes writing what it queued (camera frames) before it closes the file
         if node is not None:
             node.close()
         session.close()

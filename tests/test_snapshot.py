@@ -3,6 +3,7 @@ gathers them per service, the terminal view; and a status that says what the ser
 
 from __future__ import annotations
 
+import io
 import json
 import textwrap
 import threading
@@ -20,7 +21,7 @@ from racetree.profile import Profile
 from racetree.service import Service, input_writer
 from racetree.snapshot import TreeSnapshots, summarise
 from racetree.viewer.hub import Hub
-from racetree.viewer.tty import render_text
+from racetree.viewer.tty import render_text, run_tty
 from tests.conftest import REPO, zenoh_session
 from tests.test_service_zenoh import TREE, wait_for
 
@@ -191,6 +192,13 @@ def test_a_service_waiting_for_clock_says_so_and_a_viewer_joins_late(sim_service
         client.put("car2/racetree/tree", b"{not json")
         wait_for(lambda: hub.dropped >= 1)
         assert [s["id"] for s in hub.service_list()] == ["car1/svc"]
+        out, stop = io.StringIO(), threading.Event()  # --tty: the first service seen, redrawn until stopped
+        tty = threading.Thread(target=run_tty, args=(hub, None, 0.05, stop, out))
+        tty.start()
+        wait_for(lambda: out.getvalue().count("\u25b6 Root") >= 2)
+        stop.set()
+        tty.join(2)
+        assert "car1/svc  tree test" in out.getvalue() and "<- ConstantDrive: constant drive" in out.getvalue()
     finally:
         hub.close()
         client.close()
