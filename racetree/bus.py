@@ -46,6 +46,17 @@ def zenoh_config(profile: Profile, connect: list[str] | None = None, listen: lis
     return conf
 
 
+def client_config(connect: list[str], namespace: str | None = None) -> zenoh.Config:
+    """A client session of a tool (viewer, recorder) to a router at ``connect``, no scouting."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if namespace:
+        conf.insert_json5("namespace", json.dumps(namespace))
+    return conf
+
+
 @dataclass
 class ChannelStats:
     received: int = 0

@@ -38,6 +38,7 @@ from mcap.writer import CompressionType, Writer
 
 from bridges.cdr import TYPESTORE
 from bridges.keystyle import in_order
+from racetree.bus import client_config
 from racetree.profile import CHANNELS, Profile
 
 ROS_CHANNELS = tuple(c for c, (_, t) in CHANNELS.items() if "/msg/" in t)
@@ -125,12 +126,7 @@ class Recorder:
             self.counts[key] = 0
         self._writer.add_metadata("racetree.json_schemas", {
             profile.key(ch): json.dumps(JSON_SCHEMAS[ch]) for ch in chosen if ch in JSON_CHANNELS})
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("connect/endpoints", json.dumps(connect))
-        if namespace:
-            conf.insert_json5("namespace", json.dumps(namespace))
+        conf = client_config(connect, namespace)
         try:
             self.session = zenoh.open(conf)
         except Exception:

@@ -59,12 +59,22 @@ def statuses(page) -> dict[str, str]:
 def test_view_shows_the_live_tree_the_moving_car_and_details(tmp_path: Path):
     playwright = pytest.importorskip("playwright.sync_api")
     port = free_port()
+    # On simulated time paced to the wall: the mission (about 100 s) outlasts the checks on any host.
     sim = subprocess.Popen([sys.executable, "-m", "racetree", "sim", "--world", "city", "--port", str(port),
-                            "--max-time", "300", "--quiet"], cwd=REPO,
+                            "--max-time", "200", "--quiet", "--realtime"], cwd=REPO,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    viewer = None
+    viewer = second = None
     try:
         viewer, url = start_viewer(port, "--world", str(REPO / "maps" / "city" / "world.yaml"))
+        # A second service on the same network, in its own namespace, with a 200-node tree. Started
+        # now, while the simulator (the router) runs: it ends with the mission, and the viewer keeps
+        # what it saw.
+        big = tmp_path / "big.yaml"
+        big.write_text(big_tree(33))
+        second = subprocess.Popen([sys.executable, "-m", "racetree", "run", str(big), "--profile", "local",
+                                   "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
+                                   "--namespace", "car2", "--quiet"], cwd=REPO,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         with playwright.sync_playwright() as pw:
             context = pw.chromium.launch_persistent_context(
                 str(tmp_path / "chromium-profile"), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
@@ -72,6 +82,7 @@ def test_view_shows_the_live_tree_the_moving_car_and_details(tmp_path: Path):
             try:
                 page = context.new_page()
                 page.goto(url)
+                page.click("#services button[data-id='racetree']", timeout=60_000)  # the city service's tab
                 page.wait_for_selector("#tree .node[data-name='Drive to goal']", timeout=60_000)
                 seen = [statuses(page)]
                 assert {"City driving", "Safety", "Mission", "Plan route", "Drive to goal"} <= set(seen[0])
@@ -124,32 +135,24 @@ def test_view_shows_the_live_tree_the_moving_car_and_details(tmp_path: Path):
                 page.screenshot(path=str(tmp_path / "viewer.png"))
                 assert (tmp_path / "viewer.png").stat().st_size > 10_000
 
-                # A second service on the same network, in its own namespace, with a 200-node tree.
-                big = tmp_path / "big.yaml"
-                big.write_text(big_tree(33))
-                second = subprocess.Popen([sys.executable, "-m", "racetree", "run", str(big), "--profile", "local",
-                                           "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
-                                           "--namespace", "car2", "--quiet"], cwd=REPO,
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-                try:
-                    page.click("#services button[data-id='car2/racetree']", timeout=30_000)
-                    page.wait_for_function("document.querySelectorAll('#tree .node').length === 200", timeout=20_000)
-                    assert page.eval_on_selector_all("#services button", "bs => bs.map(b => b.dataset.id)") == \
-                        ["racetree", "car2/racetree"]
-                    assert statuses(page)["Branch 0"] == "RUNNING"
-                    page.click("#tree .node[data-name='Drive 7']")  # a leaf far in the wide tree
-                    page.wait_for_function("document.getElementById('details').innerText.includes('Drive 7')")
-                    took = page.evaluate("""() => { const t0 = performance.now(); state.drawnKey = null; render();
-                        return performance.now() - t0; }""")
-                    assert took < 500, f"drawing the 200-node tree took {took:.0f} ms"
-                    page.screenshot(path=str(tmp_path / "viewer-200.png"))
-                finally:
-                    stop(second)
+                # The second service (started at the top): a tab of its own, 200 nodes drawn.
+                page.click("#services button[data-id='car2/racetree']", timeout=30_000)
+                page.wait_for_function("document.querySelectorAll('#tree .node').length === 200", timeout=20_000)
+                assert sorted(page.eval_on_selector_all("#services button", "bs => bs.map(b => b.dataset.id)")) == \
+                    ["car2/racetree", "racetree"]
+                assert statuses(page)["Branch 0"] == "RUNNING"
+                page.click("#tree .node[data-name='Drive 7']")  # a leaf far in the wide tree
+                page.wait_for_function("document.getElementById('details').innerText.includes('Drive 7')")
+                took = page.evaluate("""() => { const t0 = performance.now(); state.drawnKey = null; render();
+                    return performance.now() - t0; }""")
+                assert took < 500, f"drawing the 200-node tree took {took:.0f} ms"
+                page.screenshot(path=str(tmp_path / "viewer-200.png"))
             finally:
                 context.close()
     finally:
-        if viewer is not None:
-            stop(viewer)
+        for proc in (second, viewer):
+            if proc is not None:
+                stop(proc)
         stop(sim)
     if os.environ.get("RACETREE_KEEP_SCREENSHOT"):
         shutil.copy(tmp_path / "viewer.png", os.environ["RACETREE_KEEP_SCREENSHOT"])

@@ -24,6 +24,7 @@ from typing import Any
 import zenoh
 
 from bridges import cdr
+from racetree.bus import client_config
 from racetree.profile import Profile
 from racetree.scene import SCENE_KEY
 
@@ -71,12 +72,7 @@ class Hub:
         self.sensors: dict[str, SensorView] = {}
         self._lock = threading.RLock()
         self.dropped = 0  # malformed samples skipped
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("connect/endpoints", json.dumps(connect))
-        if namespace:
-            conf.insert_json5("namespace", json.dumps(namespace))
+        conf = client_config(connect, namespace)
         self.session = zenoh.open(conf)
         self._handles = []
         prefixes = [""] if namespace else ["", "*/"]
