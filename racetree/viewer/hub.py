@@ -259,13 +259,6 @@ class Hub:
                                                         "data": board}},
                     "status": view.status, "pose": pose, "trail": trail, "scan": scan, "events": events}
 
-    def index_at(self, sid: str, t: float) -> int:
-        with self._lock:
-            view = self.services.get(sid)
-            if view is None or not view.times:
-                return -1
-            return max(0, bisect.bisect_right(view.times, t) - 1)
-
     def close(self) -> None:
         for handle in self._handles:
             with contextlib.suppress(Exception):  # the session may be closing already

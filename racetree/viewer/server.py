@@ -2,13 +2,12 @@
 
 Python's own threading HTTP server is enough: one user, a few requests a second, on the laptop or
 the car. Every asset is a file under ``static/`` (no CDN, nothing fetched from outside), and the API
-is four GET endpoints:
+is three GET endpoints:
 
 * ``/api/services`` - the services seen, each ``<namespace>/<name>``;
 * ``/api/frame?service=ID[&index=N]`` - the snapshot at retained index N (default: the latest)
   with the blackboard then, the pose, trail, scan and events up to its time, and the status;
-* ``/api/scene?service=ID`` - map, centerline, lights, signs, goals;
-* ``/api/at?service=ID&t=T`` - the retained index at clock time T (the timeline).
+* ``/api/scene?service=ID`` - map, centerline, lights, signs, goals.
 """
 
 from __future__ import annotations
@@ -54,8 +53,6 @@ def make_handler(hub: Hub) -> type[BaseHTTPRequestHandler]:
                     return self._json(hub.frame(q.get("service", ""), index))
                 if url.path == "/api/scene":
                     return self._json(hub.scene(q.get("service", "")))
-                if url.path == "/api/at":
-                    return self._json({"index": hub.index_at(q.get("service", ""), float(q["t"]))})
             except (KeyError, ValueError) as exc:
                 return self._send(400, f"bad request: {exc}".encode(), "text/plain")
             name = "index.html" if url.path in ("/", "/index.html") else url.path.removeprefix("/static/")
