@@ -34,7 +34,7 @@ def main() -> int:
     port = free_port()
     sim = subprocess.Popen([sys.executable, "-m", "racetree", "sim", "--world", "city", "--port", str(port),
                             "--max-time", "300", "--quiet", "--realtime"], cwd=ROOT,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     viewer = None
     try:
         viewer, url = start_viewer(port, "--world", str(ROOT / "maps" / "city" / "world.yaml"))

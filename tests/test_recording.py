@@ -4,6 +4,7 @@ and readers other than the one that wrote the file (rosbags) open it as a ROS 2 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -28,10 +29,17 @@ def _tree_sequence(snapshots: list[dict]) -> list[tuple]:
 def recorded_run(tmp_path_factory) -> Path:
     """30 simulated seconds of the city mission, recorded by ``racetree sim --record``."""
     path = tmp_path_factory.mktemp("recording") / "run.mcap"
-    proc = subprocess.run([sys.executable, "-m", "racetree", "sim", "--world", "city", "--max-time", "30", "--quiet",
-                           "--record", str(path)], cwd=REPO, capture_output=True, text=True, timeout=240)
-    assert path.is_file(), proc.stderr[-2000:]
-    assert "racetree record:" in proc.stderr, proc.stderr[-2000:]
+    proc = subprocess.Popen([sys.executable, "-m", "racetree", "sim", "--world", "city", "--max-time", "30", "--quiet",
+                             "--record", str(path)], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        _, err = proc.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)  # the simulator, and the service and recorder it started
+        proc.communicate()
+        raise
+    assert path.is_file(), err[-2000:]
+    assert "racetree record:" in err, err[-2000:]
     yield path
     path.unlink()  # about 0.7 GB of camera frames: not left for pytest's kept temp dirs
 
@@ -60,7 +68,11 @@ def test_a_recorded_mission_replays_through_a_second_service_with_the_same_tree_
             time.sleep(0.1)
     finally:
         service.send_signal(signal.SIGINT)
-        _, err = service.communicate(timeout=15)
+        try:
+            _, err = service.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            service.kill()
+            _, err = service.communicate()
         sub.undeclare()
         router.close()
     final = [s for s in replayed if s["time"] <= recorded[-1]["time"]]

@@ -31,7 +31,8 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
 
 def start_viewer(port: int, *extra: str) -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen([sys.executable, "-m", "racetree", "view", "--connect", f"tcp/127.0.0.1:{port}",
-                             "--port", "0", *extra], cwd=REPO, stderr=subprocess.PIPE, text=True)
+                             "--port", "0", *extra], cwd=REPO, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     said = []
     for line in proc.stderr:  # "waiting for a Zenoh router" until the simulator listens, then the URL
         said.append(line)
@@ -42,13 +43,14 @@ def start_viewer(port: int, *extra: str) -> tuple[subprocess.Popen, str]:
 
 
 def stop(proc: subprocess.Popen) -> None:
-    """SIGINT, as Ctrl-C: the simulator then stops the service it started too."""
+    """SIGINT, as Ctrl-C: the simulator then stops the service it started too. If that takes too
+    long, SIGKILL to the process group (each process here starts its own), children included."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(10)
+            proc.wait(30)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
 
 
@@ -62,7 +64,7 @@ def test_view_shows_the_live_tree_the_moving_car_and_details(tmp_path: Path):
     # On simulated time paced to the wall: the mission (about 100 s) outlasts the checks on any host.
     sim = subprocess.Popen([sys.executable, "-m", "racetree", "sim", "--world", "city", "--port", str(port),
                             "--max-time", "200", "--quiet", "--realtime"], cwd=REPO,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     viewer = second = None
     try:
         viewer, url = start_viewer(port, "--world", str(REPO / "maps" / "city" / "world.yaml"))
@@ -74,7 +76,7 @@ def test_view_shows_the_live_tree_the_moving_car_and_details(tmp_path: Path):
         second = subprocess.Popen([sys.executable, "-m", "racetree", "run", str(big), "--profile", "local",
                                    "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
                                    "--namespace", "car2", "--quiet"], cwd=REPO,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         with playwright.sync_playwright() as pw:
             context = pw.chromium.launch_persistent_context(
                 str(tmp_path / "chromium-profile"), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
