@@ -57,9 +57,11 @@ def test_a_recorded_mission_replays_through_a_second_service_with_the_same_tree_
     service = subprocess.Popen([sys.executable, "-m", "racetree", "run", "trees/city_driving.yaml", "--profile", "sim",
                                 "--connect", endpoint, "--quiet"], cwd=REPO, stderr=subprocess.PIPE, text=True)
     try:
-        # Through the CLI, as a user would: only what a service reads, four times as fast as recorded.
+        # Through the CLI, as a user would: only what a service reads, twice as fast as recorded. (The
+        # service must keep up: a SimClock holds 256 clocks, and one that falls further behind skips
+        # clocks. At four times, on a host at load 14, it did once.)
         out = subprocess.run([sys.executable, "-m", "racetree", "replay", str(recorded_run), "--connect", endpoint,
-                              "--keys", "inputs", "--rate", "4", "--wait-for", "racetree/alive/*"],
+                              "--keys", "inputs", "--rate", "2", "--wait-for", "racetree/alive/*"],
                              cwd=REPO, capture_output=True, text=True, timeout=120)
         assert out.returncode == 0, out.stderr
         assert "waiting for a liveliness token on racetree/alive/*" in out.stderr
