@@ -25,6 +25,17 @@ from bridges.keystyle import in_order, make_style
 from racetree.profile import Profile, zenoh_config  # noqa: F401  (re-exported: the session config lives with the profile)
 
 
+def client_config(connect: list[str], namespace: str | None = None) -> zenoh.Config:
+    """A client session of a tool (viewer, recorder) to a router at ``connect``, no scouting."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if namespace:
+        conf.insert_json5("namespace", json.dumps(namespace))
+    return conf
+
+
 @dataclass
 class ChannelStats:
     received: int = 0
@@ -142,8 +153,18 @@ class Bus:
         self._handles.append(pub)
         return lambda obj: pub.put(json.dumps(obj, separators=(",", ":")))
 
+    def json_text_publisher(self, channel: str) -> Callable[[str], None]:
+        """For JSON already encoded (racetree.snapshot joins its text from cached parts)."""
+        pub = self.session.declare_publisher(self.json_key(channel), encoding=zenoh.Encoding.APPLICATION_JSON)
+        self._handles.append(pub)
+        return pub.put
+
     def json_queryable(self, channel: str, answer: Callable[[], dict]) -> None:
-        key = self.json_key(channel)
+        self.json_queryable_at(self.profile.key(channel), answer)
+
+    def json_queryable_at(self, key: str, answer: Callable[[], dict]) -> None:
+        """Answer gets on ``key`` (namespaced as the channels are) with ``answer()``, as JSON."""
+        key = self._json_prefix + key
 
         def reply(query: zenoh.Query) -> None:
             query.reply(key, json.dumps(answer(), separators=(",", ":")), encoding=zenoh.Encoding.APPLICATION_JSON)
