@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import signal
 import sys
 import threading
@@ -181,6 +182,18 @@ def _fail(message: str) -> int:
     return EXIT_FAIL
 
 
+#: argparse takes any word that starts with "-" for an option unless it is a plain negative number
+#: ("-2.9", not "-2.9,23.2"), and every point of the course basement is negative. A word that starts
+#: with "-" and a digit (or "-." and a digit) is a value here: no racetree option looks like that.
+NEGATIVE_VALUE = re.compile(r"^-\.?\d")
+
+
+def take_negative_values(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Let ``parser`` read "-2.9,23.2" as a value, as Python 3.13's argparse does."""
+    parser._negative_number_matcher = NEGATIVE_VALUE  # the one hook argparse has for this (3.11, 3.12)
+    return parser
+
+
 def _parse_point(text: str) -> list[float]:
     try:
         x, y = (float(v) for v in text.split(","))
@@ -300,7 +313,7 @@ def build_parser(with_sim: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--progress-every", type=float, default=2.0, metavar="S", help="progress line period (s)")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("goal", help="send goals to a running service on racetree/goals")
+    p = take_negative_values(sub.add_parser("goal", help="send goals to a running service on racetree/goals"))
     p.add_argument("points", nargs="*", type=_parse_point, metavar="X,Y", help="goal points in the map frame, in order")
     p.add_argument("--append", action="store_true", help="append to the current goals instead of replacing them")
     p.add_argument("--cancel", action="store_true", help="clear all goals")

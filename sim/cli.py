@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -31,6 +32,9 @@ DEFAULT_TREES = {"track": ROOT / "trees" / "track_racing.yaml", "city": ROOT / "
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    # "--goals -2.9,23.2;..." (every point of the course basement is negative): argparse takes a
+    # word starting with "-" for an option unless it is a plain number; no option here looks like "-2".
+    parser._negative_number_matcher = re.compile(r"^-\.?\d")
     parser.add_argument("--world", default="city", help="track, city, or a world YAML file (default: city)")
     parser.add_argument("--tree", help="mission tree YAML (default: trees/track_racing.yaml on a track "
                                        "world, trees/city_driving.yaml otherwise)")

@@ -101,13 +101,14 @@ def test_run_goal_status_over_zenoh(tree, tmp_path):
             time.sleep(0.2)
         assert st.returncode == 0, st.stderr
         assert json.loads(st.stdout)["state"] == "running"
-        accepted = run("goal", "1.5,2", "3,-4", "--connect", endpoint)
+        # negative numbers as written (every point of the course basement is negative)
+        accepted = run("goal", "-2.9,23.2", "1.5,2", "-3,-4", "--connect", endpoint)
         assert accepted.returncode == 0, accepted.stderr
         assert json.loads(accepted.stdout)["type"] == "goal_accepted"
         rejected = run("goal", "1e9,0", "--connect", endpoint)
         assert rejected.returncode == 1 and "from the map origin" in json.loads(rejected.stdout)["reason"]
         status = json.loads(run("status", "--connect", endpoint, "--compact").stdout)
-        assert status["goals"] == [[1.5, 2.0], [3.0, -4.0]] and status["goals_rejected"] == 1
+        assert status["goals"] == [[-2.9, 23.2], [1.5, 2.0], [-3.0, -4.0]] and status["goals_rejected"] == 1
         assert status["drive"]["source"] == "ConstantDrive"
         usage = run("goal", "--connect", endpoint)
         assert usage.returncode == 2
@@ -143,3 +144,10 @@ def test_check_worlds(tmp_path):
     bad.write_text("map: nothere.yaml\nstart: {x: 1}\n")
     res = run("check", str(bad))
     assert res.returncode == 2 and res.stderr.startswith(f"{bad}:1:1: ") and "Traceback" not in res.stderr
+
+
+def test_sim_goals_take_negative_numbers():
+    """``--goals "-2.9,23.2;..."`` reaches the goal check (argparse alone refuses it as an option)."""
+    res = run("sim", "--world", "city", "--goals", "-9.5,-9.5;-2.5,3", "--no-service", timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert "goal 1 (-9.5, -9.5) is not on a free cell" in res.stderr
