@@ -177,6 +177,15 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         self.events = kwargs.get("events")
         self.profile = kwargs.get("profile")
 
+    def terminate(self, new_status: py_trees.common.Status) -> None:
+        """A halted leaf (its branch preempted or stopped: ``INVALID``) loses its say at once.
+
+        Its last proposal would otherwise stay fresh for the arbiter's timeout and could still
+        steer the car after a higher branch took over (or, at a lower priority, once it let go).
+        Subclasses that override this call ``super().terminate(new_status)``."""
+        if new_status == py_trees.common.Status.INVALID and self.arbiter is not None:
+            self.arbiter.withdraw(self.name)
+
     def now(self) -> float:
         return self.clock.now()
 

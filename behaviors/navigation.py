@@ -9,9 +9,20 @@ preemption (which stops and later restarts the mission branch) loses nothing:
 * ``/mission/goal`` is that goal, ``/mission/path`` the route to it (N x 2 array, metres, map frame).
 * ``/mission/reached`` is the ``(version, leg)`` that ``FollowPath`` last arrived at, so a goal is
   marked done only if it is still the goal when the wait at it ends.
+* ``/mission/start`` is the pose the mission started from (``RecordStart``); ``SelectGoal`` adds
+  the return to it as the last leg, so ``/mission/legs`` is the goals and then the start.
+* ``/mission/replan`` asks ``PlanPath`` for a new route from where the car is (set by a leaf that
+  moved the car off its route, e.g. a recovery, or by ``FollowPath`` resuming away from it);
+  ``PlanPath`` clears it.
+* ``/mission/failure`` is why the current leg cannot be driven (``no_path: ...``), or None;
+  ``MissionFailed`` holds the car and says so.
+
+A preempted leg resumes, it never restarts: the route stays on the blackboard, ``FollowPath``
+keeps its place on it, and only a car that left the route gets a new one.
 
 The usual arrangement (trees/city_driving.yaml) is a reactive ``Sequence[SelectGoal, PlanPath,
-Leg]`` with ``Leg = Sequence(memory)[FollowPath, Wait, MarkGoalDone]``: goal selection and planning
+Leg]`` with ``Leg = Sequence(memory)[FollowPath, Wait, MarkGoalDone]`` (after ``RecordStart``), and
+``MissionComplete`` / ``MissionFailed`` in the Idle branch: goal selection and planning
 are checked every tick (planning only runs when the goal changed), so new goals take effect on the
 next tick, mid-leg or not.
 """
@@ -50,32 +61,91 @@ def _fmt(p) -> str:
 
 
 @register
-class SelectGoal(RaceBehaviour):
-    """Choose the goal of the current leg; SUCCESS while one remains, FAILURE when all are done.
+class RecordStart(RaceBehaviour):
+    """Remember where the mission started, so the tree itself can drive back there; SUCCESS.
 
-    Reads ``/mission/goals`` and ``/mission/goals_version``; reads and writes ``/mission/leg`` and
-    ``/mission/leg_version``; writes ``/mission/goal`` (the ``(x, y)``, or None) and
-    ``/mission/state`` (``leg 2/4``, ``mission complete (4 goals)``, ``no goals``).
+    The start is the localized pose at the first tick that has goals; it is kept while goals are
+    replaced or appended (the mission goes on) and forgotten when the goals are cancelled, so the
+    next mission records its own. FAILURE while the mission needs a start and there is no pose.
 
-    A new goals version restarts at the first goal, except when the old goals are a prefix of the
-    new ones (an ``append``): then the goals already reached stay done. Emits
-    ``mission_complete`` once per goals version. FAILURE without goals or after the last one lets
-    the tree's Idle branch hold the car.
+    Reads ``/mission/goals`` and ``/sensors/pose``; writes ``/mission/start`` (``(x, y, yaw)`` or
+    None). Emits ``start_recorded``.
     """
 
     KEYS = {
         "goals": Key("/mission/goals"),
+        "pose": Key("/sensors/pose"),
+        "start": Key("/mission/start", Access.WRITE, "(x, y, yaw) the mission started from, or None"),
+    }
+
+    def update(self) -> Status:
+        if not self.read("goals"):
+            self.write("start", None)
+            self.feedback_message = "no mission"
+            return Status.SUCCESS
+        start = self.read("start")
+        if start is None:
+            pose = self.read("pose")
+            if pose is None or not (math.isfinite(pose.x) and math.isfinite(pose.y)):
+                self.feedback_message = "no pose to record the start from"
+                return Status.FAILURE
+            start = (float(pose.x), float(pose.y), float(pose.yaw))
+            self.write("start", start)
+            self.emit("start_recorded", start=[round(v, 4) for v in start])
+        self.feedback_message = f"start {_fmt(start)}"
+        return Status.SUCCESS
+
+
+@register
+class SelectGoal(RaceBehaviour):
+    """Choose the goal of the current leg; SUCCESS while one remains, FAILURE when all are done.
+
+    The legs are the goals in order and then, when ``/mission/start`` is set (``RecordStart``), the
+    return to the start, unless the last goal already is within ``start_tolerance`` of it: the
+    course's mission ends back at the start, and the tree drives it, not whoever sent the goals.
+
+    Reads ``/mission/goals``, ``/mission/goals_version`` and ``/mission/start``; reads and writes
+    ``/mission/leg`` and ``/mission/leg_version``; writes ``/mission/legs`` (every leg's goal),
+    ``/mission/goal`` (the ``(x, y)``, or None), ``/mission/state`` (``leg 2/4``, ``leg 4/4 (return
+    to start)``, ``mission complete (4 legs)``, ``no goals``) and, on new goals, clears
+    ``/mission/failure``.
+
+    A new goals version restarts at the first goal, except when the old goals are a prefix of the
+    new ones (an ``append``): then the goals already reached stay done. Emits
+    ``mission_complete`` once per goals version. FAILURE without goals or after the last leg lets
+    the tree's Idle branch hold the car.
+    """
+
+    PARAMS = {
+        "start_tolerance": Param(float, SIM_GOAL_TOLERANCE, "m; a last goal this close to the start is the "
+                                 "return to start", minimum=0.0),
+    }
+    KEYS = {
+        "goals": Key("/mission/goals"),
         "goals_version": Key("/mission/goals_version"),
+        "start": Key("/mission/start"),
         "leg": Key("/mission/leg", Access.WRITE, "index of the goal being driven to"),
         "leg_version": Key("/mission/leg_version", Access.WRITE, "goals version the leg index counts in"),
+        "legs": Key("/mission/legs", Access.WRITE, "every leg's goal, the return to start last"),
         "goal": Key("/mission/goal", Access.WRITE, "(x, y) of the current leg, or None"),
         "state": Key("/mission/state", Access.WRITE),
+        "failure": Key("/mission/failure", Access.WRITE, "why the current leg cannot be driven, or None"),
     }
 
     def setup(self, **kwargs) -> None:
         super().setup(**kwargs)
         self.known_goals: list = []
         self.completed_version = None
+        self.write("failure", None)
+
+    def legs(self, goals: list) -> list[tuple[float, float]]:
+        legs = [(float(g[0]), float(g[1])) for g in goals]
+        start = self.read("start")
+        if legs and start is not None:
+            sx, sy = float(start[0]), float(start[1])
+            if math.hypot(legs[-1][0] - sx, legs[-1][1] - sy) > self.p.start_tolerance:
+                legs.append((sx, sy))
+        return legs
 
     def update(self) -> Status:
         goals = list(self.read("goals") or [])
@@ -86,26 +156,91 @@ class SelectGoal(RaceBehaviour):
             keep = 0 < len(old) <= len(goals) and [tuple(g) for g in goals[: len(old)]] == [tuple(g) for g in old]
             leg = min(leg, len(old)) if keep else 0
             self.write("leg_version", version)
+            self.write("failure", None)
         self.known_goals = goals
+        legs = self.legs(goals)
         self.write("leg", leg)
-        if not goals:
+        self.write("legs", legs)
+        if not legs:
             self.write("goal", None)
             self.feedback_message = "no goals"
             self.write("state", self.feedback_message)
             return Status.FAILURE
-        if leg >= len(goals):
+        if leg >= len(legs):
             self.write("goal", None)
-            self.feedback_message = f"mission complete ({len(goals)} goals)"
+            self.feedback_message = f"mission complete ({len(legs)} legs)"
             self.write("state", self.feedback_message)
             if self.completed_version != version:
                 self.completed_version = version
-                self.emit("mission_complete", goals=len(goals), version=version)
+                self.emit("mission_complete", legs=len(legs), goals=len(goals), version=version)
             return Status.FAILURE
-        goal = (float(goals[leg][0]), float(goals[leg][1]))
+        goal = legs[leg]
+        home = " (return to start)" if leg >= len(goals) else ""
         self.write("goal", goal)
-        self.write("state", f"leg {leg + 1}/{len(goals)}")
-        self.feedback_message = f"leg {leg + 1}/{len(goals)} to {_fmt(goal)}"
+        self.write("state", f"leg {leg + 1}/{len(legs)}{home}")
+        self.feedback_message = f"leg {leg + 1}/{len(legs)} to {_fmt(goal)}{home}"
         return Status.SUCCESS
+
+
+@register
+class MissionComplete(RaceBehaviour):
+    """SUCCESS when every leg of the current goals (the return to start included) is done, else FAILURE.
+
+    Reads ``/mission/legs``, ``/mission/leg``, ``/mission/leg_version`` and ``/mission/goals_version``:
+    a mission whose leg failed, or that has not started, is not complete.
+    """
+
+    KEYS = {
+        "legs": Key("/mission/legs"),
+        "leg": Key("/mission/leg"),
+        "leg_version": Key("/mission/leg_version"),
+        "goals_version": Key("/mission/goals_version"),
+    }
+
+    def update(self) -> Status:
+        legs = self.read("legs") or []
+        done = (bool(legs) and self.read("leg", 0) >= len(legs)
+                and self.read("leg_version") == self.read("goals_version", 0))
+        self.feedback_message = f"{len(legs)} legs done" if done else "not done"
+        return Status.SUCCESS if done else Status.FAILURE
+
+
+@register
+class MissionFailed(RaceBehaviour):
+    """While the current leg has failed (``/mission/failure`` set), hold the car and say why; RUNNING.
+
+    FAILURE when nothing has failed. Writes ``/mission/state`` = ``mission_failed: <why>`` (so the
+    status says it), proposes a stop at ``priority`` with the same reason, and emits
+    ``mission_failed`` once per failure. A leg that can be driven again (new goals, a route found
+    on a retry) clears the failure and the mission goes on.
+    """
+
+    PARAMS = {"priority": Param(str, "idle", "arbiter priority of the stop", choices=("idle", "mission"))}
+    KEYS = {
+        "failure": Key("/mission/failure"),
+        "leg": Key("/mission/leg"),
+        "legs": Key("/mission/legs"),
+        "state": Key("/mission/state", Access.WRITE),
+    }
+
+    def setup(self, **kwargs) -> None:
+        super().setup(**kwargs)
+        self.reported = None
+
+    def update(self) -> Status:
+        failure = self.read("failure")
+        if not failure:
+            self.reported = None
+            return Status.FAILURE
+        leg, legs = self.read("leg", 0), len(self.read("legs") or [])
+        text = f"mission_failed: leg {leg + 1}/{legs}: {failure}"
+        self.write("state", text)
+        self.feedback_message = text
+        self.propose(0.0, 0.0, Priority.MISSION if self.p.priority == "mission" else Priority.IDLE, text)
+        if self.reported != failure:
+            self.reported = failure
+            self.emit("mission_failed", leg=leg + 1, legs=legs, reason=str(failure))
+        return Status.RUNNING
 
 
 @register
@@ -122,9 +257,13 @@ class PlanPath(RaceBehaviour):
     The map is loaded, inflated and prepared for search in ``setup()``; a tick plans only when the
     goal, its leg or the goals version changed since the last route, and is otherwise a look-up.
 
-    Reads ``/sensors/pose`` (bridges.types.Odometry), ``/mission/goal``, ``/mission/leg`` and
-    ``/mission/goals_version``; writes ``/mission/path`` (N x 2 float array, metres, map frame;
-    None when planning failed) and, on failure, ``/mission/state``. FAILURE, with the planner's
+    A set ``/mission/replan`` (a recovery moved the car, or it resumed away from its route) plans
+    the same leg again from where the car is, and is cleared.
+
+    Reads ``/sensors/pose`` (bridges.types.Odometry), ``/mission/goal``, ``/mission/leg``,
+    ``/mission/goals_version`` and ``/mission/replan``; writes ``/mission/path`` (N x 2 float array,
+    metres, map frame; None when planning failed), ``/mission/failure`` (``no_path: <why>`` while no
+    route exists, else None) and, on failure, ``/mission/state``. FAILURE, with the planner's
     reason as feedback and a ``no_path`` event, when no route exists (retried every ``retry_s``)
     or there is no goal or no pose yet. Emits ``path_planned`` with the route's length.
     """
@@ -149,10 +288,14 @@ class PlanPath(RaceBehaviour):
         "goals_version": Key("/mission/goals_version"),
         "path": Key("/mission/path", Access.WRITE, "route to the goal, N x 2 array (m, map frame)"),
         "state": Key("/mission/state", Access.WRITE),
+        "replan": Key("/mission/replan", Access.WRITE, "set to plan the current leg again from the car; "
+                      "PlanPath clears it"),
+        "failure": Key("/mission/failure", Access.WRITE),
     }
 
     def setup(self, **kwargs) -> None:
         super().setup(**kwargs)
+        self.write("replan", False)
         try:
             occ = load_map(self.p.map)
             self.centerline = clean_polyline(load_centerline(self.p.centerline))
@@ -205,6 +348,11 @@ class PlanPath(RaceBehaviour):
             self.feedback_message = "no goal"
             return Status.FAILURE
         token = (self.read("goals_version", 0), self.read("leg", 0), tuple(goal))
+        replan = bool(self.read("replan"))
+        if replan:
+            self.write("replan", False)
+            self.planned_for = None
+            self.failed_for = None
         if token == self.planned_for and self.read("path") is not None:
             self.feedback_message = f"route {self.length:.1f} m to {_fmt(goal)}"
             return Status.SUCCESS
@@ -225,15 +373,18 @@ class PlanPath(RaceBehaviour):
             self.failed_for, self.failed_at = token, now
             self.failure = f"no route from {_fmt((pose.x, pose.y))} to {_fmt(goal)}: {exc}"
             self.write("state", f"no route to {_fmt(goal)}")
+            self.write("failure", f"no_path: {self.failure}")
             self.feedback_message = self.failure
             self.emit("no_path", goal=list(goal), start=[pose.x, pose.y], reason=str(exc))
             return Status.FAILURE
         self.plans += 1
         self.length = float(arc_lengths(route)[-1])
         self.write("path", route)
+        self.write("failure", None)
         self.planned_for, self.failed_for = token, None
         self.feedback_message = f"route {self.length:.1f} m to {_fmt(goal)}"
-        self.emit("path_planned", goal=list(goal), length_m=round(self.length, 2), vertices=len(route))
+        self.emit("path_planned", goal=list(goal), length_m=round(self.length, 2), vertices=len(route),
+                  replan=replan)
         return Status.SUCCESS
 
 
@@ -260,8 +411,13 @@ class FollowPath(RaceBehaviour):
     where it was), and pure pursuit sees only the stretch just ahead, so a route that passes near
     itself (a full loop) is never short-cut.
 
+    After a preemption it resumes where the car is on the same route; only a car farther than
+    ``rejoin_distance`` from the route (it backed up, or was pushed off) asks for a new one
+    (``/mission/replan``) and holds until it comes.
+
     Reads ``/mission/path``, ``/sensors/pose`` and ``/sensors/pose_received``, ``/mission/leg`` and
-    ``/mission/leg_version``; writes ``/mission/reached`` = (version, leg) on arrival. Proposes at
+    ``/mission/leg_version``; writes ``/mission/reached`` = (version, leg) on arrival and
+    ``/mission/replan`` when resuming off the route. Proposes at
     MISSION priority: the pursuit command, or a stop while the pose is missing or older than
     ``max_age`` (then RUNNING: the route is still valid). FAILURE without a path.
     """
@@ -279,9 +435,12 @@ class FollowPath(RaceBehaviour):
         "wheelbase": Param(float, 0.325, "m", minimum=0.05),
         "max_steering": Param(float, 0.34, "rad", minimum=0.01, maximum=1.0),
         "max_age": Param(float, 0.5, "s after which the pose is stale", minimum=0.0),
+        "rejoin_distance": Param(float, 0.6, "m from the route beyond which a resumed leg is planned again",
+                                 minimum=0.05),
     }
     KEYS = {
         "path": Key("/mission/path"),
+        "replan": Key("/mission/replan", Access.WRITE),
         "pose": Key("/sensors/pose"),
         "pose_received": Key("/sensors/pose_received"),
         "leg": Key("/mission/leg"),
@@ -297,12 +456,22 @@ class FollowPath(RaceBehaviour):
         self.cum = None
         self.progress = 0.0
         self.speed_cmd = 0.0
+        self.resumed = False
         # Load (or compile) the numba kernels now, not in the first tick: a lockstep simulator waits
         # for that tick's drive command only so long.
         warm = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 1.0]])
         self.pursuit.step(slice_by_arc(warm, 0.5, 2.0, arc_lengths(warm)), 0.0, 0.1, 0.0)
         heading_range(warm)
         is_degenerate(warm)
+
+    def initialise(self) -> None:
+        self.resumed = True  # first tick after a start or a preemption: check the car is still on the route
+
+    def _off_route(self, path: np.ndarray, x: float, y: float) -> float:
+        """Distance from the car to the route (0 for a route it has not started on)."""
+        if path is not self.path:
+            return 0.0
+        return float(nearest_point(clean_polyline(path), (x, y)).distance)
 
     def _track(self, path: np.ndarray, x: float, y: float) -> float:
         """Arc position of the car on ``path``, searched near the last one."""
@@ -341,6 +510,16 @@ class FollowPath(RaceBehaviour):
             self.feedback_message = "no fresh pose: holding"
             self.propose(0.0, 0.0, Priority.MISSION, "no fresh pose")
             return Status.RUNNING
+        if self.resumed:
+            self.resumed = False
+            off = self._off_route(path, pose.x, pose.y)
+            if off > self.p.rejoin_distance:
+                self.write("replan", True)
+                self.feedback_message = f"{off:.2f} m off the route: replanning"
+                self.emit("rejoin", off_route_m=round(off, 2))
+                self.propose(0.0, 0.0, Priority.MISSION, "replanning")
+                self.path = None  # the new route starts afresh
+                return Status.RUNNING
         s = self._track(path, pose.x, pose.y)
         remaining = float(self.cum[-1]) - s
         to_end = float(np.hypot(path[-1][0] - pose.x, path[-1][1] - pose.y))
@@ -368,7 +547,7 @@ class MarkGoalDone(RaceBehaviour):
     at this very leg, e.g. the goals were replaced during the wait: the next tick starts the new
     leg instead of skipping it.
 
-    Reads ``/mission/reached``, ``/mission/leg_version``, ``/mission/goal`` and ``/mission/goals``;
+    Reads ``/mission/reached``, ``/mission/leg_version``, ``/mission/goal`` and ``/mission/legs``;
     writes ``/mission/leg``.
     """
 
@@ -377,7 +556,7 @@ class MarkGoalDone(RaceBehaviour):
         "leg_version": Key("/mission/leg_version"),
         "leg": Key("/mission/leg", Access.WRITE),
         "goal": Key("/mission/goal"),
-        "goals": Key("/mission/goals"),
+        "legs": Key("/mission/legs"),
     }
 
     def update(self) -> Status:
@@ -387,7 +566,7 @@ class MarkGoalDone(RaceBehaviour):
             return Status.FAILURE
         goal = self.read("goal")
         self.write("leg", leg + 1)
-        total = len(self.read("goals") or [])
+        total = len(self.read("legs") or [])
         self.feedback_message = f"goal {leg + 1}/{total} done"
         self.emit("goal_reached", leg=leg + 1, legs=total, goal=None if goal is None else list(goal))
         return Status.SUCCESS

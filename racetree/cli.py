@@ -42,11 +42,22 @@ def _sniff(path: Path) -> str:
     return "tree"
 
 
+def _tree_args(args) -> dict:
+    """The ``--set NAME=VALUE`` tree arguments; raises ValueError with a message for the user."""
+    from racetree.loader import parse_assignments
+
+    return parse_assignments(getattr(args, "set", None) or [])
+
+
 def cmd_check(args) -> int:
     from racetree.diagnostics import InputError
     from racetree.loader import load
     from racetree.profile import load_profile
 
+    try:
+        tree_args = _tree_args(args)
+    except ValueError as exc:
+        return _input_error(exc)
     failed = False
     for name in args.files:
         path = Path(name)
@@ -64,9 +75,10 @@ def cmd_check(args) -> int:
                     raise InputError([]) from exc
                 print(f"{path}: ok (world)")
             else:
-                spec = load(path)
+                spec = load(path, args=tree_args)
                 spec.build()
-                print(f"{path}: ok ({spec.node_count()} nodes)")
+                bound = "".join(f", {k}={v}" for k, v in spec.args.items())
+                print(f"{path}: ok ({spec.node_count()} nodes{bound})")
         except InputError as exc:
             failed = True
             print(exc.__cause__ if exc.__cause__ is not None else exc, file=sys.stderr)
@@ -121,9 +133,9 @@ def cmd_run(args) -> int:
     from racetree.service import Service
 
     try:
-        spec = load(args.tree)
+        spec = load(args.tree, args=_tree_args(args))
         profile = load_profile(args.profile)
-    except InputError as exc:
+    except (InputError, ValueError) as exc:
         return _input_error(exc)
     if args.namespace is not None:
         profile.zenoh.namespace = args.namespace or None
@@ -290,6 +302,8 @@ def build_parser(with_sim: bool = True) -> argparse.ArgumentParser:
 
     p = sub.add_parser("check", help="validate tree, profile and world files (FILE:LINE:COL errors, exit 2)")
     p.add_argument("files", nargs="+", metavar="FILE")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="bind a tree argument (default: the tree's declared defaults); repeatable")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("render", help="draw a tree as ascii, dot or svg")
@@ -303,6 +317,9 @@ def build_parser(with_sim: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--profile", default="sim", help="car profile: a name in racetree/profiles (sim, local, course_car) or a path")
     p.add_argument("--connect", action="append", metavar="EP", help="Zenoh endpoint to connect to (overrides the profile); repeatable")
     p.add_argument("--listen", action="append", metavar="EP", help="Zenoh endpoint to listen on (overrides the profile); repeatable")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="bind a tree argument, e.g. --set map=FILE (a relative path is from the working directory); "
+                        "repeatable")
     p.add_argument("--mode", choices=("peer", "client", "router"), help="Zenoh session mode (overrides the profile)")
     p.add_argument("--namespace", metavar="NS", help="prefix every key with NS/ (overrides the profile)")
     p.add_argument("--name", default="racetree", help="service name, for racetree/alive/<name> (default racetree)")

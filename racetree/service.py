@@ -202,6 +202,7 @@ class Service:
         return {
             "name": self.name,
             "tree": self.spec.name,
+            "args": self.spec.args,
             "state": self.state,
             "clock": "sim" if self.clock.sim else "wall",
             "time": round(self.clock.now(), 4),
@@ -224,7 +225,7 @@ class Service:
     # --- life cycle -------------------------------------------------------------------------------
     def run(self, max_ticks: int | None = None, duration: float | None = None) -> None:
         self.state = "running"
-        self.events.emit("started", tree=self.spec.name, profile=self.profile.name, alive=self.alive_key,
+        self.events.emit("started", tree=self.spec.name, args=self.spec.args, profile=self.profile.name, alive=self.alive_key,
                          sensors=list(self.sensors))
         try:
             self.runner.run(self._stop, max_ticks=max_ticks, duration=duration)

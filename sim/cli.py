@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tree", help="mission tree YAML (default: trees/track_racing.yaml on a track "
                                        "world, trees/city_driving.yaml otherwise)")
     parser.add_argument("--goals", help='goals "x,y;x,y;..." in the map frame (default: the world\'s); '
-                                        "the start is appended as the last leg")
+                                        "the tree drives back to the start after them, scored as the last leg")
     parser.add_argument("--laps", type=int, help="laps to drive on a track world (default 1)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
@@ -90,11 +90,26 @@ def _tick_hz(profile: str) -> float:
 
 
 def mission_goals(world, goals: list[tuple[float, float]], tolerance: float) -> list[tuple[float, float]]:
-    """The goals with the start appended (the last leg is the return to start)."""
+    """The legs the simulator scores: the goals, then the return to start (unless the last goal is it)."""
     sx, sy, _ = world.start
     if not goals or math.hypot(goals[-1][0] - sx, goals[-1][1] - sy) > tolerance:
         goals = [*goals, (sx, sy)]
     return goals
+
+
+def world_arguments(world, tree: Path) -> list[str]:
+    """``--set`` options binding the tree's world arguments to this world's files.
+
+    A tree names its map, centerline and traffic map (lights, signs) as tree arguments
+    (docs/trees.md); the simulator binds those the tree declares to the world it simulates, so one
+    tree drives any world. The service's loader checks them like any other parameter value."""
+    try:
+        declared = (yaml.safe_load(tree.read_text()) or {}).get("args") or {}
+    except (OSError, AttributeError, yaml.YAMLError):
+        return []  # the service reports the tree's own problems with their positions
+    files = {"map": world.map_file, "centerline": world.lane_file, "traffic": world.path.resolve()}
+    return [arg for name, value in files.items() if name in declared and value is not None
+            for arg in ("--set", f"{name}={value}")]
 
 
 def _bad(message: str) -> int:
@@ -153,11 +168,13 @@ def run(args: argparse.Namespace) -> int:
     camera = CameraParams(noise_std=args.camera_noise, gain_std=args.camera_exposure, blur_sigma=args.camera_blur,
                           bias_std=CameraParams.bias_std if args.camera_exposure > 0 else 0.0,
                           latency_s=args.camera_latency)
-    goals = mission_goals(world, goals, SimConfig.goal_tolerance) if not laps else []
-    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(goals), camera=camera)
+    # The service gets the goals as given and drives back to its start itself (the tree's job);
+    # the simulator still scores the return to start as the last leg.
+    scored = mission_goals(world, goals, SimConfig.goal_tolerance) if not laps else []
+    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(scored), camera=camera)
     tree = None
     if not args.no_service:
-        tree = Path(args.tree) if args.tree else DEFAULT_TREES["track" if world.kind == "track" else "city"]
+        tree = Path(args.tree).resolve() if args.tree else DEFAULT_TREES["track" if world.kind == "track" else "city"]
         if not tree.is_file():
             return _bad(f"{tree}: mission tree not found (give --tree FILE)")
     tick_s = 1.0 / (args.tick_hz or _tick_hz(args.profile))
@@ -173,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         if tree is not None:
             cmd = [sys.executable, "-m", "racetree", "run", str(tree), "--profile", args.profile,
-                   "--connect", f"tcp/127.0.0.1:{port}"]
+                   "--connect", f"tcp/127.0.0.1:{port}", *world_arguments(world, tree)]
             proc = subprocess.Popen(cmd, stdout=sys.stderr, cwd=str(ROOT))
         else:
             print(f"sim: router on tcp/127.0.0.1:{port}; waiting for racetree/alive/*", file=sys.stderr)

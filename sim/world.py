@@ -128,6 +128,8 @@ class World:
     line_bgr: tuple[int, int, int] = (255, 255, 255)
     line_width: float = 0.05
     wall_height: float = 2.0  # metres; what the camera draws blocking cells as
+    map_file: Path | None = None  # the map_server YAML and the lane JSON the world names (absolute),
+    lane_file: Path | None = None  # which `racetree sim` binds to a tree's `map` and `centerline` arguments
 
     @property
     def kind(self) -> str:
@@ -396,7 +398,8 @@ def load_world(path: str | Path) -> World:
         _check_inside(c, occ_map, top, start, "start")
     if c.problems:
         raise WorldError(c.problems)
-    return World(path, occ_map, lane, start, lights, signs, peds, lines, markings, crosswalks, goals, **surface)
+    return World(path, occ_map, lane, start, lights, signs, peds, lines, markings, crosswalks, goals, **surface,
+                 map_file=map_path, lane_file=lane_path)
 
 
 def _check_inside(c: _Checker, occ_map: OccupancyMap, top: dict, start, what: str) -> None:

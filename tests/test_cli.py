@@ -151,3 +151,14 @@ def test_sim_goals_take_negative_numbers():
     res = run("sim", "--world", "city", "--goals", "-9.5,-9.5;-2.5,3", "--no-service", timeout=120)
     assert res.returncode == 2, res.stderr
     assert "goal 1 (-9.5, -9.5) is not on a free cell" in res.stderr
+
+
+def test_check_and_run_bind_tree_arguments_and_reject_unknown_ones():
+    ok = run("check", "trees/city_driving.yaml", "--set", "map=maps/track/track.yaml")
+    assert ok.returncode == 0, ok.stderr
+    assert "map=maps/track/track.yaml" in ok.stdout
+    bad = run("run", "trees/city_driving.yaml", "--set", "mapp=maps/track/track.yaml", "--ticks", "1")
+    assert bad.returncode == 2
+    assert bad.stderr.startswith("trees/city_driving.yaml:") and "--set mapp: the tree declares no argument" in bad.stderr
+    malformed = run("check", "trees/city_driving.yaml", "--set", "map")
+    assert malformed.returncode == 2 and "expected NAME=VALUE" in malformed.stderr

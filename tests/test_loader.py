@@ -400,3 +400,78 @@ def test_path_parameters_resolve_against_the_tree_file(tmp_path):
     path.write_text("root:\n  type: UsesMap\n  map: ../maps/nope.yaml\n")
     (d,) = check(path, registry)
     assert (d.line, d.col) == (3, 8) and "no such file" in d.message
+
+
+# --- tree arguments ---------------------------------------------------------------------------------
+ARGS_TREE = """
+name: args
+args:
+  map: maps/a.yaml
+  speed: 1.5
+root:
+  type: Sequence
+  memory: false
+  children:
+    - type: PlanPath
+      map: $map
+      centerline: lane.json
+    - type: ConstantDrive
+      speed: $speed
+"""
+
+
+def _files(tmp_path):
+    (tmp_path / "maps").mkdir()
+    for name in ("maps/a.yaml", "lane.json", "b.yaml"):
+        (tmp_path / name).write_text("")
+
+
+def _params(spec, kind):
+    return next(n.params for n in spec.root.iterate() if n.kind.name == kind)
+
+
+def test_tree_arguments_take_their_defaults_relative_to_the_tree_or_bound_values(tmp_path, monkeypatch):
+    _files(tmp_path)
+    path = write(tmp_path, "t.yaml", ARGS_TREE)
+    spec = load(path)  # what `racetree check` resolves: the defaults, relative to the tree file
+    assert _params(spec, "PlanPath")["map"] == str(tmp_path / "maps" / "a.yaml")
+    assert _params(spec, "ConstantDrive")["speed"] == 1.5
+    assert spec.args == {"map": "maps/a.yaml", "speed": 1.5}
+    # bound at run time (racetree run --set): a relative path is from the working directory
+    monkeypatch.chdir(tmp_path / "maps")
+    spec = load(path, args={"map": "../b.yaml", "speed": 2.5})
+    assert _params(spec, "PlanPath")["map"] == str(tmp_path / "b.yaml")
+    assert _params(spec, "ConstantDrive")["speed"] == 2.5
+    assert spec.args == {"map": "../b.yaml", "speed": 2.5}
+
+
+def test_bad_tree_arguments_are_errors_with_positions(tmp_path):
+    _files(tmp_path)
+    path = write(tmp_path, "t.yaml", ARGS_TREE.replace("speed: $speed", "speed: $sped"))
+    with pytest.raises(InputError) as exc:
+        load(path, args={"mapp": "x.yaml"})
+    assert str(exc.value).splitlines() == [
+        f"{path}:2:1: --set mapp: the tree declares no argument 'mapp' (did you mean 'map'?) (arguments: map, speed)",
+        f"{path}:13:14: '$sped' names no tree argument (did you mean 'speed'?) (arguments: map, speed)",
+    ]
+    good = write(tmp_path, "g.yaml", ARGS_TREE)
+    with pytest.raises(InputError) as exc:
+        load(good, args={"map": "nothere.yaml", "speed": 9.0}, args_base=tmp_path)
+    assert str(exc.value).splitlines() == [
+        f"{good}:10:12: PlanPath 'PlanPath': parameter 'map': no such file {tmp_path / 'nothere.yaml'} "
+        "($map = 'nothere.yaml', --set)",
+        f"{good}:13:14: ConstantDrive 'ConstantDrive': parameter 'speed' must be <= 4.0, got 9.0 ($speed = 9.0, --set)",
+    ]
+    bad = write(tmp_path, "b2.yaml", ARGS_TREE.replace("  speed: 1.5", "  speed: [1, 2]"))
+    assert errors(bad) == ["4:10: tree argument 'speed' needs a default value (a number, string or true/false)",
+                           "13:14: '$speed' names no tree argument (arguments: map)"]
+
+
+def test_set_assignments_parse_typed_values_and_reject_malformed_ones():
+    from racetree.loader import parse_assignments
+
+    assert parse_assignments(["map=a/b.yaml", "speed=2.5", "fast=true", "n=3"]) == {
+        "map": "a/b.yaml", "speed": 2.5, "fast": True, "n": 3}
+    for bad in (["map"], ["=x"], ["a=1", "a=2"]):
+        with pytest.raises(ValueError, match="--set"):
+            parse_assignments(bad)

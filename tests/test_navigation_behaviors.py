@@ -6,6 +6,7 @@ loaded tree) directly; the car is the simulator's kinematic bicycle on the same 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -135,7 +136,7 @@ def test_select_goal_walks_the_legs_and_fails_when_done():
         status = rig.tick(sel)
         assert rig.bb.get("/mission/goal") == expected
     assert status == Status.FAILURE
-    assert py_trees.blackboard.Blackboard.get("/mission/state") == "mission complete (2 goals)"
+    assert py_trees.blackboard.Blackboard.get("/mission/state") == "mission complete (2 legs)"
     rig.tick(sel)
     assert rig.event_types().count("goal_reached") == 2
     assert rig.event_types().count("mission_complete") == 1  # once per goals version, not per tick
@@ -569,10 +570,15 @@ def test_the_tree_drives_the_legs_replans_on_new_goals_and_yields_to_safety(worl
     rig.run_until(lambda d: d.speed > 1.0, 5.0)
     d = rig.step(obstacle=True)
     assert d.priority == Priority.SAFETY and d.speed == 0.0
+    # the preempted branch lost its say at once (Arbiter.withdraw on halt): without the safety stop
+    # nothing is fresh, the mission's last proposal included
+    rig.arbiter.withdraw("Stop")
+    assert rig.arbiter.decide().reason == "no fresh proposal"
     for _ in range(20):
         rig.step(obstacle=True)
     assert rig.car.state.speed == 0.0
     rig.run_until(lambda d: d.priority == Priority.MISSION and d.speed > 0.0, rig.t + 2.0)
+    assert rig.event_types().count("path_planned") == 1  # resumed on the same route, not replanned
 
     # new goals mid-leg: planned afresh at once, from where the car is, and driven
     t_new = rig.t
@@ -593,8 +599,104 @@ def test_the_tree_drives_the_legs_replans_on_new_goals_and_yields_to_safety(worl
 
     # the last goal done: the Idle branch holds the car
     rig.run_until(lambda d: d.reason == "mission complete", 60.0)
-    assert state() == "mission complete (2 goals)"
+    assert state() == "mission complete (2 legs)"
     assert rig.event_types().count("goal_reached") == 2 and "mission_complete" in rig.event_types()
     for _ in range(20):
         rig.step()
     assert rig.car.state.speed == 0.0
+
+
+CITY_LIKE = """
+name: loop_city
+args:
+  map: {map}
+  centerline: {lane}
+root:
+  type: Selector
+  name: Root
+  memory: false
+  children:
+    - type: Sequence
+      name: Safety
+      memory: false
+      children:
+        - {{type: ObstacleAhead, half_width: 0.4, distance: 0.5}}
+        - {{type: Stop, name: Safety stop, priority: safety, reason: obstacle ahead}}
+    - type: Sequence
+      name: Mission
+      memory: false
+      children:
+        - {{type: RecordStart}}
+        - {{type: SelectGoal}}
+        - {{type: PlanPath, map: $map, centerline: $centerline}}
+        - type: Sequence
+          name: Leg
+          memory: true
+          children:
+            - {{type: FollowPath, speed: 2.0, lookahead: 0.4, speed_gain: 0.3}}
+            - {{type: Wait, duration: 1.0}}
+            - {{type: MarkGoalDone}}
+    - type: Selector
+      name: Idle
+      memory: false
+      children:
+        - {{type: MissionFailed}}
+        - type: Sequence
+          name: Done
+          memory: false
+          children:
+            - {{type: MissionComplete}}
+            - {{type: Stop, name: Mission complete, priority: idle, reason: mission complete}}
+        - {{type: Stop, name: Waiting, priority: idle, reason: waiting for goals}}
+"""
+
+
+def test_the_tree_drives_back_to_its_start_and_a_resumed_leg_off_its_route_replans(world, tmp_path):
+    tree_file = tmp_path / "loop_city.yaml"
+    tree_file.write_text(CITY_LIKE.format(map=world[0], lane=world[1]))
+    plan_map = PlanPath("probe", map=str(world[0]), centerline=str(world[1]))
+    plan_map.setup()
+    start = (1.5, 1.0 - LANE, 0.0)
+    rig = TreeRig(tree_file, plan_map.planner.map, start)
+    state = lambda: py_trees.blackboard.Blackboard.get("/mission/state")  # noqa: E731
+    rig.goals([(9.0 + LANE, 4.0)], 1)  # one goal: the tree adds the return to start
+    rig.step()
+    assert state() == "leg 1/2" and rig.event_types()[:2] == ["start_recorded", "path_planned"]
+    rig.run_until(lambda d: d.speed > 1.0, 5.0)
+
+    # a preemption during which the car is pushed 1 m off its route: the leg resumes with a new
+    # route from where the car is, the same leg
+    for _ in range(30):
+        rig.step(obstacle=True)
+    assert rig.car.state.speed == 0.0
+    s = rig.car.state
+    rig.car.state = dataclasses.replace(s, y=s.y + 1.0)
+    rig.run_until(lambda d: d.priority == Priority.MISSION and d.speed > 0.0, rig.t + 3.0)
+    planned = [e for e in rig.events.recent if e["type"] == "path_planned"]
+    assert [e["replan"] for e in planned] == [False, True] and "rejoin" in rig.event_types()
+    assert planned[-1]["goal"] == [9.0 + LANE, 4.0]
+
+    rig.run_until(lambda d: d.reason == "mission complete", 80.0)
+    s = rig.car.state
+    assert math.hypot(s.x - start[0], s.y - start[1]) < SIM_GOAL_TOLERANCE  # back at the start
+    assert [e["leg"] for e in rig.events.recent if e["type"] == "goal_reached"] == [1, 2]
+    assert state() == "mission complete (2 legs)"
+
+
+def test_an_unplannable_leg_fails_the_mission_with_its_reason_never_completes_it(world, tmp_path):
+    tree_file = tmp_path / "loop_city.yaml"
+    tree_file.write_text(CITY_LIKE.format(map=world[0], lane=world[1]))
+    plan_map = PlanPath("probe", map=str(world[0]), centerline=str(world[1]))
+    plan_map.setup()
+    rig = TreeRig(tree_file, plan_map.planner.map, (1.5, 1.0 - LANE, 0.0))
+    rig.goals([SEALED], 1)
+    for _ in range(10):
+        d = rig.step()
+    assert d.speed == 0.0 and d.reason.startswith("mission_failed: leg 1/2: no_path: no route")
+    assert py_trees.blackboard.Blackboard.get("/mission/state").startswith("mission_failed: leg 1/2: no_path")
+    assert "mission_complete" not in rig.event_types()
+    failed = [e for e in rig.events.recent if e["type"] == "mission_failed"]
+    assert len(failed) == 1 and "no_path" in failed[0]["reason"]
+    # new goals clear the failure and the mission goes on
+    rig.goals([(6.0, 1.0 - LANE)], 2)
+    rig.run_until(lambda d: d.reason == "following route", rig.t + 2.0)

@@ -20,13 +20,15 @@ from sim.testing import box_world
 
 class GoalSeeker(threading.Thread):
     """What the service does, reduced to a few lines: liveliness token, goals from racetree/goals,
-    pose from pf/pose/odom, and on each clock t a drive stamped t towards the current goal."""
+    pose from pf/pose/odom, and on each clock t a drive stamped t towards the current goal; after
+    the last one, back to where it started (the simulator sends only the goals)."""
 
     def __init__(self, port: int):
         super().__init__(daemon=True)
         self.port = port
         self.goals: list[list[float]] = []
         self.pose = None
+        self.home = None
         self.stop = threading.Event()
 
     def run(self):
@@ -46,16 +48,18 @@ class GoalSeeker(threading.Thread):
 
     def _on_goals(self, sample):
         self.goals = json.loads(sample.payload.to_bytes())["goals"]
+        self.goals.append("start")
 
     def _on_pose(self, sample):
         self.pose = ODOMETRY.decode(sample.payload.to_bytes())
+        self.home = self.home or (self.pose.x, self.pose.y)
 
     def _on_clock(self, sample, drive):
         t = CLOCK.decode(sample.payload.to_bytes())
         speed, steer = 0.0, 0.0
         p = self.pose
         while p is not None and self.goals:
-            gx, gy = self.goals[0]
+            gx, gy = self.home if self.goals[0] == "start" else self.goals[0]
             if math.hypot(gx - p.x, gy - p.y) < 0.3:
                 self.goals.pop(0)
                 continue
@@ -102,6 +106,18 @@ def test_mission_report_plot_and_determinism(tmp_path, capsys):
         r.pop("realtime_factor")
     assert a == b  # same seed, same run
     assert (tmp_path / "p0.png").stat().st_size > 10_000
+
+
+def test_the_world_binds_the_trees_map_arguments(tmp_path):
+    from sim.world import load_world, resolve_world
+
+    world = load_world(resolve_world("city"))
+    tree = tmp_path / "t.yaml"
+    tree.write_text("args: {map: a.yaml, traffic: b.yaml}\nroot: {type: Success}\n")
+    assert cli.world_arguments(world, tree) == ["--set", f"map={world.map_file}",
+                                                "--set", f"traffic={world.path.resolve()}"]
+    tree.write_text("root: {type: Success}\n")  # a tree without arguments gets none
+    assert cli.world_arguments(world, tree) == []
 
 
 def test_bad_inputs_exit_2(tmp_path, capsys):

@@ -1,10 +1,14 @@
 name: city_driving
 doc: >
-  Drive the city mission: visit the goals in order on the right-hand lane (the original team's
-  three-part route: plan to the lane, follow the centerline 0.3175 m to its right, plan off it),
-  stand still 5 s at each goal, then hold the car when every goal is done. An obstacle in the
-  corridor ahead preempts everything with a safety stop; once it is clear the leg resumes. Traffic
-  rules (lights, stop signs, pedestrians) will be a Traffic branch between Safety and Mission.
+  Drive the city mission: record where it starts, visit the goals in order on the right-hand lane
+  (the original team's three-part route: plan to the lane, follow the centerline 0.3175 m to its
+  right, plan off it), stand still 5 s at each goal, drive back to the start, then hold the car.
+  An obstacle in the corridor ahead preempts everything with a safety stop; once it is clear the
+  leg resumes where the car is. A leg that cannot be planned fails the mission with its reason.
+  Traffic rules (lights, stop signs, pedestrians) will be a Traffic branch between Safety and Mission.
+args:                                   # bound at run time: racetree run --set map=FILE; racetree sim
+  map: ../maps/city/city.yaml           # binds them to the world it simulates
+  centerline: ../maps/city/lane.json
 root:
   type: Selector
   name: City driving
@@ -28,12 +32,14 @@ root:
       name: Mission
       memory: false
       children:
+        - type: RecordStart
+          name: Record start
         - type: SelectGoal
           name: Next goal
         - type: PlanPath
           name: Plan route
-          map: ../maps/city/city.yaml
-          centerline: ../maps/city/lane.json
+          map: $map
+          centerline: $centerline
           lane_offset: 0.3175
           car_radius: 0.3
           corner_radius: 1.2
@@ -60,12 +66,14 @@ root:
       name: Idle
       memory: false
       children:
+        - type: MissionFailed
+          name: Mission failed
         - type: Sequence
           name: Done
           memory: false
           children:
-            - type: HaveGoals
-              name: Had goals
+            - type: MissionComplete
+              name: All legs done
             - type: Stop
               name: Mission complete
               priority: idle

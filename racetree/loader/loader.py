@@ -6,6 +6,12 @@ take ``children``, decorators ``child`` (and EternalGuard a ``condition`` subtre
 replaced by ``{include: other.yaml}`` (path relative to the including file) with optional ``name``
 and ``remap``. See docs/trees.md.
 
+Tree arguments: a file may declare ``args: {name: default, ...}`` and any parameter may then be
+``$name``. :func:`load` binds them (``args={"map": "/data/basement.yaml"}``, what ``racetree run
+--set map=FILE`` passes), else takes the declared defaults, and checks the bound value against the
+parameter it fills exactly as if the file had said it. So one tree drives any world, and ``racetree
+check`` still resolves and checks the defaults.
+
 :func:`load` returns a validated :class:`TreeSpec` or raises one :class:`InputError` listing every
 problem; :meth:`TreeSpec.build` then makes the tree. Nothing is built before every check passed,
 so a bad file never leaves a half-made tree (or half-registered blackboard clients) behind.
@@ -26,7 +32,20 @@ from racetree.diagnostics import Diagnostic, InputError, compose_yaml, mapping_i
 from racetree.loader.kinds import COMPOSITE, DECORATOR, LEAF, Kind, all_kinds
 
 RESERVED = {"type", "name", "doc", "remap", "children", "child", "condition", "include"}
-TOP_LEVEL = {"root", "name", "doc"}
+TOP_LEVEL = {"root", "name", "doc", "args"}
+
+
+@dataclass
+class TreeArg:
+    """A declared tree argument and the value it is bound to.
+
+    ``base`` is the directory a relative path value is resolved against: the declaring file's for
+    the default, the working directory for a value given on the command line."""
+
+    name: str
+    value: Any
+    base: Path
+    origin: str  # "default (FILE:LINE:COL)" or "--set"
 
 
 @dataclass
@@ -55,6 +74,7 @@ class TreeSpec:
     name: str
     root: NodeSpec
     files: list[str]
+    args: dict[str, Any] = field(default_factory=dict)  # tree arguments: name -> the value bound (or the default)
 
     def build(self) -> py_trees.behaviour.Behaviour:
         """The py_trees root. Errors raised by a behaviour's own constructor are reported with the
@@ -107,15 +127,21 @@ def _build_one(spec: NodeSpec, built: list) -> py_trees.behaviour.Behaviour:
     return kind.build(spec.name, spec.params, children)
 
 
-def load(path: str | Path, registry: dict[str, type[RaceBehaviour]] | None = None) -> TreeSpec:
-    """Parse and validate a tree file and everything it includes."""
+def load(path: str | Path, registry: dict[str, type[RaceBehaviour]] | None = None,
+         args: dict[str, Any] | None = None, args_base: str | Path | None = None) -> TreeSpec:
+    """Parse and validate a tree file and everything it includes.
+
+    ``args`` binds tree arguments by name (a relative path among them is resolved against
+    ``args_base``, default the working directory); an argument the tree does not declare is an
+    error."""
     if registry is None:
         from behaviors.registry import default_registry
 
         registry = default_registry()
-    checker = _Checker(all_kinds(registry))
+    checker = _Checker(all_kinds(registry), args or {}, Path(args_base) if args_base is not None else Path.cwd())
     path = Path(path)
     root, name = checker.load_file(path, include_stack=(), where=None)
+    checker.check_bindings(str(path))
     if not checker.problems and root is not None:
         checker.check_names(root)
         checker.check_selected(root)
@@ -123,7 +149,28 @@ def load(path: str | Path, registry: dict[str, type[RaceBehaviour]] | None = Non
     if checker.problems:
         raise InputError(checker.problems)
     assert root is not None
-    return TreeSpec(name or path.stem, root, checker.files)
+    return TreeSpec(name or path.stem, root, checker.files, checker.bound_args())
+
+
+def parse_assignments(items: list[str]) -> dict[str, Any]:
+    """``["map=FILE", "speed=2.5"]`` (``--set`` on the command line) as ``{"map": "FILE", "speed": 2.5}``.
+
+    Values are YAML scalars, so numbers and booleans arrive typed; raises ValueError for an item
+    without ``=``, an empty name or a name given twice."""
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ValueError(f"--set {item!r}: expected NAME=VALUE, e.g. --set map=maps/city/city.yaml")
+        if name in out:
+            raise ValueError(f"--set {name}: given twice")
+        try:
+            value = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError:
+            value = text
+        out[name] = value if isinstance(value, str | int | float | bool) else text
+    return out
 
 
 def check(path: str | Path, registry: dict[str, type[RaceBehaviour]] | None = None) -> list[Diagnostic]:
@@ -141,10 +188,14 @@ def _suggest(word: str, options) -> str:
 
 
 class _Checker:
-    def __init__(self, kinds: dict[str, Kind]):
+    def __init__(self, kinds: dict[str, Kind], bindings: dict[str, Any] | None = None, bindings_base: Path | None = None):
         self.kinds = kinds
         self.problems: list[Diagnostic] = []
         self.files: list[str] = []
+        self.bindings = dict(bindings or {})
+        self.bindings_base = bindings_base or Path.cwd()
+        self.args: dict[str, TreeArg] = {}  # declared arguments, outermost file first
+        self.args_where: Diagnostic | None = None  # the root file's args block (or its top)
 
     def error(self, file: str, node: yaml.Node | None, message: str) -> None:
         self.problems.append(Diagnostic.at(file, node, message))
@@ -183,6 +234,10 @@ class _Checker:
         if "root" not in fields:
             self.error(file, doc, "missing 'root': the tree's top node")
             return None, None
+        if self.args_where is None:
+            self.args_where = Diagnostic.at(file, fields["args"][0] if "args" in fields else doc, "")
+        if "args" in fields:
+            self.declare_args(file, fields["args"][1])
         name = None
         if "name" in fields:
             name = to_python(fields["name"][1])
@@ -191,6 +246,53 @@ class _Checker:
                 name = None
         stack = (*include_stack, resolved)
         return self.node(file, fields["root"][1], stack, outer_remap={}), name
+
+    # --- tree arguments -------------------------------------------------------------------------
+    def declare_args(self, file: str, node: yaml.Node) -> None:
+        """``args: {name: default}``; an outer file's declaration (or a binding) wins over an included one's."""
+        if not isinstance(node, yaml.MappingNode):
+            self.error(file, node, "'args' must map argument names to their defaults, e.g. {map: ../maps/city/city.yaml}")
+            return
+        for key, key_node, value_node in mapping_items(file, node, self.problems):
+            if not key.isidentifier():
+                self.error(file, key_node, f"tree argument name '{key}' must be a plain name (letters, digits, _)")
+                continue
+            if key in self.args:
+                continue
+            default = to_python(value_node)
+            if isinstance(default, dict | list) or default is None:
+                self.error(file, value_node, f"tree argument '{key}' needs a default value (a number, string or "
+                           "true/false)")
+                continue
+            where = Diagnostic.at(file, value_node, "")
+            if key in self.bindings:
+                self.args[key] = TreeArg(key, self.bindings[key], self.bindings_base, "--set")
+            else:
+                self.args[key] = TreeArg(key, default, Path(file).parent, f"default at {where.file}:{where.line}:{where.col}")
+
+    def check_bindings(self, file: str) -> None:
+        w = self.args_where or Diagnostic(file, 1, 1, "")
+        declared = ", ".join(sorted(self.args)) or "none"
+        for name in self.bindings:
+            if name not in self.args:
+                self.problems.append(Diagnostic(w.file, w.line, w.col, f"--set {name}: the tree declares no argument "
+                                                f"'{name}'{_suggest(name, self.args)} (arguments: {declared})"))
+
+    def bound_args(self) -> dict[str, Any]:
+        return {name: arg.value for name, arg in self.args.items()}
+
+    def argument(self, file: str, value_node: yaml.Node, value: Any) -> TreeArg | None:
+        """The argument a ``$name`` parameter value refers to (None for an ordinary value)."""
+        if not (isinstance(value, str) and value.startswith("$")):
+            return None
+        name = value[1:]
+        arg = self.args.get(name)
+        if arg is None:
+            declared = ", ".join(sorted(self.args)) or "none; declare them under 'args:'"
+            self.error(file, value_node, f"'{value}' names no tree argument{_suggest(name, self.args)} "
+                       f"(arguments: {declared})")
+            return None
+        return arg
 
     # --- nodes --------------------------------------------------------------------------------
     def node(self, file: str, node: yaml.Node, stack: tuple[Path, ...], outer_remap: dict[str, str]) -> NodeSpec | None:
@@ -279,14 +381,22 @@ class _Checker:
                            f"{_suggest(key, list(kind.params) + list(RESERVED))} (parameters: {known})")
                 continue
             value = to_python(value_node)
+            base, via = Path(file).parent, ""
+            if isinstance(value, str) and value.startswith("$"):
+                arg = self.argument(file, value_node, value)
+                if arg is None:
+                    continue
+                value, base, via = arg.value, arg.base, f" ({value} = {arg.value!r}, {arg.origin})"
+                if spec.kind == "path" and isinstance(value, int | float) and not isinstance(value, bool):
+                    value = str(value)
             problem = spec.check(value)
             if problem:
-                self.error(file, value_node, f"{kind.name} '{name}': parameter '{key}' {problem}")
+                self.error(file, value_node, f"{kind.name} '{name}': parameter '{key}' {problem}{via}")
                 continue
             if spec.kind == "path":
-                resolved = (Path(file).parent / value).resolve()
+                resolved = (base / value).resolve()
                 if not resolved.exists():
-                    self.error(file, value_node, f"{kind.name} '{name}': parameter '{key}': no such file {resolved}")
+                    self.error(file, value_node, f"{kind.name} '{name}': parameter '{key}': no such file {resolved}{via}")
                     continue
                 value = str(resolved)
             out[key] = spec.convert(value)
