@@ -7,6 +7,10 @@ and a rejected message never disturbs the running mission.
 Accepted forms (JSON object):
   {"goals": [[x, y], ...], "mode": "replace" | "append"}   (mode defaults to replace)
   {"cancel": true}
+
+and geometry_msgs/PoseArray on ``shell_points`` (:func:`pose_array_command`), with the same three
+meanings: poses replace the goals, ``header.frame_id`` ``map:append`` (or ``append``) appends them,
+and an empty PoseArray cancels.
 """
 
 from __future__ import annotations
@@ -59,19 +63,40 @@ def parse_goal_message(payload: bytes, max_goals: int = 100) -> GoalCommand:
         raise GoalError(f'"goals" must be a list of [x, y], got {type(goals).__name__}')
     if not goals:
         raise GoalError('"goals" is empty; send {"cancel": true} to clear the goals')
-    if len(goals) > max_goals:
-        raise GoalError(f"too many goals: {len(goals)} (at most {max_goals})")
-    points = []
     for i, g in enumerate(goals):
         if not (isinstance(g, list) and len(g) == 2 and all(_is_number(c) for c in g)):
             raise GoalError(f"goal {i} must be [x, y] with two numbers, got {json.dumps(g)}")
-        x, y = float(g[0]), float(g[1])
+    return GoalCommand(mode, _checked_points([(float(g[0]), float(g[1])) for g in goals], max_goals))
+
+
+#: ``header.frame_id`` values of a PoseArray and what they do with its poses
+POSE_ARRAY_MODES = {"": "replace", "map": "replace", "append": "append", "map:append": "append"}
+
+
+def pose_array_command(frame_id: str, points: list[tuple[float, float]], max_goals: int = 100) -> GoalCommand:
+    """What a geometry_msgs/PoseArray on ``shell_points`` asks for (RViz, a course script).
+
+    A PoseArray has no mode field, so its frame says it: ``map`` (or empty) replaces the goals,
+    ``map:append`` appends, and no poses cancel. Any other frame is refused: goals are map points,
+    and the service does not transform them."""
+    mode = POSE_ARRAY_MODES.get(frame_id)
+    if mode is None:
+        raise GoalError(f"PoseArray frame_id {frame_id!r}: goals must be in the map frame "
+                        f"(frame_id one of {', '.join(repr(k) for k in POSE_ARRAY_MODES)})")
+    if not points:
+        return GoalCommand("cancel")
+    return GoalCommand(mode, _checked_points(points, max_goals))
+
+
+def _checked_points(points: list[tuple[float, float]], max_goals: int) -> tuple[tuple[float, float], ...]:
+    if len(points) > max_goals:
+        raise GoalError(f"too many goals: {len(points)} (at most {max_goals})")
+    for i, (x, y) in enumerate(points):
         if not (math.isfinite(x) and math.isfinite(y)):
-            raise GoalError(f"goal {i} is not finite: {g}")
+            raise GoalError(f"goal {i} is not finite: {[x, y]}")
         if abs(x) > MAX_ABS_COORD_M or abs(y) > MAX_ABS_COORD_M:
             raise GoalError(f"goal {i} is {max(abs(x), abs(y)):.0f} m from the map origin (limit {MAX_ABS_COORD_M:.0f} m)")
-        points.append((x, y))
-    return GoalCommand(mode, tuple(points))
+    return tuple(points)
 
 
 def goal_message(goals: list[tuple[float, float]], mode: str = "replace") -> bytes:

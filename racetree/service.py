@@ -122,11 +122,13 @@ class Service:
         self._goal_queue.put(command)
 
     def _on_clicked_goals(self, poses) -> None:
-        points = tuple((x, y) for x, y, _ in poses.poses)
-        if not points or len(points) > self.profile.limits.max_goals:
-            self._reject_goal(f"clicked goals: {len(points)} poses (need 1 to {self.profile.limits.max_goals})")
+        try:
+            command = goal_msgs.pose_array_command(poses.frame_id, [(float(x), float(y)) for x, y, _ in poses.poses],
+                                                   self.profile.limits.max_goals)
+        except goal_msgs.GoalError as exc:
+            self._reject_goal(f"PoseArray on {self.profile.key('clicked_goals')}: {exc}")
             return
-        self._goal_queue.put(goal_msgs.GoalCommand("replace", points))
+        self._goal_queue.put(command)
 
     # --- the tick --------------------------------------------------------------------------------
     def _apply_inputs(self) -> None:

@@ -1,6 +1,7 @@
 """Goal messages: accepted whole or rejected with a reason."""
 
 import json
+import math
 
 import pytest
 
@@ -38,3 +39,19 @@ def test_rejections_say_why(payload, reason):
     with pytest.raises(GoalError) as exc:
         parse_goal_message(payload)
     assert reason in str(exc.value)
+
+
+def test_pose_arrays_replace_append_and_cancel_by_their_frame():
+    from racetree.goals import pose_array_command
+
+    assert pose_array_command("map", [(-2.9, 23.2), (1.0, 2.0)]) == GoalCommand("replace", ((-2.9, 23.2), (1.0, 2.0)))
+    assert pose_array_command("", [(1.0, 2.0)]).mode == "replace"
+    assert pose_array_command("map:append", [(1.0, 2.0)]) == GoalCommand("append", ((1.0, 2.0),))
+    assert pose_array_command("append", [(1.0, 2.0)]).mode == "append"
+    assert pose_array_command("map", []) == GoalCommand("cancel")
+    for frame, points, why in (("odom", [(1.0, 2.0)], "must be in the map frame"),
+                               ("map", [(math.nan, 0.0)], "not finite"),
+                               ("map", [(2e4, 0.0)], "from the map origin"),
+                               ("map", [(1.0, 1.0)] * 101, "too many goals")):
+        with pytest.raises(GoalError, match=why):
+            pose_array_command(frame, points)
