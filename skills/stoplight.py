@@ -1,0 +1,283 @@
+"""Traffic lights: the lit lamp in a camera frame, a per-frame hysteresis, and the map gate.
+
+The original team thresholded HSV red in a band of the image and counted pixels. On the course
+that fires on the red track, on red clothing and on a stop sign as readily as on the lamp. A lit
+lamp is more than a colour, and each test below removes one kind of impostor:
+
+1. *Colour*: lamp-hued pixels (red wraps through hue 0; green) that are saturated and not dark,
+   in the band of rows where lights appear. Over-exposed lamp centres are white, so they are not
+   in the mask; the blob's outer contour still encloses them.
+2. *Shape*: one blob, small (a lamp, not the floor), about as wide as tall, and filled once its
+   white centre is counted, as a disc is and a stripe of tape or a lettered banner is not.
+3. *Lit*: its bright pixels reach near-saturation (``lit_v``). A stop sign's red is paint, well
+   below the brightness of a lamp behind a lens; so is red clothing.
+4. *Housing*: the ring just outside the lamp is dark, as a light's black housing is. This is the
+   test the red floor, the banners on the track walls and the sign on its white board all fail.
+
+The green lamp is found the same way with the green band, and :func:`read_light` reports the
+stronger of the two. :class:`LightState` makes one odd frame irrelevant, and the map gate
+(:func:`light_ahead`) makes a detection count only where a mapped light can be.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from skills.colour import Box, check_bgr, hue_mask
+from skills.maps import MapError
+
+RED, GREEN, NONE = "red", "green", "none"
+STATES = (RED, GREEN, NONE)
+
+
+@dataclass(frozen=True)
+class LightParams:
+    """Thresholds of :func:`read_light`; the defaults work on the course photos and the simulator."""
+
+    band: tuple[float, float] = (0.0, 0.7)  # rows searched, as fractions of the image height
+    red_hue: tuple[int, int] = (165, 10)  # OpenCV hue (0-179); lo > hi wraps through 0
+    green_hue: tuple[int, int] = (40, 95)
+    s_min: int = 90  # a lamp's coloured rim is saturated ...
+    v_min: int = 100  # ... and not dark
+    min_px: int = 3  # lamp diameter range, pixels (a 9 cm lamp is 3 px at 8 m on the course camera)
+    max_px_frac: float = 0.16  # ... up to this fraction of the image height
+    aspect: tuple[float, float] = (0.55, 1.8)  # box width / height
+    fill_min: float = 0.55  # lamp pixels (coloured or white-hot) over the box; a disc fills 0.79
+    core_v: int = 200  # a white-hot centre pixel counts as lamp
+    lit_v: int = 200  # the 90th percentile of the coloured pixels' value reaches this ...
+    brightest: float = 0.92  # ... and this fraction of the brightest pixel around the lamp
+    ring: float = 0.3  # housing ring width, as a fraction of the lamp's size (>= 1 px)
+    dark_v: int = 95  # housing pixels are darker than this
+    housing_min: float = 0.6  # fraction of the ring that must be dark
+    min_score: float = 0.45
+
+
+@dataclass(frozen=True)
+class LightReading:
+    """One frame's verdict: ``state`` in (red, green, none), ``score`` in [0, 1] (0 with none), and
+    the lamp's box in image pixels (None with none)."""
+
+    state: str
+    score: float
+    box: Box | None
+
+
+def read_light(image_bgr: np.ndarray, params: LightParams | None = None) -> LightReading:
+    """The lit lamp in a BGR frame: red, green or none, with a score and the lamp's box.
+
+    Raises ValueError for anything that is not an HxWx3 uint8 image of at least 16 px a side."""
+    p = params or LightParams()
+    img = check_bgr(image_bgr, "read_light")
+    h = img.shape[0]
+    r0, r1 = int(p.band[0] * h), max(int(p.band[1] * h), int(p.band[0] * h) + 1)
+    hsv = cv2.cvtColor(img[r0:r1], cv2.COLOR_BGR2HSV)
+    value = hsv[..., 2]
+    max_px = max(p.min_px, int(p.max_px_frac * h))
+    best = LightReading(NONE, 0.0, None)
+    for state, hue in ((RED, p.red_hue), (GREEN, p.green_hue)):
+        mask = hue_mask(hsv, hue, p.s_min, p.v_min)
+        found = _best_lamp(mask, value, max_px, p)
+        if found is not None and found[0] > best.score:
+            score, (x0, y0, x1, y1) = found
+            best = LightReading(state, score, Box(x0, y0 + r0, x1, y1 + r0))
+    return best
+
+
+def find_red_light(image_bgr: np.ndarray, params: LightParams | None = None) -> Box | None:
+    """The box of a lit red lamp in the frame, or None (also when the light shows green)."""
+    reading = read_light(image_bgr, params)
+    return reading.box if reading.state == RED else None
+
+
+def _best_lamp(mask: np.ndarray, value: np.ndarray, max_px: int, p: LightParams):
+    """(score, (x0, y0, x1, y1)) of the best lamp-like blob of ``mask``, or None."""
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    rows, cols = mask.shape
+    best = None
+    for c in contours:
+        x, y, w, h = cv2.boundingRect(c)
+        if min(w, h) < p.min_px or max(w, h) > max_px or not (p.aspect[0] <= w / h <= p.aspect[1]):
+            continue
+        box = _lamp_square(value, x, y, w, h)
+        found = _judge_lamp(mask, value, box, p)
+        if found is not None and (best is None or found > best[0]):
+            best = (found, box)
+    return best
+
+
+def _lamp_square(value: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[int, int, int, int]:
+    """The lamp inside a blob's box: a square of the shorter side, centred on the blob's brightest
+    pixels. A lens throws glints and glow beside the lamp that join its blob and stretch the box
+    sideways (the course photo's lamp is 23 px across, its blob 37); the lamp is round, and the
+    brightest part of the blob is its centre."""
+    s = min(w, h)
+    if w == h:
+        return x, y, x + w, y + h
+    v = value[y:y + h, x:x + w]
+    hot = v >= max(int(v.max()) - 10, 1)
+    ys, xs = np.nonzero(hot)
+    cx, cy = x + float(xs.mean()) + 0.5, y + float(ys.mean()) + 0.5
+    x0 = int(round(min(max(cx - s / 2, x), x + w - s)))
+    y0 = int(round(min(max(cy - s / 2, y), y + h - s)))
+    return x0, y0, x0 + s, y0 + s
+
+
+def _judge_lamp(mask: np.ndarray, value: np.ndarray, box: tuple[int, int, int, int], p: LightParams) -> float | None:
+    """The lamp score of ``box`` (fill times housing darkness), None when a test fails."""
+    x0, y0, x1, y1 = box
+    rows, cols = mask.shape
+    size = x1 - x0
+    v_box = value[y0:y1, x0:x1]
+    m_box = mask[y0:y1, x0:x1] > 0
+    fill = float(np.count_nonzero(m_box | (v_box >= p.core_v))) / v_box.size
+    if fill < p.fill_min:
+        return None
+    coloured = v_box[m_box]
+    if coloured.size == 0:
+        return None
+    lit = float(np.percentile(coloured, 90))
+    k = max(1, int(round(p.ring * size)))
+    X0, Y0, X1, Y1 = max(x0 - k, 0), max(y0 - k, 0), min(x1 + k, cols), min(y1 + k, rows)
+    outer = value[Y0:Y1, X0:X1]
+    # A lamp is the brightest thing around it; a painted red (a stop sign, clothing) is darker
+    # than the white beside it, however the exposure scales both.
+    if lit < p.lit_v or lit < p.brightest * float(outer.max()):
+        return None
+    n_ring = outer.size - v_box.size
+    if n_ring < 0.5 * ((size + 2 * k) ** 2 - size * size):  # mostly off the frame: no housing to see
+        return None
+    dark = (np.count_nonzero(outer < p.dark_v) - np.count_nonzero(v_box < p.dark_v)) / n_ring
+    if dark < p.housing_min:
+        return None
+    score = dark * min(1.0, fill / 0.79)
+    return score if score >= p.min_score else None
+
+
+class LightState:
+    """The light's state as a behaviour should act on it: a new state is taken only after
+    ``frames`` consecutive frames report it, so one bad frame neither stops nor releases the car."""
+
+    def __init__(self, frames: int = 3, initial: str = NONE):
+        if frames < 1:
+            raise ValueError(f"LightState: frames must be >= 1, got {frames}")
+        if initial not in STATES:
+            raise ValueError(f"LightState: unknown state {initial!r} (one of {STATES})")
+        self.frames = frames
+        self._state = initial
+        self._candidate = initial
+        self._count = 0
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    def update(self, observed: str) -> str:
+        """Feed one frame's state (red, green or none); returns the held state."""
+        if observed not in STATES:
+            raise ValueError(f"LightState.update: unknown state {observed!r} (one of {STATES})")
+        if observed == self._state:
+            self._candidate, self._count = observed, 0
+        elif observed == self._candidate:
+            self._count += 1
+        else:
+            self._candidate, self._count = observed, 1
+        if self._candidate != self._state and self._count >= self.frames:
+            self._state, self._count = self._candidate, 0
+        return self._state
+
+    def reset(self, state: str = NONE) -> None:
+        self.__init__(self.frames, state)
+
+
+# --- the map gate ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class MappedLight:
+    """A light's position in the map frame; ``yaw`` the way it faces (towards the cars it
+    controls), or None when the map does not say (the original team's file does not)."""
+
+    x: float
+    y: float
+    yaw: float | None = None
+
+
+def braking_distance(speed: float) -> float:
+    """The original team's gate, metres: 0.05 s of reaction, braking at 1.4 g, and 1 m to spare."""
+    v = abs(float(speed))
+    return v * 0.05 + v * v / (2 * 1.4 * 9.8) + 1.0
+
+
+def horizontal_fov(focal_px: float, width_px: int) -> float:
+    """Full horizontal field of view (rad) of a pinhole with its principal point at the centre."""
+    return 2.0 * math.atan2(width_px / 2.0, focal_px)
+
+
+def light_ahead(pose: Sequence[float], speed: float, lights: Iterable[MappedLight], fov: float,
+                reach: float | None = None) -> tuple[MappedLight, float] | None:
+    """The nearest mapped light that a red detection may stand for, with its distance (m), or None.
+
+    A light qualifies when it is in front of the car, no further than ``reach`` (default: the
+    braking distance at ``speed``), inside the camera's horizontal field of view ``fov`` (full
+    angle, rad, camera looking along the car's heading) and, if its yaw is known, facing the car.
+    ``pose`` is the car's (x, y, yaw) in the map frame.
+    """
+    x, y, yaw = (float(v) for v in pose[:3])
+    limit = braking_distance(speed) if reach is None else float(reach)
+    c, s = math.cos(yaw), math.sin(yaw)
+    best = None
+    for light in lights:
+        dx, dy = light.x - x, light.y - y
+        ahead, left = c * dx + s * dy, -s * dx + c * dy
+        dist = math.hypot(dx, dy)
+        if ahead <= 0.0 or dist > limit or abs(math.atan2(left, ahead)) > fov / 2.0:
+            continue
+        if light.yaw is not None and math.cos(light.yaw) * -dx + math.sin(light.yaw) * -dy <= 0.0:
+            continue  # we see its back: it controls the other direction
+        if best is None or dist < best[1]:
+            best = (light, dist)
+    return best
+
+
+def parse_traffic_map(doc: Mapping, source: str = "<memory>") -> list[MappedLight]:
+    """Lights from a decoded traffic map (the original team's ``stop_lights.json``:
+    ``{"traffic_lights": [{"x": .., "y": ..}, ...]}``, an optional ``yaw`` per light).
+
+    Raises :class:`skills.maps.MapError` naming ``source`` and the bad entry."""
+    if not isinstance(doc, Mapping) or "traffic_lights" not in doc:
+        raise MapError(f"{source}: expected an object with a 'traffic_lights' list")
+    entries = doc["traffic_lights"]
+    if not isinstance(entries, list):
+        raise MapError(f"{source}: 'traffic_lights' must be a list, got {type(entries).__name__}")
+    out = []
+    for i, e in enumerate(entries):
+        if not isinstance(e, Mapping) or "x" not in e or "y" not in e:
+            raise MapError(f"{source}: traffic_lights[{i}] needs numbers 'x' and 'y', got {e!r}")
+        vals = []
+        for key in ("x", "y", "yaw"):
+            v = e.get(key)
+            if v is None and key == "yaw":
+                vals.append(None)
+                continue
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise MapError(f"{source}: traffic_lights[{i}].{key} must be a finite number, got {v!r}")
+            vals.append(float(v))
+        out.append(MappedLight(*vals))
+    return out
+
+
+def load_traffic_map(path: str | Path) -> list[MappedLight]:
+    """:func:`parse_traffic_map` of a JSON file; MapError names the file when it cannot be used."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except OSError as e:
+        raise MapError(f"{path}: cannot read the traffic map ({e.strerror or e})") from e
+    except json.JSONDecodeError as e:
+        raise MapError(f"{path}:{e.lineno}:{e.colno}: not JSON ({e.msg})") from e
+    return parse_traffic_map(doc, str(path))
