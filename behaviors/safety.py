@@ -5,25 +5,53 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from py_trees.common import Status
+from py_trees.common import Access, Status
 
 from behaviors.base import Key, Param, RaceBehaviour
+from behaviors.proposals import Priority
 from behaviors.registry import register
-from skills.safety import BeamDirections, corridor_returns, stopping_distance
+from skills.pure_pursuit import PurePursuit
+from skills.safety import (
+    WHEELBASE,
+    BeamDirections,
+    arc_corridor_returns,
+    arc_curvature,
+    slow_speed,
+    stopping_distance,
+)
+from skills.trajectory import is_degenerate
+
+SLOW_REASON = "slowing: obstacle on the arc ahead"
 
 
 @register
 class ObstacleAhead(RaceBehaviour):
     """SUCCESS while LiDAR returns are in the corridor the car sweeps before it could stop.
 
-    The corridor is ``half_width`` either side of the car's axis and reaches the larger of
-    ``distance`` and the stopping distance at the odometry speed plus ``margin``. Once triggered it
-    stays SUCCESS until the corridor has been clear for ``clear_s`` (a flickering return must not
+    The corridor is ``half_width`` either side of the arc the car will drive and reaches the larger
+    of ``distance`` and the stopping distance at the odometry speed plus ``margin``. Once triggered
+    it stays SUCCESS until the corridor has been clear for ``clear_s`` (a flickering return must not
     start and stop the car). A stale or missing scan counts as an obstacle when ``fail_safe``: no
     data, no driving. FAILURE when clear, so ``Sequence[ObstacleAhead, Stop]`` under a reactive
     selector stops the car and resumes by itself.
 
-    Reads ``/sensors/scan``, ``/sensors/scan_received`` and ``/sensors/odom`` (speed).
+    ``arc: straight`` is a straight corridor along the car's axis. ``arc: path`` bends it along
+    the arc of radius L / tan(steering) that pure pursuit would steer to reach ``/mission/path``
+    at the corridor's end from ``/sensors/pose`` (straight while there is no path or pose). The
+    path, not the last command, because the command is what the arbiter sent: zero steering
+    while this very leaf holds the car, so a corridor bent by it would stay straight, see the
+    wall of the corner the route turns away from, and never release the car; the path is the
+    intent that survives a preemption, and what the car will steer as soon as it is released.
+
+    With ``slow_zone`` > 0, returns up to that many metres beyond the stop zone (not in it) put a
+    speed limit at SAFETY priority (``Arbiter.limit``) of sqrt(2 ``slow_decel`` d), d the room left
+    before the stop zone, but at least ``slow_speed``: the car brakes gently and arrives at the
+    stop zone slowly, rather than braking hard at its edge. The leaf still returns FAILURE there,
+    so the mission keeps steering.
+
+    Reads ``/sensors/scan``, ``/sensors/scan_received`` and ``/sensors/odom`` (speed); with
+    ``arc: path`` also ``/mission/path`` and ``/sensors/pose``. Writes ``/safety/obstacle``: the
+    nearest return's distance along the corridor (inf when clear), and the corridor's curvature.
     """
 
     PARAMS = {
@@ -37,24 +65,53 @@ class ObstacleAhead(RaceBehaviour):
         "clear_s": Param(float, 0.5, "s the corridor must be free before it clears", minimum=0.0),
         "max_age": Param(float, 0.5, "s after which a scan is stale", minimum=0.0),
         "fail_safe": Param(bool, True, "treat a missing or stale scan as an obstacle"),
+        "arc": Param(str, "straight", "corridor shape: straight ahead, or along the arc to the path",
+                     choices=("straight", "path")),
+        "wheelbase": Param(float, WHEELBASE, "m", minimum=0.05),
+        "max_steering": Param(float, 0.34, "rad; the tightest arc the car can drive", minimum=0.01, maximum=1.0),
+        "slow_zone": Param(float, 0.0, "m beyond the stop zone where the speed is limited (0: off)", minimum=0.0),
+        "slow_decel": Param(float, 1.0, "m/s^2 of the gentle braking in the slow zone", minimum=0.1),
+        "slow_speed": Param(float, 0.5, "m/s the slow zone never limits below", minimum=0.0),
     }
     KEYS = {
         "scan": Key("/sensors/scan"),
         "scan_received": Key("/sensors/scan_received"),
         "odom": Key("/sensors/odom"),
+        "path": Key("/mission/path"),
+        "pose": Key("/sensors/pose"),
+        "obstacle": Key("/safety/obstacle", Access.WRITE, "(distance along the corridor, curvature)"),
     }
+
+    def keys_used(self) -> dict[str, Key]:
+        if self.p.arc == "path":
+            return self.KEYS
+        return {k: v for k, v in self.KEYS.items() if k not in ("path", "pose")}
 
     def setup(self, **kwargs) -> None:
         super().setup(**kwargs)
-        # Load (or compile) the corridor kernel now, not in the first tick (a lockstep simulator
+        # Load (or compile) the corridor kernels now, not in the first tick (a lockstep simulator
         # waits for that tick's drive command only so long).
-        corridor_returns(np.ones(3), np.zeros(3), 0.1, 0.0, 0.0, BeamDirections().of(np.zeros(3)))
+        for k in (0.0, 1.0):
+            arc_corridor_returns(np.ones(3), np.zeros(3), 0.1, k, 0.0, 0.0, BeamDirections().of(np.zeros(3)))
+        self.pursuit = PurePursuit(self.p.wheelbase, 1.0, max_steering=self.p.max_steering)
+        self.slow_source = f"{self.name} (slow zone)"
 
     def initialise(self) -> None:
         if not hasattr(self, "blocked_until"):
             self.blocked_until = -math.inf
             self.held_reach = 0.0
             self.directions = BeamDirections()  # the LiDAR's beam cos/sin, kept between scans
+
+    def curvature(self, reach: float) -> float:
+        """Of the arc the car will drive next (1/m, left positive); 0 for the straight corridor."""
+        if self.p.arc != "path":
+            return 0.0
+        path, pose = self.read("path"), self.read("pose")
+        if path is None or pose is None or len(path) < 2 or is_degenerate(path):
+            return 0.0
+        self.pursuit.lookahead = self.pursuit.max_lookahead = reach
+        steer = self.pursuit.step(path, pose.x, pose.y, pose.yaw).steering
+        return arc_curvature(steer, self.p.wheelbase)
 
     def update(self) -> Status:
         now = self.now()
@@ -69,18 +126,33 @@ class ObstacleAhead(RaceBehaviour):
         # While triggered, keep the reach the trigger had: braking shrinks the stopping distance, and
         # a corridor that shrank with it would release the car towards the obstacle in small creeps.
         reach = max(reach, self.held_reach) if now < self.blocked_until else reach
+        k = self.curvature(reach + self.p.slow_zone)
         angles = scan.angles
-        x = corridor_returns(scan.ranges, angles, self.p.half_width, scan.range_min, self.p.lidar_x,
-                             self.directions.of(angles))
-        hits = int(np.count_nonzero(x <= reach))
+        s = arc_corridor_returns(scan.ranges, angles, self.p.half_width, k, scan.range_min, self.p.lidar_x,
+                                 self.directions.of(angles))
+        hits = int(np.count_nonzero(s <= reach))
+        nearest = float(s.min()) if len(s) else math.inf
+        self.write("obstacle", (nearest, k))
         if hits >= self.p.min_points:
             if now >= self.blocked_until:
                 self.held_reach = reach
             self.blocked_until = now + self.p.clear_s
-            self.feedback_message = f"{hits} returns within {reach:.2f} m (nearest {x.min():.2f} m)"
+            self.feedback_message = f"{hits} returns within {reach:.2f} m (nearest {nearest:.2f} m, arc radius {_radius(k)})"
             return Status.SUCCESS
         if now < self.blocked_until:
             self.feedback_message = f"clearing ({self.blocked_until - now:.1f} s)"
             return Status.SUCCESS
+        if self.p.slow_zone > 0:
+            slow = np.sort(s[s <= reach + self.p.slow_zone])
+            if len(slow) >= self.p.min_points:
+                cap = slow_speed(float(slow[self.p.min_points - 1]), reach, self.p.slow_decel, self.p.slow_speed)
+                self.arbiter.limit(self.slow_source, cap, Priority.SAFETY, SLOW_REASON)
+                self.feedback_message = f"slowing to {cap:.2f} m/s: return {slow[0]:.2f} m along the arc"
+                return Status.FAILURE
+            self.arbiter.withdraw_limit(self.slow_source)
         self.feedback_message = f"clear to {reach:.2f} m"
         return Status.FAILURE
+
+
+def _radius(k: float) -> str:
+    return "inf" if k == 0.0 else f"{1.0 / k:+.2f} m"

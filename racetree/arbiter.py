@@ -4,6 +4,11 @@ Behaviours propose during a tick; :meth:`Arbiter.decide` runs after it. A propos
 is younger than ``timeout`` clock seconds, so a branch that stopped ticking (preempted, halted,
 crashed) loses its say within one timeout instead of steering the car forever. Ties go to the most
 recent proposal, so within one priority the last behaviour ticked has the final word.
+
+A behaviour may also put a *speed limit* (:meth:`Arbiter.limit`): not a command of its own but a
+cap on the forward speed of any winner at or below the limit's priority, e.g. the safety corridor
+slowing the car towards an obstacle still beyond its stop zone while the mission keeps steering.
+Limits go stale like proposals; the decision then names the limit in its reason.
 """
 
 from __future__ import annotations
@@ -35,12 +40,22 @@ class Arbiter:
         self.max_speed = max_speed
         self.max_steering = max_steering
         self._latest: dict[str, Proposal] = {}  # by source: one live proposal per behaviour
+        self._limits: dict[str, Proposal] = {}  # by source: speed limits (their steering unused)
 
     def propose(self, proposal: Proposal) -> None:
         self._latest[proposal.source] = replace(proposal, stamp=self.clock.now())
 
     def withdraw(self, source: str) -> None:
         self._latest.pop(source, None)
+
+    def limit(self, source: str, speed: float, priority: int, reason: str) -> None:
+        """Cap the forward speed of winners at or below ``priority`` to ``speed`` while fresh.
+
+        Reversing is not capped (a limit from the forward corridor says nothing about behind)."""
+        self._limits[source] = Proposal(max(0.0, float(speed)), 0.0, int(priority), reason, source, self.clock.now())
+
+    def withdraw_limit(self, source: str) -> None:
+        self._limits.pop(source, None)
 
     def decide(self) -> Decision:
         now = self.clock.now()
@@ -55,7 +70,22 @@ class Arbiter:
             return Decision(0.0, 0.0, int(Priority.IDLE), STOP_REASON, "arbiter")
         speed = min(max(best.speed, -self.max_speed), self.max_speed)
         steer = min(max(best.steering_angle, -self.max_steering), self.max_steering)
-        return Decision(speed, steer, best.priority, best.reason, best.source)
+        reason = best.reason
+        cap = self._cap(now, best.priority)
+        if cap is not None and speed > cap.speed:
+            speed, reason = cap.speed, f"{best.reason}, {cap.reason}"
+        return Decision(speed, steer, best.priority, reason, best.source)
+
+    def _cap(self, now: float, priority: int) -> Proposal | None:
+        """The lowest fresh limit that applies to a winner of ``priority``."""
+        low = None
+        for source, lim in list(self._limits.items()):
+            if now - lim.stamp > self.timeout:
+                del self._limits[source]
+            elif lim.priority >= priority and (low is None or lim.speed < low.speed):
+                low = lim
+        return low
 
     def clear(self) -> None:
         self._latest.clear()
+        self._limits.clear()

@@ -18,6 +18,8 @@ import math
 import numpy as np
 from numba import njit
 
+WHEELBASE = 0.325  # m, the course car
+
 
 def stopping_distance(speed: float, decel: float = 6.0, latency: float = 0.1) -> float:
     """Metres travelled from now until stopped: ``latency`` at ``speed``, then braking at ``decel``."""
@@ -85,3 +87,67 @@ def corridor_clearance(ranges: np.ndarray, angles: np.ndarray, half_width: float
     """Distance to the nearest return in the corridor; inf when it is clear."""
     x = corridor_returns(ranges, angles, half_width, range_min, x_offset)
     return float(x.min()) if len(x) else float("inf")
+
+
+def arc_curvature(steering: float, wheelbase: float = WHEELBASE) -> float:
+    """Curvature (1/m, left positive) of the arc a bicycle-model car drives at ``steering`` (rad):
+    1 / R with R = L / tan(steering)."""
+    return math.tan(float(steering)) / float(wheelbase)
+
+
+def arc_corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: float, curvature: float,
+                         range_min: float = 0.0, x_offset: float = 0.0,
+                         directions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Distances along the arc (m, from the car's origin) of the returns within ``half_width`` of
+    the arc of ``curvature`` (1/m, left positive) that leaves the car's origin along its heading.
+
+    The arc is followed for at most half a turn, so nothing behind the car counts. A curvature
+    below 1e-6 /m (a radius over 1 km) is the straight corridor, exactly :func:`corridor_returns`.
+    Otherwise a return at (x, y) in the car's frame is in the corridor when its distance from the
+    arc's centre (0, R) differs from |R| by at most ``half_width``; its distance along the arc is
+    |R| times the angle swept from the car to it about that centre.
+    """
+    k = float(curvature)
+    if abs(k) < 1e-6:
+        return corridor_returns(ranges, angles, half_width, range_min, x_offset, directions)
+    r = np.asarray(ranges, dtype=np.float64)
+    if directions is None or directions[0].dtype != np.float64 or directions[0].shape != r.shape:
+        a = np.asarray(angles, dtype=np.float64)
+        directions = (np.cos(a), np.sin(a))
+    cos_a, sin_a = directions
+    return _in_arc(r, cos_a, sin_a, float(half_width), float(range_min), float(x_offset), k)
+
+
+@njit(cache=True, nogil=True)
+def _in_arc(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, half_width: float, range_min: float,
+            x_offset: float, k: float) -> np.ndarray:
+    """Arc length of the finite returns at or beyond ``range_min`` inside the curved corridor."""
+    radius = 1.0 / k  # signed: the centre is at (0, radius), left of the car for a left turn
+    abs_r = abs(radius)
+    sign = 1.0 if k > 0 else -1.0
+    out = np.empty(r.shape[0])
+    n = 0
+    for i in range(r.shape[0]):
+        ri = r[i]
+        if not (math.isfinite(ri) and ri >= range_min):
+            continue
+        x = ri * cos_a[i] + x_offset
+        y = ri * sin_a[i]
+        dy = y - radius
+        if abs(math.hypot(x, dy) - abs_r) > half_width:
+            continue
+        # angle swept about the centre from the car (at angle -pi/2 * sign) to the return
+        swept = sign * (math.atan2(dy, x) + sign * 0.5 * math.pi)
+        swept = swept % (2.0 * math.pi)
+        if 0.0 < swept <= math.pi:
+            out[n] = swept * abs_r
+            n += 1
+    return out[:n].copy()
+
+
+def slow_speed(clearance: float, stop_reach: float, decel: float, floor: float) -> float:
+    """The speed at which braking at ``decel`` ends ``stop_reach`` short of a return ``clearance``
+    metres ahead: sqrt(2 decel (clearance - stop_reach)), and never below ``floor`` (the car still
+    creeps on until the stop zone takes over)."""
+    room = max(0.0, float(clearance) - float(stop_reach))
+    return max(float(floor), math.sqrt(2.0 * float(decel) * room))

@@ -69,3 +69,32 @@ def test_withdraw_and_clear():
     arb.propose(p(1.0, 0.0, Priority.MISSION, "a"))
     arb.clear()
     assert arb.decide().source == "arbiter"
+
+
+def test_a_speed_limit_caps_forward_winners_at_or_below_its_priority_and_goes_stale():
+    clock, arb = make(timeout=0.25)
+    arb.propose(p(2.5, 0.2, Priority.MISSION, "follow", "following route"))
+    arb.limit("corridor", 0.8, Priority.SAFETY, "slowing for obstacle")
+    d = arb.decide()
+    assert (d.speed, d.steering_angle, d.source) == (0.8, 0.2, "follow")  # the mission still steers
+    assert d.reason == "following route, slowing for obstacle" and not d.is_safety
+    arb.limit("other", 0.5, Priority.MISSION, "slower")
+    assert arb.decide().speed == 0.5  # the lowest limit that applies
+    arb.withdraw_limit("other")
+    arb.propose(p(-0.4, 0.0, Priority.SAFETY, "backup", "backing up"))
+    assert arb.decide().speed == -0.4  # reversing is not capped
+    arb.propose(p(3.0, 0.0, Priority.SAFETY + 10, "above", "above the limit"))
+    assert arb.decide().speed == 3.0  # a winner above the limit's priority is not capped
+    arb.withdraw("above")
+    arb.withdraw("backup")
+    clock.set(10.3)
+    arb.propose(p(2.5, 0.2, Priority.MISSION, "follow", "following route"))
+    assert arb.decide().speed == 2.5  # the limit is stale
+
+
+def test_a_limit_above_the_winner_speed_changes_nothing():
+    _, arb = make()
+    arb.propose(p(0.5, 0.0, Priority.MISSION, "follow", "following route"))
+    arb.limit("corridor", 1.5, Priority.SAFETY, "slowing")
+    d = arb.decide()
+    assert (d.speed, d.reason) == (0.5, "following route")

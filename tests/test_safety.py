@@ -171,3 +171,128 @@ def test_obstacle_ahead_sees_a_scan_of_another_lidar(leaf):
     ranges[45:56] = 0.6 / np.cos(narrow[45:56])
     writer.set("/sensors/scan", Scan(100.0, float(narrow[0]), float(narrow[1] - narrow[0]), 0.02, 30.0, ranges))
     assert tick(node) == Status.SUCCESS
+
+
+# --- the corridor along the arc the car will drive -----------------------------------------------
+
+def circles_scan(circles, outside=(), angles=ANGLES, x_offset=0.0) -> np.ndarray:
+    """A scan of posts ``circles`` [(cx, cy, r)] seen from outside and walls ``outside`` [(cx, cy, r)]
+    that enclose the LiDAR (a curve's outer wall), in the car's frame, LiDAR at (x_offset, 0)."""
+    c, s = np.cos(angles), np.sin(angles)
+    ranges = np.full(angles.shape, np.inf)
+    for cx, cy, r in [*circles, *outside]:
+        ox, oy = x_offset - cx, -cy
+        b = ox * c + oy * s
+        disc = b * b - (ox * ox + oy * oy - r * r)
+        ok = disc >= 0
+        root = np.sqrt(np.where(ok, disc, 0.0))
+        t = np.where(-b - root > 0, -b - root, -b + root)  # the near root, or the far one from inside
+        hit = ok & (t > 0)
+        ranges = np.where(hit, np.minimum(ranges, t), ranges)
+    return ranges.astype(np.float32)
+
+
+def on_arc(radius: float, s: float) -> tuple[float, float]:
+    """The point s metres along a left arc of ``radius`` from the car's origin."""
+    return radius * math.sin(s / radius), radius * (1.0 - math.cos(s / radius))
+
+
+def test_arc_corridor_sees_a_post_on_the_curve_that_the_straight_one_misses():
+    from skills.safety import arc_corridor_returns
+    px, py = on_arc(1.5, 1.0)  # (0.93, 0.32): beyond a 0.25 m straight corridor
+    ranges = circles_scan([(px, py, 0.05)])
+    assert corridor_clearance(ranges, ANGLES, 0.25) == math.inf
+    s = arc_corridor_returns(ranges, ANGLES, 0.25, 1 / 1.5)
+    assert len(s) >= 3 and s.min() == pytest.approx(1.0 - 0.05, abs=0.03)
+    # the same post mirrored is on a right-hand arc
+    mirrored = circles_scan([(px, -py, 0.05)])
+    assert arc_corridor_returns(mirrored, ANGLES, 0.25, -1 / 1.5).min() == pytest.approx(0.95, abs=0.03)
+    assert len(arc_corridor_returns(mirrored, ANGLES, 0.25, 1 / 1.5)) == 0  # not on the left arc
+
+
+def test_arc_corridor_ignores_the_outer_wall_of_the_curve_it_follows():
+    from skills.safety import arc_corridor_returns
+    radius = 1.5
+    wall = circles_scan([], outside=[(0.0, radius, radius + 0.5)])  # outer wall 0.5 m outside the arc
+    straight = corridor_clearance(wall, ANGLES, 0.25)
+    assert straight == pytest.approx(math.sqrt(2.0 ** 2 - 1.75 ** 2), abs=0.02)  # the straight one: a wall at 0.97 m
+    assert len(arc_corridor_returns(wall, ANGLES, 0.25, 1 / radius)) == 0
+    # nor does it reach behind the car: a wall circle all round, half a turn is the end
+    assert len(arc_corridor_returns(wall, ANGLES, 0.25, 1 / 0.6)) == 0
+
+
+def test_arc_corridor_with_zero_curvature_is_the_straight_one_bit_for_bit():
+    from skills.safety import arc_corridor_returns
+    rng = np.random.default_rng(3)
+    ranges = rng.uniform(0.0, 5.0, ANGLES.shape).astype(np.float32)
+    want = corridor_returns(ranges, ANGLES, 0.3, 0.02, 0.27)
+    assert arc_corridor_returns(ranges, ANGLES, 0.3, 0.0, 0.02, 0.27).tobytes() == want.tobytes()
+    # and a huge radius agrees with it to the millimetre
+    got = arc_corridor_returns(ranges, ANGLES, 0.3, 1e-5, 0.02, 0.27)
+    assert len(got) == len(want) and np.allclose(np.sort(got), np.sort(want), atol=1e-3)
+
+
+def test_arc_curvature_is_tan_steering_over_wheelbase_and_slow_speed_brakes_to_the_stop_zone():
+    from skills.safety import arc_curvature, slow_speed
+    assert arc_curvature(0.34) == pytest.approx(math.tan(0.34) / 0.325)
+    assert arc_curvature(-0.2, 0.5) == pytest.approx(-math.tan(0.2) / 0.5)
+    assert slow_speed(2.5, 0.5, 1.0, 0.3) == pytest.approx(2.0)  # sqrt(2 * 1 * 2)
+    assert slow_speed(0.52, 0.5, 1.0, 0.3) == 0.3  # the floor
+    assert slow_speed(0.2, 0.5, 1.0, 0.3) == 0.3  # inside the stop zone already: the floor
+
+
+@pytest.fixture
+def arc_leaf():
+    from racetree.arbiter import Arbiter
+    py_trees.blackboard.Blackboard.clear()
+    clock = SimClock()
+    clock.set(100.0)
+    arbiter = Arbiter(clock)
+    node = ObstacleAhead(name="obstacle", arc="path", half_width=0.25, distance=0.5, margin=0.4, slow_zone=1.0,
+                         slow_decel=1.0, slow_speed=0.3)
+    node.setup(clock=clock, arbiter=arbiter)
+    writer = py_trees.blackboard.Client(name="writer")
+    for key in ("/sensors/scan", "/sensors/scan_received", "/sensors/odom", "/sensors/pose", "/mission/path"):
+        writer.register_key(key, access=Access.WRITE)
+    writer.set("/sensors/odom", Odometry(100.0, 0, 0, 0, speed=0.0))
+    writer.set("/sensors/scan_received", 100.0)
+    writer.set("/sensors/pose", Odometry(100.0, 2.0, 1.0, 0.0))  # the car at (2, 1) heading +x
+    # a left arc of radius 1.5 from the car, as the route
+    writer.set("/mission/path", np.array([(2.0 + x, 1.0 + y) for x, y in (on_arc(1.5, s) for s in np.linspace(0, 3, 31))]))
+    return node, writer, clock, arbiter
+
+
+def put_scan(writer, ranges):
+    writer.set("/sensors/scan", Scan(100.0, float(ANGLES[0]), float(ANGLES[1] - ANGLES[0]), 0.02, 30.0, ranges))
+
+
+def test_obstacle_ahead_follows_the_path_arc(arc_leaf):
+    node, writer, _, arbiter = arc_leaf
+    assert "pose" in node.keys_used() and "pose" not in ObstacleAhead(name="s").keys_used()
+    px, py = on_arc(1.5, 0.45)
+    put_scan(writer, circles_scan([(px, py, 0.05)]))  # a post on the route's curve, inside the stop zone
+    assert tick(node) == Status.SUCCESS
+    k = node.read("obstacle")[1]
+    assert 1 / 1.5 * 0.8 < k < 1 / 1.5 * 1.2  # pure pursuit's arc to the path is the path's own
+    node.blocked_until = -math.inf  # forget the hysteresis
+    put_scan(writer, circles_scan([], outside=[(0.0, 1.5, 2.0)]))  # only the curve's outer wall
+    assert tick(node) == Status.FAILURE
+    writer.set("/mission/path", None)  # no route: the straight corridor, which sees that wall
+    put_scan(writer, circles_scan([], outside=[(0.0, 1.5, 1.6)]))  # 0.1 m outside the arc's band
+    assert tick(node) == Status.SUCCESS
+
+
+def test_obstacle_in_the_slow_zone_limits_the_speed_and_lets_the_mission_steer(arc_leaf):
+    from behaviors.proposals import Priority, Proposal
+    node, writer, _, arbiter = arc_leaf
+    px, py = on_arc(1.5, 1.3)
+    put_scan(writer, circles_scan([(px, py, 0.05)]))  # 1.25 m along the arc: beyond the 0.5 m stop zone
+    assert tick(node) == Status.FAILURE and node.feedback_message.startswith("slowing")
+    arbiter.propose(Proposal(2.5, 0.2, int(Priority.MISSION), "following route", "follow"))
+    d = arbiter.decide()
+    assert d.source == "follow" and d.steering_angle == 0.2
+    assert d.speed == pytest.approx(math.sqrt(2 * 1.0 * (1.25 - 0.5)), abs=0.05)
+    put_scan(writer, circles_scan([]))
+    assert tick(node) == Status.FAILURE
+    arbiter.propose(Proposal(2.5, 0.2, int(Priority.MISSION), "following route", "follow"))
+    assert arbiter.decide().speed == 2.5  # clear: the limit is withdrawn at once

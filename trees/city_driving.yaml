@@ -17,8 +17,10 @@ root:
         - type: ObstacleAhead
           name: Obstacle ahead
           distance: 0.5
-          half_width: 0.4
+          half_width: 0.3
           margin: 0.4
+          arc: path
+          slow_zone: 1.0
         - type: Stop
           name: Safety stop
           priority: safety
