@@ -1,0 +1,173 @@
+"""People near the lane, from the LiDAR: cluster a scan, track the clusters, say who is in the way.
+
+A 2-D LiDAR sees a person as a short arc of returns (legs, or a body about 0.5 m across), walls as
+long runs, and both the same way scan after scan. What tells a person from a pillar or a parked box
+is that the person moves, so:
+
+* :func:`clusters` splits a scan, in beam order, wherever two consecutive returns are more than
+  ``gap`` apart, and keeps the runs no wider than a person (``max_width``): walls drop out.
+* :class:`Tracker` follows the cluster centres in the map frame (so what stands still stays still
+  while the car drives): nearest-neighbour association inside a ``gate``, velocity from a
+  least-squares line over the last ``window`` seconds, tracks forgotten ``max_missed`` seconds
+  after their last sighting. A track counts as a person once it has moved ``min_travel`` metres.
+* :func:`in_the_way` takes the lane ahead (a polyline, the route from the car on) and reports the
+  people standing in it or whose straight-line prediction over ``horizon`` seconds enters it,
+  with the distance along the lane to where they are or will be.
+
+A cluster that never moved is not a person here: it is an obstacle for the safety corridor (and,
+if it stays, for the recovery), not a reason to wait forever at traffic priority.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from skills.trajectory import arc_lengths, nearest_point
+
+
+@dataclass(frozen=True)
+class Cluster:
+    x: float  # centre of the returns, in the frame of the points
+    y: float
+    width: float  # distance between the run's first and last return, m
+    n: int  # returns
+
+
+def scan_points(ranges: np.ndarray, angles: np.ndarray, range_min: float = 0.0, max_range: float = math.inf,
+                x_offset: float = 0.0) -> np.ndarray:
+    """The finite returns in [range_min, max_range) as (N, 2) points in the car frame, in beam order."""
+    r = np.asarray(ranges, dtype=np.float64)
+    a = np.asarray(angles, dtype=np.float64)
+    ok = np.isfinite(r) & (r >= range_min) & (r < max_range)
+    r, a = r[ok], a[ok]
+    return np.column_stack([r * np.cos(a) + x_offset, r * np.sin(a)])
+
+
+def clusters(points: np.ndarray, gap: float = 0.2, min_points: int = 3, max_width: float = 0.9) -> list[Cluster]:
+    """Runs of consecutive points (beam order) closer than ``gap`` to their neighbour, no wider
+    than ``max_width`` and of at least ``min_points`` returns."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if len(pts) == 0:
+        return []
+    step = np.hypot(*np.diff(pts, axis=0).T)
+    cuts = np.flatnonzero(step > gap) + 1
+    out = []
+    for run in np.split(pts, cuts):
+        if len(run) < min_points:
+            continue
+        width = float(np.hypot(*(run[-1] - run[0])))
+        if width <= max_width:
+            c = run.mean(axis=0)
+            out.append(Cluster(float(c[0]), float(c[1]), width, len(run)))
+    return out
+
+
+def to_map(points: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
+    """Car-frame points (N, 2) to the map frame of a car at (x, y, yaw)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.column_stack([x + c * p[:, 0] - s * p[:, 1], y + s * p[:, 0] + c * p[:, 1]])
+
+
+@dataclass
+class Track:
+    id: int
+    x: float
+    y: float
+    vx: float = 0.0
+    vy: float = 0.0
+    first_seen: float = 0.0
+    last_seen: float = 0.0
+    travelled: float = 0.0  # furthest distance from where it was first seen, m
+    origin: tuple[float, float] = (0.0, 0.0)
+    history: list[tuple[float, float, float]] = field(default_factory=list)  # (t, x, y)
+
+    @property
+    def speed(self) -> float:
+        return math.hypot(self.vx, self.vy)
+
+
+class Tracker:
+    """Cluster centres (map frame) over time: which are the same object, and how fast it goes."""
+
+    def __init__(self, gate: float = 0.7, window: float = 0.6, max_missed: float = 0.6, min_travel: float = 0.4):
+        self.gate = gate
+        self.window = window
+        self.max_missed = max_missed
+        self.min_travel = min_travel
+        self.tracks: list[Track] = []
+        self._next_id = 1
+
+    def update(self, t: float, centres: np.ndarray) -> list[Track]:
+        """Associate this scan's centres ((M, 2), map frame) with the tracks; returns the live tracks."""
+        centres = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+        self.tracks = [tr for tr in self.tracks if t - tr.last_seen <= self.max_missed]
+        # greedy nearest pairs, closest first, each side used once
+        pairs = []
+        for i, tr in enumerate(self.tracks):
+            px, py = tr.x + tr.vx * (t - tr.last_seen), tr.y + tr.vy * (t - tr.last_seen)
+            d = np.hypot(centres[:, 0] - px, centres[:, 1] - py)
+            pairs += [(float(d[j]), i, j) for j in np.flatnonzero(d <= self.gate)]
+        used_t, used_c = set(), set()
+        for _, i, j in sorted(pairs):
+            if i in used_t or j in used_c:
+                continue
+            used_t.add(i)
+            used_c.add(j)
+            self._extend(self.tracks[i], t, centres[j])
+        for j in range(len(centres)):
+            if j not in used_c:
+                x, y = float(centres[j, 0]), float(centres[j, 1])
+                self.tracks.append(Track(self._next_id, x, y, first_seen=t, last_seen=t, origin=(x, y),
+                                         history=[(t, x, y)]))
+                self._next_id += 1
+        return list(self.tracks)
+
+    def _extend(self, tr: Track, t: float, c: np.ndarray) -> None:
+        tr.history.append((t, float(c[0]), float(c[1])))
+        tr.history = [h for h in tr.history if t - h[0] <= self.window]
+        tr.x, tr.y, tr.last_seen = float(c[0]), float(c[1]), t
+        tr.travelled = max(tr.travelled, math.hypot(tr.x - tr.origin[0], tr.y - tr.origin[1]))
+        h = np.asarray(tr.history)
+        if len(h) >= 3 and h[-1, 0] - h[0, 0] > 1e-6:
+            dt = h[:, 0] - h[:, 0].mean()
+            denom = float(dt @ dt)
+            tr.vx = float(dt @ (h[:, 1] - h[:, 1].mean())) / denom
+            tr.vy = float(dt @ (h[:, 2] - h[:, 2].mean())) / denom
+
+    def is_person(self, tr: Track) -> bool:
+        return tr.travelled >= self.min_travel
+
+
+@dataclass(frozen=True)
+class InTheWay:
+    track_id: int
+    x: float  # where the person is now (map frame)
+    y: float
+    speed: float
+    distance: float  # along the lane from its start to where they are or will be in it, m
+    standing: bool  # in the lane now, rather than predicted to enter it
+
+
+def in_the_way(tracks: list[Track], lane: np.ndarray, half_width: float, horizon: float = 2.0,
+               min_speed: float = 0.2, samples: int = 9) -> list[InTheWay]:
+    """The tracks in ``lane`` ((K, 2) polyline, map frame, starting at the car) within
+    ``half_width`` of it now, or, moving faster than ``min_speed``, predicted (straight line) to
+    come within it in ``horizon`` seconds; nearest along the lane first."""
+    lane = np.asarray(lane, dtype=np.float64)
+    if len(lane) < 2 or arc_lengths(lane)[-1] <= 0:
+        return []
+    out = []
+    for tr in tracks:
+        moving = tr.speed >= min_speed
+        times = np.linspace(0.0, horizon, samples) if moving else np.zeros(1)
+        for k, dt in enumerate(times):
+            near = nearest_point(lane, (tr.x + tr.vx * dt, tr.y + tr.vy * dt))
+            at_end = near.segment == len(lane) - 2 and near.t >= 1.0 or near.segment == 0 and near.t <= 0.0
+            if near.distance <= half_width and not at_end:
+                out.append(InTheWay(tr.id, tr.x, tr.y, tr.speed, float(near.arc_length), k == 0))
+                break
+    return sorted(out, key=lambda w: w.distance)

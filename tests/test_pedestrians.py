@@ -1,0 +1,161 @@
+"""LiDAR pedestrians: clusters, tracks, who is in the lane, and the YieldToPedestrian leaf."""
+
+import math
+
+import numpy as np
+import py_trees
+import pytest
+from py_trees.common import Access, Status
+
+from behaviors.pedestrians import YieldToPedestrian
+from behaviors.proposals import Priority, Proposal
+from bridges.types import Odometry, Scan
+from racetree.arbiter import Arbiter
+from racetree.clock import SimClock
+from skills.pedestrians import Tracker, clusters, in_the_way, scan_points, to_map
+
+ANGLES = np.linspace(-3 * math.pi / 4, 3 * math.pi / 4, 1081)
+STEP = float(ANGLES[1] - ANGLES[0])
+
+
+def scene(posts, wall_y=None):
+    """Ranges from the origin heading +x: round posts [(x, y, r)] and a wall along y = wall_y."""
+    c, s = np.cos(ANGLES), np.sin(ANGLES)
+    r = np.full(ANGLES.shape, np.inf)
+    if wall_y is not None:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = wall_y / s
+        r = np.where((t > 0) & (t < 20), t, r)
+    for cx, cy, rad in posts:
+        b = -cx * c - cy * s
+        disc = b * b - (cx * cx + cy * cy - rad * rad)
+        t = -b - np.sqrt(np.maximum(disc, 0))
+        r = np.where((disc >= 0) & (t > 0) & (t < r), t, r)
+    return r.astype(np.float32)
+
+
+def test_clusters_keep_person_sized_runs_and_drop_walls():
+    pts = scan_points(scene([(3.0, 0.5, 0.25), (2.0, -1.0, 0.2)], wall_y=2.0), ANGLES)
+    found = clusters(pts, gap=0.2, min_points=3, max_width=0.9)
+    centres = sorted((c.x, c.y) for c in found)
+    assert len(found) == 2 and all(c.width < 0.6 for c in found)  # the wall is gone
+    # the centres of the visible (near) sides of the posts
+    np.testing.assert_allclose(centres, [(1.9, -0.95), (2.85, 0.45)], atol=0.1)
+    assert clusters(np.empty((0, 2))) == []
+
+
+def test_to_map_rotates_then_translates():
+    np.testing.assert_allclose(to_map(np.array([[1.0, 0.0]]), 2.0, 3.0, math.pi / 2), [[2.0, 4.0]], atol=1e-12)
+
+
+def test_tracker_gives_a_walker_its_velocity_and_a_post_none():
+    tr = Tracker(min_travel=0.4)
+    for k in range(20):
+        t = 0.025 * k
+        tr.update(t, np.array([[5.0, -1.0 + 0.8 * t], [3.0, 2.0 + 0.003 * (-1) ** k]]))
+    walker, post = sorted(tr.tracks, key=lambda x: x.x, reverse=True)
+    assert walker.vy == pytest.approx(0.8, abs=0.02) and abs(walker.vx) < 0.02
+    assert post.speed < 0.1 and not tr.is_person(post)
+    assert not tr.is_person(walker)  # 0.38 m so far
+    tr.update(0.6, np.array([[5.0, -1.0 + 0.8 * 0.6]]))
+    assert tr.is_person(walker)
+    tr.update(1.5, np.empty((0, 2)))  # not seen for 0.9 s: forgotten
+    assert tr.tracks == []
+
+
+def test_in_the_way_standing_entering_and_passing_by():
+    from skills.pedestrians import Track
+    lane = np.array([[0.0, 0.0], [5.0, 0.0]])
+    standing = Track(1, 3.0, 0.2)
+    entering = Track(2, 2.0, -1.5, vx=0.0, vy=0.8)  # in the lane in about 1.1 s
+    leaving = Track(3, 4.0, -1.0, vx=0.0, vy=-0.8)
+    behind = Track(4, -1.0, 0.0)
+    way = in_the_way([standing, entering, leaving, behind], lane, 0.6, horizon=2.0)
+    assert [(w.track_id, w.standing) for w in way] == [(2, False), (1, True)]
+    assert way[0].distance == pytest.approx(2.0, abs=0.1)
+    assert in_the_way([entering], lane, 0.6, horizon=0.5) == []  # not within half a second
+
+
+@pytest.fixture
+def rig():
+    py_trees.blackboard.Blackboard.clear()
+    clock = SimClock()
+    clock.set(0.0)
+    arbiter = Arbiter(clock)
+    node = YieldToPedestrian(name="yield", lidar_x=0.0, clear_s=0.5)
+    node.setup(clock=clock, arbiter=arbiter)
+    w = py_trees.blackboard.Client(name="writer")
+    for key in ("/sensors/scan", "/sensors/scan_received", "/sensors/pose", "/sensors/pose_received",
+                "/sensors/odom", "/mission/path"):
+        w.register_key(key, access=Access.WRITE)
+        w.set(key, None)
+    w.set("/mission/path", np.array([[0.0, 0.0], [20.0, 0.0]]))
+    return node, w, clock, arbiter
+
+
+def step(node, w, clock, t, posts, car_x=0.0, speed=0.0):
+    clock.set(t)
+    w.set("/sensors/scan", Scan(t, float(ANGLES[0]), STEP, 0.02, 30.0, scene([(x - car_x, y, 0.25) for x, y in posts],
+                                                                             wall_y=-2.0)))
+    w.set("/sensors/scan_received", t)
+    w.set("/sensors/pose", Odometry(t, car_x, 0.0, 0.0, speed))
+    w.set("/sensors/pose_received", t)
+    w.set("/sensors/odom", Odometry(t, car_x, 0.0, 0.0, speed))
+    node.tick_once()
+    return node.status
+
+
+class Events:
+    def __init__(self):
+        self.seen = []
+
+    def emit(self, kind, **fields):
+        self.seen.append((kind, fields))
+
+
+def test_yield_stops_for_a_crossing_pedestrian_and_lets_the_car_go_when_clear(rig):
+    node, w, clock, arbiter = rig
+    node.events = Events()
+    # a pillar that never moves, 1 m right of the lane and 3 m ahead: not a person
+    for k in range(40):
+        assert step(node, w, clock, 0.025 * k, [(3.0, -1.0)]) == Status.FAILURE
+    # a person walks from 1.6 m left of the lane across it, 1.6 m ahead of the car (the standoff)
+    t0, status = 1.0, None
+    for k in range(200):
+        t = t0 + 0.025 * k
+        y = 1.6 - 0.7 * (t - t0)
+        status = step(node, w, clock, t, [(3.0, -1.0), (1.6, y)])
+        if status == Status.RUNNING:
+            break
+    assert status == Status.RUNNING and y > 0.25  # stopped before the person was in the lane
+    d = arbiter.decide()
+    assert (d.speed, d.priority, d.reason) == (0.0, Priority.TRAFFIC, "yielding to pedestrian")
+    assert node.read("pedestrian")["distance"] == pytest.approx(1.6 - 0.25, abs=0.2)
+    assert [k for k, _ in node.events.seen] == ["stopped_for"]
+    assert node.events.seen[0][1]["position"][0] == pytest.approx(1.6 - 0.2, abs=0.15)
+    # it goes on across; the car waits until it is out and clear_s has passed
+    while y > -1.6:
+        t += 0.025
+        y = 1.6 - 0.7 * (t - t0)
+        status = step(node, w, clock, t, [(3.0, -1.0), (1.6, max(y, -1.6))])
+        if abs(y) < 0.5:
+            assert status == Status.RUNNING
+    for _ in range(40):
+        t += 0.025
+        status = step(node, w, clock, t, [(3.0, -1.0), (1.6, -1.6)])
+    assert status == Status.FAILURE and node.read("pedestrian") is None
+    assert [k for k, _ in node.events.seen] == ["stopped_for", "yield_clear"]
+
+
+def test_yield_slows_the_car_towards_a_person_far_ahead_and_keeps_the_mission_steering(rig):
+    node, w, clock, arbiter = rig
+    for k in range(30):  # someone standing in the lane 4.5 m ahead, who walked there
+        t = 0.025 * k
+        status = step(node, w, clock, t, [(4.5, max(0.0, 1.0 - 1.0 * t))], speed=2.0)
+    assert status == Status.FAILURE and node.feedback_message.startswith("slowing")
+    arbiter.propose(Proposal(3.0, 0.1, int(Priority.MISSION), "following route", "follow"))
+    d = arbiter.decide()
+    assert d.steering_angle == 0.1 and d.speed == pytest.approx(math.sqrt(2 * 1.5 * (4.25 - 1.3)), abs=0.2)
+    # the car got to the standoff: now it is a stop
+    status = step(node, w, clock, t + 0.025, [(4.5, 0.0)], car_x=3.0, speed=0.3)
+    assert status == Status.RUNNING and arbiter.decide().speed == 0.0
