@@ -52,6 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-latency", type=float, default=CameraParams.latency_s,
                         help=f"seconds from a frame's capture to its delivery ({CameraParams.latency_s:g})")
     parser.add_argument("--trace", help="write the driven path (t, x, y every 0.1 s) to this CSV")
+    parser.add_argument("--events", help="write the service's events (racetree/events, JSON lines) to this file")
     parser.add_argument("--max-time", type=float, default=600.0, help="stop after this many simulated seconds")
     parser.add_argument("--profile", default="sim", help="car profile the service runs with (default: sim)")
     parser.add_argument("--tick-hz", type=float, help="service tick rate (default: the profile's rates.tick_hz)")
@@ -187,6 +188,9 @@ def run(args: argparse.Namespace) -> int:
     session = zenoh.open(router_config(port))
     proc = None
     node = None
+    events: list[bytes] = []
+    recorder = session.declare_subscriber("racetree/events", lambda sample: events.append(sample.payload.to_bytes())) \
+        if args.events else None
     try:
         if tree is not None:
             cmd = [sys.executable, "-m", "racetree", "run", str(tree), "--profile", args.profile,
@@ -228,6 +232,10 @@ def run(args: argparse.Namespace) -> int:
         print(text)
         if args.report:
             Path(args.report).write_text(text + "\n")
+        if recorder is not None:
+            _stop(proc)  # its last events (the stop) are in before the file is written
+            time.sleep(0.2)
+            Path(args.events).write_bytes(b"".join(e.rstrip(b"\n") + b"\n" for e in list(events)))
         if args.trace:
             lines = ["t,x,y"] + [f"{t:.3f},{x:.6f},{y:.6f}" for t, x, y in sim.scorer.path]
             Path(args.trace).write_text("\n".join(lines) + "\n")

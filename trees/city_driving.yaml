@@ -4,11 +4,14 @@ doc: >
   (the original team's three-part route: plan to the lane, follow the centerline 0.3175 m to its
   right, plan off it), stand still 5 s at each goal, drive back to the start, then hold the car.
   An obstacle in the corridor ahead preempts everything with a safety stop; once it is clear the
-  leg resumes where the car is. A leg that cannot be planned fails the mission with its reason.
-  Traffic rules (lights, stop signs, pedestrians) will be a Traffic branch between Safety and Mission.
+  leg resumes where the car is. Traffic rules come next, at traffic priority: yield to a person in
+  or entering the lane, stop before a red light's line and go on green, stop 0.5-1 m before a
+  stop sign and hold 3 s; each slows the car smoothly while the mission steers, and the leg
+  resumes where the car is. A leg that cannot be planned fails the mission with its reason.
 args:                                   # bound at run time: racetree run --set map=FILE; racetree sim
   map: ../maps/city/city.yaml           # binds them to the world it simulates
   centerline: ../maps/city/lane.json
+  traffic: ../maps/city/world.yaml      # where the lights and signs are (the map gate)
 root:
   type: Selector
   name: City driving
@@ -29,7 +32,19 @@ root:
           name: Safety stop
           priority: safety
           reason: obstacle ahead
-    # A Traffic branch (stop lights, stop signs, pedestrians) slots in here, at traffic priority.
+    - type: Selector
+      name: Traffic
+      memory: false
+      children:
+        - type: YieldToPedestrian
+          name: Yield to pedestrian
+        - type: StopForLight
+          name: Stop for light
+          traffic: $traffic
+        - type: StopForSign
+          name: Stop for sign
+          traffic: $traffic
+          hold_s: 3.0
     - type: Sequence
       name: Mission
       memory: false

@@ -1,0 +1,349 @@
+"""Traffic rules from the camera: stop for a red light, stop at a stop sign.
+
+Both leaves follow the traffic branch's pattern (see also behaviors.pedestrians): while the car
+must slow for something ahead they put a speed limit at TRAFFIC priority and return FAILURE, so
+the mission keeps steering as the car slows smoothly; once the car is where it must stand they
+propose a stop at TRAFFIC priority and return RUNNING (the mission is preempted, and resumes where
+the car is when they let go). Every stop says why: the reason names what the car stopped for and
+where, a ``stopped_for`` event carries its position, and the service's status shows it.
+
+Camera frames are read once each (a tick without a new frame reuses the last verdict), and only
+while the traffic map puts a light or a sign where the camera could see it: the map gate, which
+also stops a red blob elsewhere (a red box, a stop sign) from stopping the car.
+
+The traffic map is the ``traffic`` file (a tree argument; ``racetree sim`` binds it to the world
+file): a world YAML's ``traffic_lights`` and ``stop_signs``, or the original team's
+``stop_lights.json`` (lights only, no yaw).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import yaml
+from py_trees.common import Access, Status
+
+from behaviors.base import Key, Param, RaceBehaviour
+from behaviors.proposals import Priority
+from behaviors.registry import register
+from skills.homography import Homography
+from skills.maps import MapError
+from skills.stoplight import (
+    GREEN,
+    NONE,
+    RED,
+    LightState,
+    MappedLight,
+    light_ahead,
+    parse_traffic_map,
+    read_light,
+)
+from skills.stopsign import detect_stop_signs, sign_ground_point
+
+FRONT_OVERHANG = 0.4125  # m from base_link to the front bumper (sim.car.CarParams)
+FOV_DEG = 100.0  # the course camera's horizontal field of view (fitted pinhole: f 269 px over 672 px)
+
+
+def load_traffic_map(path: str | Path) -> tuple[list[MappedLight], list[MappedLight]]:
+    """(lights, signs) of a world YAML or a ``stop_lights.json``; MapError names the file and entry."""
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text())  # JSON is YAML
+    except OSError as exc:
+        raise MapError(f"{path}: cannot read the traffic map ({exc.strerror or exc})") from exc
+    except yaml.YAMLError as exc:
+        raise MapError(f"{path}: not YAML or JSON ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise MapError(f"{path}: a traffic map is a mapping with 'traffic_lights' and/or 'stop_signs'")
+    lights = parse_traffic_map(doc, str(path)) if "traffic_lights" in doc else []
+    signs = []
+    if "stop_signs" in doc:
+        try:  # the same entries (x, y, optional yaw) as the lights'
+            signs = parse_traffic_map({"traffic_lights": doc["stop_signs"]}, str(path))
+        except MapError as exc:
+            raise MapError(str(exc).replace("traffic_lights", "stop_signs")) from None
+    return lights, signs
+
+
+def line_distance(pose, obj: MappedLight) -> float:
+    """How far base_link is before the line through ``obj`` across the car's way (negative: past it).
+
+    The line is perpendicular to the object's facing (its yaw, towards the cars it controls), as
+    the course scores it; without a yaw, perpendicular to the car's heading."""
+    dx, dy = obj.x - pose.x, obj.y - pose.y
+    if obj.yaw is None:
+        return dx * math.cos(pose.yaw) + dy * math.sin(pose.yaw)
+    return -(dx * math.cos(obj.yaw) + dy * math.sin(obj.yaw))
+
+
+def _fmt(obj) -> str:
+    return f"({obj.x:.2f}, {obj.y:.2f})"
+
+
+class _TrafficStop(RaceBehaviour):
+    """What both traffic stops share: the traffic map, fresh pose and frames, the approach."""
+
+    COMMON_PARAMS = {
+        "traffic": Param("path", doc="traffic map: a world YAML (traffic_lights, stop_signs) or stop_lights.json"),
+        "reach": Param(float, 8.0, "m ahead within which the map gate lets the camera look", minimum=0.5),
+        "fov_deg": Param(float, FOV_DEG, "camera's horizontal field of view, degrees", minimum=10.0, maximum=180.0),
+        "decel": Param(float, 1.5, "m/s^2 of the smooth braking towards the stop", minimum=0.1, maximum=6.0),
+        "max_age": Param(float, 0.5, "s after which the pose or a frame is stale", minimum=0.0),
+    }
+    KEYS = {
+        "image": Key("/sensors/image", doc="bridges.types.Image"),
+        "image_received": Key("/sensors/image_received"),
+        "pose": Key("/sensors/pose"),
+        "pose_received": Key("/sensors/pose_received"),
+        "odom": Key("/sensors/odom"),
+    }
+
+    def setup(self, **kwargs) -> None:
+        super().setup(**kwargs)
+        try:
+            self.lights, self.signs = load_traffic_map(self.p.traffic)
+        except MapError as exc:
+            raise MapError(f"{self.name}: {exc}") from exc
+        self.fov = math.radians(self.p.fov_deg)
+        self.frame_stamp = None
+        self.limit_source = f"{self.name} (approach)"
+        self.stopped_for = None  # what a stopped_for event went out for
+
+    def fresh(self):
+        """(pose, speed) when the pose is fresh, else (None, 0)."""
+        pose, received = self.read("pose"), self.read("pose_received")
+        if pose is None or received is None or self.now() - received > self.p.max_age:
+            return None, 0.0
+        odom = self.read("odom")
+        return pose, (odom.speed if odom is not None else pose.speed)
+
+    def new_frame(self):
+        """The camera frame if it is fresh and not yet read, else None."""
+        image, received = self.read("image"), self.read("image_received")
+        if image is None or received is None or self.now() - received > self.p.max_age:
+            return None
+        if image.stamp == self.frame_stamp:
+            return None
+        self.frame_stamp = image.stamp
+        return image
+
+    def approach(self, room: float, speed: float, what: str, obj, creep: float = 0.3, **fields) -> Status:
+        """Slow towards a stop ``room`` metres ahead (FAILURE), or stand there (RUNNING).
+
+        A car already standing short of the stop creeps on only when more than ``creep`` is left."""
+        if room > 0.05 and (abs(speed) > 0.05 or room > creep):
+            cap = math.sqrt(2.0 * self.p.decel * room)
+            self.arbiter.limit(self.limit_source, cap, Priority.TRAFFIC, f"slowing for {what} at {_fmt(obj)}")
+            self.feedback_message = f"slowing to {cap:.2f} m/s for {what} at {_fmt(obj)}, {room:.2f} m to the stop"
+            return Status.FAILURE
+        self.arbiter.withdraw_limit(self.limit_source)
+        reason = f"stopped_for {what} at {_fmt(obj)}"
+        self.propose(0.0, 0.0, Priority.TRAFFIC, reason)
+        if self.stopped_for != (what, obj):
+            self.stopped_for = (what, obj)
+            self.emit("stopped_for", what=what, position=[round(obj.x, 2), round(obj.y, 2)], **fields)
+        self.feedback_message = reason
+        return Status.RUNNING
+
+    def release(self, message: str) -> Status:
+        self.arbiter.withdraw_limit(self.limit_source)
+        self.arbiter.withdraw(self.name)
+        self.stopped_for = None
+        self.feedback_message = message
+        return Status.FAILURE
+
+
+@register
+class StopForLight(_TrafficStop):
+    """Stop before a red light's line, smoothly, and go on green.
+
+    The map gate (skills.stoplight.light_ahead) picks the mapped light in front of the car, within
+    ``reach`` and the camera's field of view and facing the car; only then is each new frame read
+    (skills.stoplight.read_light) and its verdict fed to the hysteresis (``frames`` frames in a row
+    change the state). Held red: slow with a speed limit sqrt(2 ``decel`` room) to a stop with the
+    front bumper ``stop_gap`` before the light's line, then stand (RUNNING) until the light is
+    seen green (or the lamp has been out of sight ``max_red_s``); a light that turned red too late
+    to stop before its line (``latency`` plus braking at ``max_decel``) is driven through.
+    A light that is not red is passed at no more than ``pass_speed`` over the last ``pass_zone``
+    metres: there is no amber, and the slower the car, the later a red it can still stop for.
+
+    Reads ``/sensors/image`` and ``/sensors/image_received``, ``/sensors/pose`` and
+    ``/sensors/pose_received``, ``/sensors/odom``; writes ``/traffic/light``: ``{"x", "y",
+    "state", "distance"}`` of the light ahead, or None. Emits ``stopped_for`` (what: red light,
+    position) once per stop, ``light_green`` when it lets the car go, ``light_too_late`` and
+    ``light_lost`` for the two exceptions.
+    """
+
+    PARAMS = {
+        **_TrafficStop.COMMON_PARAMS,
+        "frames": Param(int, 2, "frames in a row that change the light's state", minimum=1),
+        "stop_gap": Param(float, 0.6, "m between the front bumper and the light's line when stopped", minimum=0.0),
+        "front": Param(float, FRONT_OVERHANG, "m from the car's origin to its front bumper", minimum=0.0),
+        "max_decel": Param(float, 5.5, "m/s^2; a red light that needs harder braking is driven through",
+                           minimum=0.5),
+        "pass_speed": Param(float, 2.0, "m/s the car passes a light at that is not red (it may turn red as "
+                            "the car arrives: a slower car can still stop later)", minimum=0.1),
+        "pass_zone": Param(float, 2.5, "m before the light's line where pass_speed holds", minimum=0.0),
+        "latency": Param(float, 0.15, "s from a lamp turning red to the wheels braking (frames, delivery, "
+                         "actuation)", minimum=0.0),
+        "max_red_s": Param(float, 30.0, "s a stop for red lasts with the lamp out of sight before the car goes",
+                           minimum=1.0),
+    }
+    KEYS = {**_TrafficStop.KEYS, "light": Key("/traffic/light", Access.WRITE, "the light ahead, or None")}
+
+    def setup(self, **kwargs) -> None:
+        super().setup(**kwargs)
+        self.state = LightState(self.p.frames)
+        self.light = None  # the mapped light the state belongs to
+        self.holding = False  # stopped (or stopping) for this light's red
+        self.through = None  # a light that turned red too late: driven through
+        self.unseen_since = None  # clock time since the held light's lamp has not been seen
+        self.write("light", None)
+
+    def update(self) -> Status:
+        pose, speed = self.fresh()
+        if pose is None:
+            self.write("light", None)
+            return self.release("no fresh pose")
+        ahead = light_ahead((pose.x, pose.y, pose.yaw), speed, self.lights, self.fov, self.p.reach)
+        light = ahead[0] if ahead else (self.light if self.holding else None)
+        if light is not self.light:
+            self.light, self.holding, self.through = light, False, None
+            self.state.reset()
+        if light is None:
+            self.write("light", None)
+            return self.release("no light ahead")
+        frame = self.new_frame()
+        if frame is not None:
+            self.state.update(read_light(frame.pixels).state)
+            self.unseen_since = None if self.state.state != NONE else (self.unseen_since or self.now())
+        d = line_distance(pose, light)
+        to_line = d - self.p.front
+        self.write("light", {"x": light.x, "y": light.y, "state": self.state.state, "distance": round(d, 3)})
+        where = f"light at {_fmt(light)}"
+        if self.holding:
+            if self.state.state == GREEN:
+                self.holding = False
+                self.emit("light_green", position=[round(light.x, 2), round(light.y, 2)])
+            elif to_line < 0.0:
+                self.holding = False  # it could not stop before the line after all
+            elif self.unseen_since is not None and self.now() - self.unseen_since > self.p.max_red_s:
+                self.holding = False  # stopped where the camera cannot see the lamp: do not wait forever
+                self.emit("light_lost", position=[round(light.x, 2), round(light.y, 2)], waited_s=self.p.max_red_s)
+            else:
+                return self.approach(to_line - self.p.stop_gap, speed, "red light", light, distance=round(d, 2))
+        elif self.state.state == RED and self.through is not light and to_line > 0.0:
+            stopping = abs(speed) * self.p.latency + speed * speed / (2.0 * self.p.max_decel)
+            if stopping > to_line - 0.05:
+                self.through = light  # turned red too late to stop before the line: go on through
+                self.emit("light_too_late", position=[round(light.x, 2), round(light.y, 2)],
+                          distance=round(to_line, 2), speed=round(speed, 2))
+            else:
+                self.holding = True
+                return self.approach(to_line - self.p.stop_gap, speed, "red light", light, distance=round(d, 2))
+        status = self.release(f"{where} {self.state.state}, {to_line:.1f} m to its line")
+        if 0.0 < to_line < self.p.pass_zone:
+            self.arbiter.limit(self.limit_source, self.p.pass_speed, Priority.TRAFFIC, f"passing {where}")
+        return status
+
+
+@register
+class StopForSign(_TrafficStop):
+    """Come to a full stop ``stop_at`` metres before a stop sign's line, hold ``hold_s``, go on.
+
+    Each new frame, while the traffic map has a sign ahead within ``reach`` (or always, when it
+    maps none), is searched for stop signs (skills.stopsign.detect_stop_signs); the best one's
+    base is put on the ground through the course homography (sign_ground_point) and into the map
+    frame with the pose, and matched to the mapped sign within ``match_m`` (whose yaw gives the
+    line's direction). The distance to the line is measured from that position, so the car stops
+    where the camera says the sign is, also once the sign has left the frame up close. It slows
+    with a speed limit sqrt(2 ``decel`` room), stands still ``hold_s`` clock seconds (speed under
+    0.05 m/s), then ignores that sign until it is behind the car.
+
+    Reads ``/sensors/image`` and ``/sensors/image_received``, ``/sensors/pose`` and
+    ``/sensors/pose_received``, ``/sensors/odom``; writes ``/traffic/sign``: ``{"x", "y",
+    "distance", "held_s"}`` of the sign ahead, or None. Emits ``stopped_for`` (what: stop sign,
+    position, distance) once per sign and ``sign_done`` when the hold is over.
+    """
+
+    PARAMS = {
+        **_TrafficStop.COMMON_PARAMS,
+        "stop_at": Param(float, 0.75, "m from the car's origin to the sign's line when stopped (course: "
+                         "0.5-1)", minimum=0.1),
+        "window": Param(float, 0.2, "m either side of stop_at where a stop counts as at the sign", minimum=0.02),
+        "hold_s": Param(float, 3.0, "s to stand still at the sign", minimum=0.0),
+        "match_m": Param(float, 1.5, "m between a seen and a mapped sign that are the same", minimum=0.1),
+    }
+    KEYS = {**_TrafficStop.KEYS, "sign": Key("/traffic/sign", Access.WRITE, "the sign ahead, or None")}
+
+    def setup(self, **kwargs) -> None:
+        super().setup(**kwargs)
+        self.homography = Homography.course()
+        self.sign = None  # MappedLight: the sign as measured (map frame), with the mapped yaw
+        self.still_since = None
+        self.done = []  # signs held at, ignored until behind the car
+        self.write("sign", None)
+
+    def _mapped_ahead(self, pose) -> bool:
+        if not self.signs:
+            return True
+        return light_ahead((pose.x, pose.y, pose.yaw), 0.0, self.signs, self.fov, self.p.reach) is not None
+
+    def _match(self, x: float, y: float) -> MappedLight | None:
+        near = [s for s in self.signs if math.hypot(s.x - x, s.y - y) <= self.p.match_m]
+        return min(near, key=lambda s: math.hypot(s.x - x, s.y - y)) if near else None
+
+    def _measure(self, frame, pose) -> None:
+        """Update ``self.sign`` from the best sign in the frame, unless it is one already held at."""
+        for det in detect_stop_signs(frame.pixels):
+            ground = sign_ground_point(det.box, self.homography)
+            if ground is None:
+                continue
+            c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+            x, y = pose.x + c * ground[0] - s * ground[1], pose.y + s * ground[0] + c * ground[1]
+            if any(math.hypot(x - d.x, y - d.y) <= self.p.match_m for d in self.done):
+                continue
+            mapped = self._match(x, y)
+            if self.signs and mapped is None:
+                continue  # a red octagon where the map has no sign
+            yaw = mapped.yaw if mapped is not None else None
+            if self.sign is not None and math.hypot(self.sign.x - x, self.sign.y - y) <= self.p.match_m:
+                x, y = 0.5 * (self.sign.x + x), 0.5 * (self.sign.y + y)  # smooth the measurement
+            self.sign = MappedLight(x, y, yaw)
+            return
+
+    def update(self) -> Status:
+        pose, speed = self.fresh()
+        if pose is None:
+            return self.release("no fresh pose")
+        self.done = [d for d in self.done if line_distance(pose, d) > -1.0]  # forget signs behind the car
+        frame = self.new_frame()
+        if frame is not None and self.still_since is None and self._mapped_ahead(pose):
+            self._measure(frame, pose)
+        if self.sign is None:
+            self.write("sign", None)
+            return self.release("no stop sign ahead")
+        d = line_distance(pose, self.sign)
+        if d < 0.0:  # past the line without holding (seen too late, or pushed on)
+            self.sign, self.still_since = None, None
+            self.write("sign", None)
+            return self.release(f"passed the sign at {d:.2f} m")
+        held = 0.0
+        close = d <= self.p.stop_at + self.p.window
+        if close and abs(speed) <= 0.05:
+            self.still_since = self.now() if self.still_since is None else self.still_since
+            held = self.now() - self.still_since
+        elif self.still_since is not None and abs(speed) > 0.05:
+            self.still_since = None  # pushed on before the hold was over: start it again
+        self.write("sign", {"x": round(self.sign.x, 3), "y": round(self.sign.y, 3), "distance": round(d, 3),
+                            "held_s": round(held, 2)})
+        if held >= self.p.hold_s:
+            self.emit("sign_done", position=[round(self.sign.x, 2), round(self.sign.y, 2)], held_s=round(held, 2),
+                      distance=round(d, 2))
+            self.done.append(self.sign)
+            self.sign, self.still_since = None, None
+            self.write("sign", None)
+            return self.release("stop sign done")
+        room = d - self.p.stop_at if not close or abs(speed) > 0.05 else 0.0
+        return self.approach(room, speed, "stop sign", self.sign, creep=self.p.window, distance=round(d, 2))
