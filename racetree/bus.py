@@ -194,6 +194,7 @@ class Events:
         self._clock = clock
         self._lock = threading.Lock()
         self.recent: list[dict] = []
+        self.latest: dict[tuple[str, str | None], dict] = {}  # (type, source) -> its last event
         self._keep = keep
 
     def emit(self, kind: str, **fields: Any) -> dict:
@@ -201,6 +202,7 @@ class Events:
         with self._lock:
             self.recent.append(event)
             del self.recent[:-self._keep]
+            self.latest[(kind, fields.get("source"))] = event
         if self._publish is not None:
             self._publish(event)
         return event

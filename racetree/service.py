@@ -20,6 +20,7 @@ from typing import Any
 import py_trees
 from py_trees.common import Access, Status
 
+from behaviors.proposals import Priority
 from bridges.types import Drive
 from racetree import goals as goal_msgs
 from racetree.arbiter import Arbiter, Decision
@@ -198,6 +199,16 @@ class Service:
         return (self.state, root.status.value, tip.name if tip else None, self.goals_version,
                 self._mission_state(), self.decision.source, self.decision.reason)
 
+    def _stopped_for(self, d: Decision) -> dict | None:
+        """Why the car is held, while a traffic or safety stop wins: what (a red light, a stop sign,
+        a pedestrian, an obstacle), where (from the leaf's ``stopped_for`` event) and who said so."""
+        if d.speed != 0.0 or d.priority < Priority.TRAFFIC:
+            return None
+        event = self.events.latest.get(("stopped_for", d.source))
+        if event is None:
+            return {"what": d.reason, "source": d.source}
+        return {k: v for k, v in event.items() if k not in ("wall", "type")}
+
     def status(self) -> dict:
         tip = self.tree.tip()
         d = self.decision
@@ -217,6 +228,7 @@ class Service:
             "goals_rejected": self.goals_rejected,
             "drive": {"speed": round(d.speed, 4), "steering_angle": round(d.steering_angle, 4),
                       "priority": d.priority, "source": d.source, "reason": d.reason},
+            "stopped_for": self._stopped_for(d),
             "ticks": self.runner.stats.summary(),
             "faults": self.faults,
             "sensors": self.inbox.summary(),

@@ -19,7 +19,7 @@ from sim.camera import Billboard, Camera, CameraParams
 from sim.car import Car, CarParams, WheelOdometry
 from sim.lidar import Lidar, LidarParams
 from sim.scoring import Scorer
-from sim.world import World
+from sim.world import World, vary_traffic
 from skills.raycast import RayCaster
 
 
@@ -60,8 +60,8 @@ class Sample:
 
 class Simulation:
     def __init__(self, world: World, config: SimConfig | None = None, camera: Camera | None = None):
-        self.world = world
         self.cfg = config or SimConfig()
+        world = self.world = vary_traffic(world, self.cfg.seed)  # lights and pedestrians vary with the seed
         self.rng = np.random.default_rng(self.cfg.seed)
         sx, sy, syaw = world.start
         self.car = Car(self.cfg.car, sx, sy, syaw, world.map)

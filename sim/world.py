@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -20,7 +20,7 @@ import yaml
 
 from skills.maps import MapError, OccupancyMap, load_centerline, load_map
 
-KNOWN_WORLDS = ("track", "city")
+KNOWN_WORLDS = ("track", "city", "basement")  # basement needs ../shared/data (sim/worldgen.py)
 MAPS_DIR = Path(__file__).resolve().parents[1] / "maps"
 
 
@@ -141,10 +141,26 @@ class World:
         return self.path.parent.name if self.path.name == "world.yaml" else self.path.stem
 
 
+def vary_traffic(world: World, seed: int) -> World:
+    """The world with each light's and pedestrian's phase shifted by a seeded random offset.
+
+    So the seeds of a campaign meet the lights and pedestrians at different points of their cycles
+    instead of replaying one timetable. Seed 0 is the world as written (the demo, the tests that
+    depend on a known timetable). Its own generator, so the run's other random draws are unchanged.
+    """
+    if seed == 0:
+        return world
+    rng = np.random.default_rng([seed, 0x7AFF1C])
+    lights = [replace(lt, phase_s=round(lt.phase_s + float(rng.uniform(0.0, lt.red_s + lt.green_s)), 3))
+              for lt in world.traffic_lights]
+    peds = [replace(p, phase_s=round(p.phase_s + float(rng.uniform(0.0, p.period_s)), 3)) for p in world.pedestrians]
+    return replace(world, traffic_lights=lights, pedestrians=peds)
+
+
 # --- loading ------------------------------------------------------------------------------------
 
 def resolve_world(spec: str | Path) -> Path:
-    """``track``/``city`` name a shipped world; anything else is a path to a world YAML."""
+    """``track``/``city``/``basement`` name a shipped world; anything else is a path to a world YAML."""
     if str(spec) in KNOWN_WORLDS:
         return MAPS_DIR / str(spec) / "world.yaml"
     return Path(spec)

@@ -55,6 +55,27 @@ def test_shipped_worlds_match_the_generator(tmp_path):
         shipped = resolve_world(name).parent
         for f in (tmp_path / name).iterdir():
             assert (shipped / f.name).read_bytes() == f.read_bytes(), f"maps/{name}/{f.name} is stale"
+    if worldgen.make_basement(tmp_path / "b") is None:
+        return  # no course data here (../shared): nothing generated, the shipped file just names it
+    # the basement names the course data by path relative to itself: same world, other paths
+    ours, shipped = load_world(tmp_path / "basement" / "world.yaml"), load_world(resolve_world("basement"))
+    assert (ours.map_file, ours.lane_file) == (shipped.map_file, shipped.lane_file)
+    assert (ours.traffic_lights, ours.stop_signs, ours.goals, ours.start) == (
+        shipped.traffic_lights, shipped.stop_signs, shipped.goals, shipped.start), "maps/basement is stale"
+
+
+def test_the_basement_world_names_the_course_data_and_is_drivable(shared_data, tmp_path):
+    world = load_world(resolve_world("basement"))
+    base = shared_data / "stata_basement"
+    assert world.map_file == (base / "stata_basement.yaml").resolve()  # by path: not copied into maps/
+    assert not list(resolve_world("basement").parent.glob("*.png"))
+    measured = json.loads((base / "stop_lights.json").read_text())["traffic_lights"]
+    assert [(lt.x, lt.y) for lt in world.traffic_lights] == [(m["x"], m["y"]) for m in measured]
+    assert len(world.stop_signs) == 1 and len(world.pedestrians) == 1 and len(world.crosswalks) == 1
+    for x, y in [*world.goals, world.start[:2], *world.pedestrians[0].path]:
+        assert world.map.is_free_world(x, y), (x, y)
+    assert worldgen.make_basement(tmp_path / "none", data=tmp_path / "absent") is None  # skipped cleanly
+    assert not (tmp_path / "none").exists()
 
 
 def test_user_map_server_map(tmp_path):
@@ -172,3 +193,15 @@ def test_camera_walls_follow_a_rotated_map(tmp_path):
         is_wall = tuple(cam.texture[int(round(v)), int(round(u))]) == WALL_BGR
         disagree += is_wall != bool(occupied[r, c])
     assert disagree <= 8  # only cells on a wall's edge may go either way
+
+
+def test_lights_and_pedestrians_vary_with_the_seed_and_seed_0_is_the_file():
+    from sim.world import vary_traffic
+
+    world = load_world(resolve_world("city"))
+    assert vary_traffic(world, 0) is world
+    a, b, again = vary_traffic(world, 1), vary_traffic(world, 2), vary_traffic(world, 1)
+    phases = lambda w: ([lt.phase_s for lt in w.traffic_lights], [p.phase_s for p in w.pedestrians])  # noqa: E731
+    assert phases(a) == phases(again)  # a function of the seed
+    assert phases(a) != phases(b) and phases(a) != phases(world)
+    assert [lt.red_s for lt in a.traffic_lights] == [lt.red_s for lt in world.traffic_lights]  # only the phase moves
