@@ -90,6 +90,8 @@ class _TrafficStop(RaceBehaviour):
         "fov_deg": Param(float, FOV_DEG, "camera's horizontal field of view, degrees", minimum=10.0, maximum=180.0),
         "decel": Param(float, 1.5, "m/s^2 of the smooth braking towards the stop", minimum=0.1, maximum=6.0),
         "max_age": Param(float, 0.5, "s after which the pose or a frame is stale", minimum=0.0),
+        "every_frame": Param(bool, False, "run the detector on every frame, not only where the map gate "
+                             "opens (what it costs: bench/sim.py)"),
     }
     KEYS = {
         "image": Key("/sensors/image", doc="bridges.types.Image"),
@@ -211,12 +213,13 @@ class StopForLight(_TrafficStop):
         if light is not self.light:
             self.light, self.holding, self.through = light, False, None
             self.state.reset()
-        if light is None:
+        frame = self.new_frame() if light is not None or self.p.every_frame else None
+        reading = read_light(frame.pixels).state if frame is not None else None
+        if light is None:  # (with every_frame the frame was read, and its verdict counts for nothing)
             self.write("light", None)
             return self.release("no light ahead")
-        frame = self.new_frame()
-        if frame is not None:
-            self.state.update(read_light(frame.pixels).state)
+        if reading is not None:
+            self.state.update(reading)
             self.unseen_since = None if self.state.state != NONE else (self.unseen_since or self.now())
         d = line_distance(pose, light)
         to_line = d - self.p.front
@@ -319,7 +322,7 @@ class StopForSign(_TrafficStop):
             return self.release("no fresh pose")
         self.done = [d for d in self.done if line_distance(pose, d) > -1.0]  # forget signs behind the car
         frame = self.new_frame()
-        if frame is not None and self.still_since is None and self._mapped_ahead(pose):
+        if frame is not None and self.still_since is None and (self.p.every_frame or self._mapped_ahead(pose)):
             self._measure(frame, pose)
         if self.sign is None:
             self.write("sign", None)

@@ -70,7 +70,7 @@ def engine_rtf(world: World, seconds: float) -> dict:
     pp = PurePursuit(lookahead=1.0)
     path = driving_line(world)
     sim.start()
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     t = 0.0
     while t < seconds - 1e-9:
         s = sim.car.state
@@ -78,7 +78,8 @@ def engine_rtf(world: World, seconds: float) -> dict:
         t = round(t + 0.02, 9)
         sim.advance(t)
     wall = time.perf_counter() - t0
-    out = {"rtf": seconds / wall, "wall_s": wall, "infractions": sim.scorer.counts()}
+    out = {"rtf": seconds / wall, "wall_s": wall, "infractions": sim.scorer.counts(),
+           "sim_cpu_ms_per_sim_s": 1000 * (time.process_time() - cpu0) / seconds}
     out.update({f"{k}_ms_per_sim_s": 1000 * v / seconds for k, v in parts.items()})
     return out
 
@@ -158,21 +159,22 @@ def _proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def breakdown_rtf(seconds: float, camera: bool = True) -> dict:
+def breakdown_rtf(seconds: float, camera: bool = True, tree: Path | None = None) -> dict:
     """The city mission with the real service, the node in this process: where the wall time of a
     tick goes (the simulator stepping and rendering ahead, waiting for the drive, the puts) and how
     much CPU each process spends per simulated second (on two cores the sum bounds the factor)."""
     import zenoh
 
-    from sim.cli import _stop, _wait_alive, mission_goals
+    from sim.cli import _stop, _wait_alive, mission_goals, world_arguments
     from sim.node import SimNode, free_port, router_config
 
     world = load_world(resolve_world("city"))
+    tree = tree or ROOT / "trees" / "city_driving.yaml"
     goals = mission_goals(world, list(world.goals), SimConfig.goal_tolerance)
     port = free_port()
     session = zenoh.open(router_config(port))
-    proc = subprocess.Popen([sys.executable, "-m", "racetree", "run", str(ROOT / "trees" / "city_driving.yaml"),
-                             "--profile", "sim", "--connect", f"tcp/127.0.0.1:{port}"], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "racetree", "run", str(tree), "--profile", "sim",
+                             "--connect", f"tcp/127.0.0.1:{port}", *world_arguments(world, tree)], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     node = None
     try:
@@ -224,6 +226,55 @@ def service_rtf(world: str, seconds: float) -> dict | None:
     report.unlink()
     data["process_wall_s"] = wall
     return data
+
+
+def traffic_trees(directory: Path) -> dict[str, Path]:
+    """The default city tree, the same without its Traffic branch, and with the camera leaves
+    reading every frame (not only where the map gate opens)."""
+    import yaml
+
+    src = ROOT / "trees" / "city_driving.yaml"
+    doc = yaml.safe_load(src.read_text())
+    bare = json.loads(json.dumps(doc))
+    bare["root"]["children"] = [c for c in bare["root"]["children"] if c.get("name") != "Traffic"]
+    every = json.loads(json.dumps(doc))
+    for branch in every["root"]["children"]:
+        for leaf in branch.get("children", []) if branch.get("name") == "Traffic" else []:
+            if leaf["type"] in ("StopForLight", "StopForSign"):
+                leaf["every_frame"] = True
+    out = {"default": src}
+    for name, d in (("no traffic branch", bare), ("traffic, every frame", every)):
+        path = directory / f"{name.replace(' ', '_').replace(',', '')}.yaml"
+        path.write_text(yaml.safe_dump(d, sort_keys=False))
+        out[name] = path
+    return out
+
+
+def traffic_pairs(seconds: float, rounds: int) -> None:
+    """The city run with and without the traffic leaves, alternating, beside the engine alone."""
+    import tempfile
+
+    city = load_world(resolve_world("city"))
+    rows: dict[str, list[dict]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        trees = traffic_trees(Path(tmp))
+        for _ in range(rounds):
+            rows.setdefault("engine alone", []).append(engine_rtf(city, seconds))
+            for name, tree in trees.items():
+                rows.setdefault(name, []).append(breakdown_rtf(seconds, tree=tree))
+    load = os.getloadavg()
+    print(f"\n## The traffic leaves' cost: {rounds} alternating rounds, city world, {seconds:g} s simulated; "
+          f"load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f} on {os.cpu_count()} cores")
+    print("| run | real-time factor (median) | x vs no traffic | simulator CPU ms / sim s | service CPU ms / sim s |"
+          " missed ticks |")
+    print("|---|---:|---:|---:|---:|---:|")
+    base = statistics.median(r["rtf"] for r in rows["no traffic branch"])
+    for name, rs in rows.items():
+        rtf = statistics.median(r["rtf"] for r in rs)
+        sim_cpu = statistics.median(r["sim_cpu_ms_per_sim_s"] for r in rs)
+        svc = statistics.median(r.get("service_cpu_ms_per_sim_s", 0.0) for r in rs)
+        missed = sum(r.get("missed_ticks", 0) for r in rs)
+        print(f"| {name} | x{rtf:.2f} | {rtf / base:.2f} | {sim_cpu:.0f} | {svc:.0f} | {missed} |")
 
 
 # --- 2: LiDAR throughput ----------------------------------------------------------------------------
@@ -284,6 +335,9 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--skip-service", action="store_true")
+    ap.add_argument("--traffic-pairs", type=int, metavar="N",
+                    help="only the traffic leaves' cost: N alternating rounds of the engine alone and the city "
+                         "service with, without and with every-frame traffic leaves")
     ap.add_argument("--responder", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--world", default="city", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -293,6 +347,9 @@ def main() -> int:
     import cv2
 
     cv2.setNumThreads(1)  # as the simulator's process runs (sim/cli.py)
+    if args.traffic_pairs:
+        traffic_pairs(args.seconds, args.traffic_pairs)
+        return 0
     print(f"cv2 threads {cv2.getNumThreads()}, {args.seconds:g} simulated seconds per run")
     city = load_world(resolve_world("city"))
     print("\n## LiDAR (1081 beams, 10 m max range)")
