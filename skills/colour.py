@@ -18,19 +18,21 @@ MIN_SIDE = 16
 
 @dataclass(frozen=True)
 class Box:
-    """A pixel rectangle, ``x1``/``y1`` exclusive (so ``width = x1 - x0``)."""
+    """A rectangle in pixel coordinates where pixel (i, j) spans [i, i + 1) x [j, j + 1): for whole
+    pixels ``x1``/``y1`` are exclusive (``width = x1 - x0``). Edges found to a fraction of a pixel
+    (a sign's top and bottom) are floats."""
 
-    x0: int
-    y0: int
-    x1: int
-    y1: int
+    x0: float
+    y0: float
+    x1: float
+    y1: float
 
     @property
-    def width(self) -> int:
+    def width(self) -> float:
         return self.x1 - self.x0
 
     @property
-    def height(self) -> int:
+    def height(self) -> float:
         return self.y1 - self.y0
 
     @property

@@ -44,6 +44,9 @@ ORIGINAL_BASE_FACTOR = 1.5
 _SIM_RED_HALF = 0.9 * 0.15 * math.sin(math.radians(67.5))
 #: Base below the box bottom, in box sizes, for a classical box on the simulator's sign (~1.30).
 SIM_BASE_FACTOR = (0.45 - _SIM_RED_HALF) / (2 * _SIM_RED_HALF)
+#: OpenCV's anti-aliased polygons come out this much larger than drawn at every edge, and the
+#: classical box measures the drawn red (measured on clean renders at 1-6 m: 0.5-1.0 px).
+SIM_EDGE_PX = 0.7
 
 
 @dataclass(frozen=True)
@@ -65,14 +68,17 @@ class SignParams:
     v_min: int = 60
     min_px: int = 7  # smallest box side, px (the simulator's sign is 11 px high at 6 m)
     aspect: tuple[float, float] = (0.7, 1.45)  # width / height, for a box clear of the frame edge
-    fill: tuple[float, float] = (0.68, 0.95)  # contour area / box area; an octagon fills 0.83
-    solidity_min: float = 0.88  # contour area / convex hull area
+    fill: tuple[float, float] = (0.6, 0.95)  # hull area / box area; an octagon fills 0.83
+    solidity_min: float = 0.88  # red or white pixels over the convex hull
     corners_px: int = 28  # from this size on, the polygon must show 7-9 corners ...
     legend_px: int = 30  # ... and white must be inside (the legend)
     legend_min: float = 0.04  # fraction of the box that is white, inside the contour
     white_s: int = 80  # white: low saturation ...
     white_v: int = 140  # ... and bright
-    border_min: float = 0.45  # fraction of a thin ring around the red that is light, not dark
+    ring: float = 0.03  # border ring width, as a fraction of the sign's size (>= 1 px)
+    border_rel: float = 0.6  # a border pixel is light: its value is this fraction of the red's
+    border_min: float = 0.5  # fraction of the ring around the red that is light
+    clipped_frac: float = 0.2  # a sign cut by the top edge is at least this wide (of the height)
     min_score: float = 0.5
 
 
@@ -93,75 +99,117 @@ def detect_stop_signs(image_bgr: np.ndarray, model: YoloOnnx | None = None,
         x, y, w, h = cv2.boundingRect(c)
         if min(w, h) < p.min_px and max(w, h) < 2 * p.min_px:
             continue
-        score = _judge_sign(c, (x, y, w, h), hsv, p)
+        score = _judge_sign(c, (x, y, w, h), hsv, red, p)
         if score is not None:
-            out.append(Detection(Box(x, y, x + w, y + h), score, "classical"))
+            top, bottom = _rows_subpixel(img, red, x, y, w, h)
+            out.append(Detection(Box(x, top, x + w, bottom), score, "classical"))
+    # A piece of red between the letters of a near sign is a sign-like blob of its own.
+    out = [d for d in out if not any(o is not d and _inside(d.box, o.box) for o in out)]
     out.sort(key=lambda d: -d.score)
     return out
 
 
-def _judge_sign(contour: np.ndarray, rect, hsv: np.ndarray, p: SignParams) -> float | None:
+def _inside(a: Box, b: Box) -> bool:
+    return a.x0 >= b.x0 and a.x1 <= b.x1 and a.y0 >= b.y0 and a.y1 <= b.y1 and (a.width * a.height < b.width * b.height)
+
+
+def _rows_subpixel(img: np.ndarray, red: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[float, float]:
+    """The sign's top and bottom edges to a fraction of a pixel (pixel row i spans i to i + 1).
+
+    The ground distance hangs on the bottom edge and the height: at 5 m one pixel is 8 % of it,
+    and a mask's box is off by one where anti-aliasing and blur soften the edge. Across the
+    middle columns each pixel's redness (R - max(G, B), linear in how much of the pixel the red
+    covers) over the sign's full redness is the covered fraction; summed down a strip that
+    starts inside the red (below the legend) and ends outside, it is the edge's distance from
+    the strip's start. A top edge cut by the frame stays where the box says."""
+    rows, cols = red.shape
+    c0, c1 = x + int(0.35 * w), max(x + int(0.65 * w), x + int(0.35 * w) + 1)
+    k = max(2, int(0.2 * h))
+    y_lo, y_hi = max(y - 2, 0), min(y + h + 2, rows)
+    win = img[y_lo:y_hi, c0:c1].astype(np.int16)
+    redness = win[..., 2] - np.maximum(win[..., 0], win[..., 1])
+    inside = red[y_lo:y_hi, c0:c1] > 0
+    if not inside.any():
+        return float(y), float(y + h)
+    full = float(np.median(redness[inside]))
+    if full <= 0:
+        return float(y), float(y + h)
+    cover = np.clip(redness / full, 0.0, 1.0)
+    bottom_start = y + h - k
+    bottom = bottom_start + float(cover[bottom_start - y_lo:].sum(axis=0).mean())
+    top = float(y)
+    if y >= 2:
+        top_end = y + k
+        top = top_end - float(cover[:top_end - y_lo].sum(axis=0).mean())
+    return top, bottom
+
+
+def _judge_sign(contour: np.ndarray, rect, hsv: np.ndarray, red: np.ndarray, p: SignParams) -> float | None:
+    """The sign score of one red contour, None when a test fails."""
     x, y, w, h = rect
     rows, cols = hsv.shape[:2]
-    clipped = x == 0 or y == 0 or x + w == cols or y + h == rows
+    if x == 0 or x + w == cols or y + h == rows:
+        return None  # cut by the side or bottom edge: too little of it to judge
+    # A sign near enough to be cut by the top edge is big and shows its legend.
+    clipped = y == 0
+    if clipped and w < p.clipped_frac * rows:
+        return None
     if not clipped and not (p.aspect[0] <= w / h <= p.aspect[1]):
         return None
-    area = cv2.contourArea(contour)
-    fill = area / float(w * h)
-    if not clipped and not (p.fill[0] <= fill <= p.fill[1]):
-        return None
     hull = cv2.convexHull(contour)
-    hull_area = cv2.contourArea(hull)
-    if hull_area <= 0 or area / hull_area < p.solidity_min:
+    if not clipped and not p.fill[0] <= cv2.contourArea(hull) / float(w * h) <= p.fill[1]:
         return None
     size = max(w, h)
     if size >= p.corners_px and not clipped:
         corners = len(cv2.approxPolyDP(hull, 0.04 * cv2.arcLength(hull, True), True))
         if not 7 <= corners <= 9:
             return None
-    s, v = hsv[y:y + h, x:x + w, 1], hsv[y:y + h, x:x + w, 2]
-    white = (s < p.white_s) & (v >= p.white_v)
-    if size >= p.legend_px:
-        inside = np.zeros((h, w), dtype=np.uint8)
-        cv2.drawContours(inside, [contour - np.array([x, y])], -1, 1, -1)
-        legend = np.count_nonzero(white & (inside > 0)) / float(w * h)
-        if legend < p.legend_min:
-            return None
-    border = _border_light(hsv, x, y, w, h, p)
-    if border is None or border < p.border_min:
+    # The sign's pixels in a window around it, with a ring's width to spare.
+    k = max(1, int(round(p.ring * size)))
+    X0, Y0, X1, Y1 = max(x - k, 0), max(y - k, 0), min(x + w + k, cols), min(y + h + k, rows)
+    win = hsv[Y0:Y1, X0:X1]
+    white = (win[..., 1] < p.white_s) & (win[..., 2] >= p.white_v)
+    inside = np.zeros(win.shape[:2], dtype=np.uint8)
+    cv2.drawContours(inside, [hull - np.array([X0, Y0])], -1, 1, -1)
+    n_in = np.count_nonzero(inside)
+    if n_in == 0:
         return None
-    score = min(1.0, border) * min(1.0, area / hull_area)
+    # Solid: red or white (the legend, letters cut by the frame edge) all over the hull.
+    inside_b = inside > 0
+    sign_px = inside_b & ((red[Y0:Y1, X0:X1] > 0) | white)
+    solidity = np.count_nonzero(sign_px) / n_in
+    if solidity < p.solidity_min:
+        return None
+    if (size >= p.legend_px or clipped) and np.count_nonzero(white & inside_b) / n_in < p.legend_min:
+        return None
+    # The border: light all round, as a sign's white rim is and a lamp's black housing is not.
+    ring = cv2.dilate(inside, np.ones((2 * k + 1, 2 * k + 1), np.uint8)) > inside
+    n_ring = np.count_nonzero(ring)
+    if n_ring == 0:
+        return None
+    red_in = inside_b & (red[Y0:Y1, X0:X1] > 0)
+    red_v = float(np.median(win[..., 2][red_in])) if red_in.any() else 255.0
+    border = np.count_nonzero(ring & (win[..., 2] >= p.border_rel * red_v)) / n_ring
+    if border < p.border_min:
+        return None
+    score = border * solidity
     return score if score >= p.min_score else None
 
 
-def _border_light(hsv: np.ndarray, x: int, y: int, w: int, h: int, p: SignParams) -> float | None:
-    """Fraction of a thin ring just outside the box that is light (white or pale), None when the
-    ring is off the frame. A stop sign's white border makes it so; a lamp's black housing not."""
-    rows, cols = hsv.shape[:2]
-    k = max(1, int(round(0.06 * max(w, h))))
-    X0, Y0, X1, Y1 = max(x - k, 0), max(y - k, 0), min(x + w + k, cols), min(y + h + k, rows)
-    outer = hsv[Y0:Y1, X0:X1]
-    light = outer[..., 2] >= p.white_v
-    inner = light[y - Y0:y - Y0 + h, x - X0:x - X0 + w]
-    n = outer.shape[0] * outer.shape[1] - h * w
-    if n <= 0:
-        return None
-    return (np.count_nonzero(light) - np.count_nonzero(inner)) / float(n)
-
-
-def sign_ground_point(box: Box, homography: Homography,
-                      base_factor: float = SIM_BASE_FACTOR) -> tuple[float, float] | None:
+def sign_ground_point(box: Box, homography: Homography, base_factor: float = SIM_BASE_FACTOR,
+                      edge_px: float = SIM_EDGE_PX) -> tuple[float, float] | None:
     """Where the sign of ``box`` stands on the ground: (x forward, y left) in metres in the frame
     the homography maps to (the car's), or None when that base pixel is at or above the horizon.
 
-    The base pixel is below the box's bottom centre by ``base_factor`` times the box size. The
-    size is the box height, or its width when that is larger: a sign cut by the top edge of the
-    frame keeps its width. Use :data:`ORIGINAL_BASE_FACTOR` (1.5) for the original team's rule
+    The base pixel is below the box's bottom centre by ``base_factor`` times the box height, or
+    times its width when the box touches the frame's top edge (a near sign is cut there and keeps
+    its width). ``edge_px`` is how far the box overstates the sign at each edge (the simulator's
+    anti-aliased sign: :data:`SIM_EDGE_PX`; a tight box: 0). Use :data:`ORIGINAL_BASE_FACTOR` (1.5) for the original team's rule
     and :data:`SIM_BASE_FACTOR` for the classical box on the simulator's sign.
     """
-    size = max(box.height, box.width)
-    u = (box.x0 + box.x1) / 2.0
-    v = box.y1 + base_factor * size
+    size = (box.width if box.y0 <= 0 else box.height) - 2 * edge_px
+    u = (box.x0 + box.x1) / 2.0 - 0.5  # the homography's pixel (i, j) is the pixel's centre
+    v = box.y1 - edge_px + base_factor * size - 0.5
     xy = homography.to_ground(np.array([[u, v]]))[0]
     if not np.all(np.isfinite(xy)):
         return None
