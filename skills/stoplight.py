@@ -45,7 +45,7 @@ class LightParams:
     red_hue: tuple[int, int] = (165, 10)  # OpenCV hue (0-179); lo > hi wraps through 0
     green_hue: tuple[int, int] = (40, 95)
     s_min: int = 90  # a lamp's coloured rim is saturated ...
-    v_min: int = 100  # ... and not dark
+    v_min: int = 120  # ... and not dark (the glow a lamp throws on its housing is dimmer)
     min_px: int = 3  # lamp diameter range, pixels (a 9 cm lamp is 3 px at 8 m on the course camera)
     max_px_frac: float = 0.16  # ... up to this fraction of the image height
     aspect: tuple[float, float] = (0.55, 1.8)  # box width / height
@@ -53,9 +53,9 @@ class LightParams:
     core_v: int = 200  # a white-hot centre pixel counts as lamp
     lit_v: int = 200  # the 90th percentile of the coloured pixels' value reaches this ...
     brightest: float = 0.92  # ... and this fraction of the brightest pixel around the lamp
-    ring: float = 0.3  # housing ring width, as a fraction of the lamp's size (>= 1 px)
-    dark_v: int = 95  # housing pixels are darker than this
-    housing_min: float = 0.6  # fraction of the ring that must be dark
+    ring: float = 0.25  # housing ring width, as a fraction of the lamp's size (>= 1 px)
+    dark_v: int = 120  # housing pixels are darker than this
+    housing_min: float = 0.55  # fraction of the ring that must be dark
     min_score: float = 0.45
 
 
