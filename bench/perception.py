@@ -100,7 +100,7 @@ def real_photos() -> list[tuple[str, str, str, str]]:
 
 
 def _box(b) -> str:
-    return f"({b.x0},{b.y0})-({b.x1},{b.y1})"
+    return f"({b.x0:.0f},{b.y0:.0f})-({b.x1:.0f},{b.y1:.0f})"
 
 
 def timing(rounds: int, seed: int) -> dict[str, list[float]]:
