@@ -52,10 +52,12 @@ class LightParams:
     fill_min: float = 0.55  # lamp pixels (coloured or white-hot) over the box; a disc fills 0.79
     core_v: int = 200  # a white-hot centre pixel counts as lamp
     lit_v: int = 200  # the 90th percentile of the coloured pixels' value reaches this ...
-    brightest: float = 0.92  # ... and this fraction of the brightest pixel around the lamp
+    brightest: float = 0.88  # ... and this fraction of the brightest pixel around the lamp
     ring: float = 0.25  # housing ring width, as a fraction of the lamp's size (>= 1 px)
     dark_v: int = 120  # housing pixels are darker than this
     housing_min: float = 0.55  # fraction of the ring that must be dark
+    rim_rel: float = 0.6  # a rim pixel is light at this fraction of the lamp's brightness ...
+    rim_max: float = 0.65  # ... and a blob with more of its rim light is paint (a sign), not a lamp
     min_score: float = 0.45
 
 
@@ -107,9 +109,25 @@ def _best_lamp(mask: np.ndarray, value: np.ndarray, max_px: int, p: LightParams)
             continue
         box = _lamp_square(value, x, y, w, h)
         found = _judge_lamp(mask, value, box, p)
-        if found is not None and (best is None or found > best[0]):
+        if found is not None and (best is None or found > best[0]) and not _light_rim(c, value, x, y, w, h, p):
             best = (found, box)
     return best
+
+
+def _light_rim(contour: np.ndarray, value: np.ndarray, x: int, y: int, w: int, h: int, p: LightParams) -> bool:
+    """Whether the pixels just outside the blob are mostly about as bright as it: a painted red
+    with a white rim (a stop sign's border, blurred into it), not a lamp, whose edge meets its
+    housing. Only a candidate that passed every other test gets here."""
+    rows, cols = value.shape
+    X0, Y0, X1, Y1 = max(x - 1, 0), max(y - 1, 0), min(x + w + 1, cols), min(y + h + 1, rows)
+    win = value[Y0:Y1, X0:X1]
+    blob = np.zeros(win.shape, dtype=np.uint8)
+    cv2.drawContours(blob, [contour - np.array([X0, Y0])], -1, 1, -1)
+    ring = cv2.dilate(blob, np.ones((3, 3), np.uint8)) > blob
+    if not ring.any():
+        return False
+    lit = float(np.percentile(win[blob > 0], 90))
+    return np.count_nonzero(win[ring] >= p.rim_rel * lit) > p.rim_max * np.count_nonzero(ring)
 
 
 def _lamp_square(value: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[int, int, int, int]:
