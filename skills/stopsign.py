@@ -65,15 +65,16 @@ class SignParams:
 
     red_hue: tuple[int, int] = (165, 10)  # OpenCV hue, wrapping through 0
     s_min: int = 80
-    v_min: int = 60
-    min_px: int = 7  # smallest box side, px (the simulator's sign is 11 px high at 6 m)
+    v_min: int = 100  # an unlit red lamp behind its lens is darker
+    min_px: int = 10  # smallest box side, px (the simulator's sign is 11 px high at 6 m; red
+    # patches on the track's walls and banners are smaller)
     aspect: tuple[float, float] = (0.7, 1.45)  # width / height, for a box clear of the frame edge
     fill: tuple[float, float] = (0.6, 0.95)  # hull area / box area; an octagon fills 0.83
     solidity_min: float = 0.88  # red or white pixels over the convex hull
     corners_px: int = 28  # from this size on, the polygon must show 7-9 corners ...
     legend_px: int = 30  # ... and white must be inside (the legend)
     legend_min: float = 0.04  # fraction of the box that is white, inside the contour
-    white_s: int = 80  # white: low saturation ...
+    white_s: int = 130  # white: low saturation (a blurred legend is pink) ...
     white_v: int = 140  # ... and bright
     ring: float = 0.03  # border ring width, as a fraction of the sign's size (>= 1 px)
     border_rel: float = 0.6  # a border pixel is light: its value is this fraction of the red's
@@ -97,7 +98,7 @@ def detect_stop_signs(image_bgr: np.ndarray, model: YoloOnnx | None = None,
     out = []
     for c in contours:
         x, y, w, h = cv2.boundingRect(c)
-        if min(w, h) < p.min_px and max(w, h) < 2 * p.min_px:
+        if min(w, h) < p.min_px and y > 0:  # (one cut by the top edge is judged by its width)
             continue
         score = _judge_sign(c, (x, y, w, h), hsv, red, p)
         if score is not None:

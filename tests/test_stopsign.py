@@ -42,8 +42,12 @@ def test_the_course_stop_sign_is_found_on_its_octagon():
 
 
 @needs_data
-def test_the_lit_lamp_is_not_a_stop_sign():
+def test_no_stop_sign_on_the_lit_lamp_nor_on_any_track_frame():
     assert detect_stop_signs(cv2.imread(str(DATA / "lights" / "light_on_car_frame.png"))) == []
+    frames = sorted((DATA / "track_frames" / "lane_3").glob("*.png"))
+    assert len(frames) == 68
+    seen = {f.name: detect_stop_signs(cv2.imread(str(f))) for f in frames}
+    assert {k: v for k, v in seen.items() if v} == {}
 
 
 def test_simulated_signs_half_to_6_m_found_and_placed(tmp_path):
