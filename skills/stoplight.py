@@ -53,6 +53,8 @@ class LightParams:
     core_v: int = 200  # a white-hot centre pixel counts as lamp
     lit_v: int = 200  # the 90th percentile of the coloured pixels' value reaches this ...
     brightest: float = 0.88  # ... and this fraction of the brightest pixel around the lamp
+    small_px: int = 6  # a lamp this small (a light 6 m off or more) is dimmed by the optics' blur ...
+    small_lit_v: int = 165  # ... so its coloured pixels need only reach this
     ring: float = 0.25  # housing ring width, as a fraction of the lamp's size (>= 1 px)
     dark_v: int = 120  # housing pixels are darker than this
     housing_min: float = 0.55  # fraction of the ring that must be dark
@@ -166,7 +168,8 @@ def _judge_lamp(mask: np.ndarray, value: np.ndarray, box: tuple[int, int, int, i
     outer = value[Y0:Y1, X0:X1]
     # A lamp is the brightest thing around it; a painted red (a stop sign, clothing) is darker
     # than the white beside it, however the exposure scales both.
-    if lit < p.lit_v or lit < p.brightest * float(outer.max()):
+    need = p.lit_v if size > p.small_px else p.small_lit_v
+    if lit < need or lit < p.brightest * float(outer.max()):
         return None
     n_ring = outer.size - v_box.size
     if n_ring < 0.5 * ((size + 2 * k) ** 2 - size * size):  # mostly off the frame: no housing to see
