@@ -122,8 +122,9 @@ class PlanPath(RaceBehaviour):
     The map is loaded, inflated and prepared for search in ``setup()``; a tick plans only when the
     goal, its leg or the goals version changed since the last route, and is otherwise a look-up.
 
-    Reads ``/sensors/pose`` (bridges.types.Odometry), ``/mission/goal``, ``/mission/leg`` and
-    ``/mission/goals_version``; writes ``/mission/path`` (N x 2 float array, metres, map frame;
+    Reads ``/sensors/pose`` (bridges.types.Odometry), ``/mission/goal``, ``/mission/leg``,
+    ``/mission/goals_version`` and ``/mission/replan`` (a change plans again from where the car
+    is: a recovery asks so after backing up); writes ``/mission/path`` (N x 2 float array, metres, map frame;
     None when planning failed) and, on failure, ``/mission/state``. FAILURE, with the planner's
     reason as feedback and a ``no_path`` event, when no route exists (retried every ``retry_s``)
     or there is no goal or no pose yet. Emits ``path_planned`` with the route's length.
@@ -147,6 +148,7 @@ class PlanPath(RaceBehaviour):
         "goal": Key("/mission/goal"),
         "leg": Key("/mission/leg"),
         "goals_version": Key("/mission/goals_version"),
+        "replan": Key("/mission/replan", doc="count of replan requests (behaviors.recovery.RequestReplan)"),
         "path": Key("/mission/path", Access.WRITE, "route to the goal, N x 2 array (m, map frame)"),
         "state": Key("/mission/state", Access.WRITE),
     }
@@ -204,7 +206,7 @@ class PlanPath(RaceBehaviour):
         if goal is None:
             self.feedback_message = "no goal"
             return Status.FAILURE
-        token = (self.read("goals_version", 0), self.read("leg", 0), tuple(goal))
+        token = (self.read("goals_version", 0), self.read("leg", 0), tuple(goal), self.read("replan", 0))
         if token == self.planned_for and self.read("path") is not None:
             self.feedback_message = f"route {self.length:.1f} m to {_fmt(goal)}"
             return Status.SUCCESS

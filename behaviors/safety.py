@@ -50,8 +50,9 @@ class ObstacleAhead(RaceBehaviour):
     so the mission keeps steering.
 
     Reads ``/sensors/scan``, ``/sensors/scan_received`` and ``/sensors/odom`` (speed); with
-    ``arc: path`` also ``/mission/path`` and ``/sensors/pose``. Writes ``/safety/obstacle``: the
-    nearest return's distance along the corridor (inf when clear), and the corridor's curvature.
+    ``arc: path`` also ``/mission/path`` and ``/sensors/pose``. Writes ``/safety/obstacle``:
+    (the nearest return's distance along the corridor, inf when clear; the corridor's curvature;
+    whether this leaf holds the car), for behaviors.recovery.Stuck.
     """
 
     PARAMS = {
@@ -79,7 +80,7 @@ class ObstacleAhead(RaceBehaviour):
         "odom": Key("/sensors/odom"),
         "path": Key("/mission/path"),
         "pose": Key("/sensors/pose"),
-        "obstacle": Key("/safety/obstacle", Access.WRITE, "(distance along the corridor, curvature)"),
+        "obstacle": Key("/safety/obstacle", Access.WRITE, "(distance along the corridor, curvature, blocked)"),
     }
 
     def keys_used(self) -> dict[str, Key]:
@@ -132,13 +133,14 @@ class ObstacleAhead(RaceBehaviour):
                                  self.directions.of(angles))
         hits = int(np.count_nonzero(s <= reach))
         nearest = float(s.min()) if len(s) else math.inf
-        self.write("obstacle", (nearest, k))
         if hits >= self.p.min_points:
             if now >= self.blocked_until:
                 self.held_reach = reach
             self.blocked_until = now + self.p.clear_s
+            self.write("obstacle", (nearest, k, True))
             self.feedback_message = f"{hits} returns within {reach:.2f} m (nearest {nearest:.2f} m, arc radius {_radius(k)})"
             return Status.SUCCESS
+        self.write("obstacle", (nearest, k, now < self.blocked_until))
         if now < self.blocked_until:
             self.feedback_message = f"clearing ({self.blocked_until - now:.1f} s)"
             return Status.SUCCESS

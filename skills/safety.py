@@ -151,3 +151,28 @@ def slow_speed(clearance: float, stop_reach: float, decel: float, floor: float) 
     creeps on until the stop zone takes over)."""
     room = max(0.0, float(clearance) - float(stop_reach))
     return max(float(floor), math.sqrt(2.0 * float(decel) * room))
+
+
+
+def rear_intrusions(ranges: np.ndarray, before: np.ndarray, angles: np.ndarray, half_width: float,
+                    reach: float, x_offset: float, reversed_m: float, tolerance: float = 0.15,
+                    range_min: float = 0.0) -> np.ndarray:
+    """Distances behind (m) of the returns that came into the zone behind the car while it reversed.
+
+    The zone is ``half_width`` either side of the axis and ``reach`` behind the car's back, which
+    is ``x_offset`` behind the LiDAR. A return there counts only if its beam is shorter than in
+    the scan ``before`` the back-up by more than the ``reversed_m`` driven since plus
+    ``tolerance``: reversing brings nothing closer than that, so a wall beside the car, or
+    anything that was there already, does not stop it; someone stepping in does.
+    """
+    r = np.asarray(ranges, dtype=np.float64)
+    r0 = np.asarray(before, dtype=np.float64)
+    if r0.shape != r.shape:
+        raise ValueError(f"scans of different sizes: {r.shape} and {r0.shape}")
+    a = np.asarray(angles, dtype=np.float64)
+    ok = np.isfinite(r) & (r >= range_min)
+    r = np.where(ok, r, 0.0)
+    behind = -(r * np.cos(a) + float(x_offset))  # metres behind the car's back
+    zone = ok & (behind > 0.0) & (behind <= reach) & (np.abs(r * np.sin(a)) <= half_width)
+    closer = ~np.isfinite(r0) | (r < r0 - float(reversed_m) - tolerance)
+    return behind[zone & closer]

@@ -3,7 +3,9 @@ doc: >
   Drive the city mission: visit the goals in order on the right-hand lane (the original team's
   three-part route: plan to the lane, follow the centerline 0.3175 m to its right, plan off it),
   stand still 5 s at each goal, then hold the car when every goal is done. An obstacle in the
-  corridor ahead preempts everything with a safety stop; once it is clear the leg resumes. Traffic
+  corridor along the arc the car will drive preempts everything with a safety stop; once it is
+  clear the leg resumes. Stuck for 3 s in front of something that stays, the car backs up 0.6 m,
+  replans and goes on, and gives up with mission_failed after 4 tries in one leg. Traffic
   rules (lights, stop signs, pedestrians) will be a Traffic branch between Safety and Mission.
 root:
   type: Selector
@@ -11,14 +13,30 @@ root:
   memory: false
   children:
     - type: Sequence
+      name: Recovery
+      memory: true
+      children:
+        - type: Stuck
+          name: Stuck
+          after_s: 3.0
+          max_tries: 4
+        - type: BackUp
+          name: Back up
+          distance: 0.6
+          speed: 0.4
+        - type: RequestReplan
+          name: Replan
+          reason: recovery after backing up
+    - type: Sequence
       name: Safety
       memory: false
       children:
         - type: ObstacleAhead
           name: Obstacle ahead
-          distance: 0.5
+          distance: 0.75
           half_width: 0.3
           margin: 0.4
+          lidar_x: 0.27
           arc: path
           slow_zone: 1.0
         - type: Stop
