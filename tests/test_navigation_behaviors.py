@@ -464,13 +464,13 @@ def test_follow_tracks_progress_on_a_route_that_crosses_itself():
 
 
 # --- the city tree ---------------------------------------------------------------------------------
-def test_city_tree_checks_and_has_safety_first_and_idle_last():
+def test_city_tree_checks_and_has_recovery_and_safety_first_and_idle_last():
     assert check(CITY_TREE) == []
     spec = load(CITY_TREE)
     root = spec.root
     assert root.kind.name == "Selector" and root.params.get("memory") is False
     names = [c.name for c in root.children]
-    assert names[0] == "Safety" and names[-1] == "Idle" and "Mission" in names
+    assert names[:2] == ["Recovery", "Safety"] and names[-1] == "Idle" and "Mission" in names
     kinds = {n.kind.name: n for n in root.iterate()}
     for leaf in ("ObstacleAhead", "SelectGoal", "PlanPath", "FollowPath", "Wait", "MarkGoalDone"):
         assert leaf in kinds
