@@ -3,7 +3,8 @@
 On the wall clock the schedule is drift-free (tick k is due at start + k * period) and a tick that
 overruns its slot is counted, not caught up: a late steering command is worth less than the next
 fresh one. On a simulated clock the runner ticks at each received clock time at least a period after its
-last tick, in order, so the service runs exactly as fast as the simulator lets it.
+last tick, in order, so the service runs exactly as fast as the simulator lets it; there an overrun
+is a tick that took longer than a period of wall time (it would have overrun on the car).
 """
 
 from __future__ import annotations
@@ -51,7 +52,10 @@ class Runner:
     def _timed_tick(self) -> None:
         t0 = time.perf_counter()
         self.tick()
-        self.stats.record(time.perf_counter() - t0)
+        took = time.perf_counter() - t0
+        self.stats.record(took)
+        if self.clock.sim and took > self.period:  # on the sim clock: a tick longer than its period
+            self.stats.overruns += 1
 
     def run(self, stop: threading.Event, max_ticks: int | None = None, duration: float | None = None) -> None:
         """Tick until ``stop`` is set, ``max_ticks`` ticks ran, or ``duration`` clock seconds passed."""

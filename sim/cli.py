@@ -47,6 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-blur", type=float, default=0.0, help="Gaussian blur sigma in pixels (0: off)")
     parser.add_argument("--camera-latency", type=float, default=CameraParams.latency_s,
                         help=f"seconds from a frame's capture to its delivery ({CameraParams.latency_s:g})")
+    parser.add_argument("--no-pose", action="store_true",
+                        help="withhold the localized pose (pf/pose/odom): the service must localize itself")
     parser.add_argument("--trace", help="write the driven path (t, x, y every 0.1 s) to this CSV")
     parser.add_argument("--max-time", type=float, default=600.0, help="stop after this many simulated seconds")
     parser.add_argument("--profile", default="sim", help="car profile the service runs with (default: sim)")
@@ -150,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
                           bias_std=CameraParams.bias_std if args.camera_exposure > 0 else 0.0,
                           latency_s=args.camera_latency)
     goals = mission_goals(world, goals, SimConfig.goal_tolerance) if not laps else []
-    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(goals), camera=camera)
+    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(goals), camera=camera, pose_enabled=not args.no_pose)
     tree = None
     if not args.no_service:
         tree = Path(args.tree) if args.tree else DEFAULT_TREES["track" if world.kind == "track" else "city"]

@@ -34,6 +34,7 @@ class SimConfig:
     pose_noise_xy: float = 0.02  # m, what a good MCL achieves on this map
     pose_noise_yaw: float = 0.01  # rad
     lidar_enabled: bool = True
+    pose_enabled: bool = True  # publish the localized pose (racetree sim --no-pose: not)
     camera_enabled: bool = True
     goals: tuple[tuple[float, float], ...] = ()
     laps: int = 0
@@ -184,12 +185,13 @@ class Simulation:
             lp = self.cfg.lidar
             scan = Scan(t, lp.angle_min, lp.angle_increment, lp.min_range, lp.max_range, ranges, "laser",
                         1.0 / lp.rate_hz)
-            # The localized pose comes with each scan, as the car's particle filter publishes it.
+            # The localized pose comes with each scan, as the car's particle filter publishes it;
+            # its noise is drawn either way, so --no-pose changes no other random draw.
             n = self.rng.standard_normal(3)
             pose = Odometry(t, s.x + self.cfg.pose_noise_xy * n[0], s.y + self.cfg.pose_noise_xy * n[1],
                             _wrap(s.yaw + self.cfg.pose_noise_yaw * n[2]), s.speed, self.car.yaw_rate(), "map",
                             "base_link")
-            return [Sample("scan", t, scan), Sample("pose", t, pose)]
+            return [Sample("scan", t, scan), Sample("pose", t, pose)] if self.cfg.pose_enabled else [Sample("scan", t, scan)]
         if channel == "image":
             if self._executor is None:
                 return [Sample("image", t, self._frame(t, s.x, s.y, s.yaw, self.billboards(), self.rng))]

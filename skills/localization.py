@@ -123,7 +123,7 @@ def beam_table(cfg: MCLConfig, sigma_hit: float | None = None) -> np.ndarray:
     return np.log(p).astype(np.float32)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # no GIL: the service localizes on a worker beside its tick
 def _log_likelihood(blocked, dist, px, py, pth, beam_angles, meas_bins, table, table2, max_cells,
                     cell_per_bin, res, lx, ly, lth, ox, oy, oyaw, through_bins, out, out2, out3):
     """Per particle: sum over beams of log p(measured | ray cast from the particle), for two
@@ -460,3 +460,19 @@ class MCL:
         d = np.column_stack([p[:, 0] - x, p[:, 1] - y, _wrap(p[:, 2] - yaw)])
         cov = (d * w[:, None]).T @ d
         return np.array([x, y, yaw]), cov
+
+
+def relative_motion(a, b) -> tuple[float, float, float]:
+    """The motion from pose ``a`` to pose ``b`` ((x, y, yaw) each, one frame) in the frame of ``a``:
+    what :meth:`MCL.motion_update` takes, from two odometry readings."""
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return c * dx + s * dy, -s * dx + c * dy, float(_wrap(b[2] - a[2]))
+
+
+def compose(pose, delta) -> tuple[float, float, float]:
+    """``pose`` moved by ``delta`` (dx, dy, dyaw in the pose's own frame): the inverse of
+    :func:`relative_motion`."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return (pose[0] + c * delta[0] - s * delta[1], pose[1] + s * delta[0] + c * delta[1],
+            float(_wrap(pose[2] + delta[2])))

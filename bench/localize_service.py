@@ -1,0 +1,146 @@
+"""The service localizing itself (Localize, MCL on a worker) on a city run, against the simulator's pose.
+
+    .venv/bin/python bench/localize_service.py [--world city] [--seeds 1 2 3] [--max-time 150]
+
+For each seed, two `racetree sim` runs side by side, alternating which goes first: ``sim pose`` (the
+city tree as shipped, reading the simulator's localized pose: truth + 2 cm noise) and ``Localize``
+(the same tree with a Localize leaf first, `--no-pose`: the service's own MCL, 2000 particles x
+100 beams, started at the world's start pose). The Localize leaf emits its pose every simulated
+second on racetree/events; this script listens there and compares each with the simulator's
+true path (`--trace`, every 0.1 s, interpolated). Prints per run: legs, infractions, realtime
+factor, service tick median / p99 / max and overruns (ticks longer than the 20 ms period), and for
+Localize the mean and max position error, MCL updates per simulated second and CPU ms per update.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+import zenoh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sim.node import client_config, free_port  # noqa: E402
+from sim.world import load_world, resolve_world  # noqa: E402
+
+LOCALIZE = """    - type: Localize
+      name: Localize
+      map: {map}
+      start: [{x}, {y}]
+      start_yaw: {yaw}
+      report_s: 1.0
+"""
+
+
+def localize_tree(world_spec: str, out: Path) -> Path:
+    """trees/city_driving.yaml with paths made absolute and a Localize leaf first under the root."""
+    world = load_world(resolve_world(world_spec))
+    text = (ROOT / "trees" / "city_driving.yaml").read_text().replace("../maps/", f"{ROOT}/maps/")
+    doc = yaml.safe_load(text)
+    assert doc["root"]["type"] == "Selector"
+    x, y, yaw = world.start
+    first = "  children:\n"
+    at = text.index(first, text.index("root:")) + len(first)
+    text = text[:at] + LOCALIZE.format(map=Path(world.map.source).resolve(), x=x, y=y, yaw=yaw) + text[at:]
+    out.write_text(text)
+    return out
+
+
+def run(world: str, tree: Path | None, seed: int, max_time: float, no_pose: bool, tmp: Path) -> dict:
+    port = free_port()
+    trace, report = tmp / f"trace-{seed}-{no_pose}.csv", tmp / f"report-{seed}-{no_pose}.json"
+    cmd = [sys.executable, "-m", "racetree", "sim", "--world", world, "--seed", str(seed), "--max-time",
+           str(max_time), "--port", str(port), "--quiet", "--trace", str(trace), "--report", str(report)]
+    if tree is not None:
+        cmd += ["--tree", str(tree)]
+    if no_pose:
+        cmd.append("--no-pose")
+    events: list[dict] = []
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    session = None
+    for _ in range(100):  # waits for the simulator's router to listen
+        try:
+            session = zenoh.open(client_config(port))
+            break
+        except Exception:  # noqa: BLE001 - zenoh raises its own error types while the port is closed
+            time.sleep(0.1)
+    lock = threading.Lock()
+
+    def on_event(sample) -> None:
+        ev = json.loads(sample.payload.to_bytes())
+        if ev.get("type") == "localization":
+            with lock:
+                events.append(ev)
+
+    sub = session.declare_subscriber("racetree/events", on_event) if session else None
+    _, err = proc.communicate(timeout=600)
+    if sub is not None:
+        sub.undeclare()
+        session.close()
+    rep = json.loads(report.read_text())
+    m = re.search(r"stopped after (\d+) ticks \(median ([\d.]+) ms, p99 ([\d.]+) ms, (\d+) overruns\)", err)
+    out = {"report": rep, "ticks": int(m[1]) if m else None, "median_ms": float(m[2]) if m else None,
+           "p99_ms": float(m[3]) if m else None, "overruns": int(m[4]) if m else None}
+    tick_max = re.findall(r"tick [\d.]+/([\d.]+) ms", err)
+    out["max_ms"] = max((float(v) for v in tick_max), default=None)
+    if no_pose and events:
+        path = np.loadtxt(trace, delimiter=",", skiprows=1)
+        t = np.array([e["t"] for e in events])
+        est = np.array([(e["x"], e["y"]) for e in events])
+        true = np.column_stack([np.interp(t, path[:, 0], path[:, 1]), np.interp(t, path[:, 0], path[:, 2])])
+        err_m = np.hypot(*(est - true).T)
+        last = events[-1]
+        out.update(loc_mean_m=float(err_m.mean()), loc_max_m=float(err_m.max()), loc_samples=len(err_m),
+                   updates_per_s=last["updates"] / max(last["t"], 1e-9), cpu_ms_per_update=last["cpu_ms_per_update"])
+    return out
+
+
+def line(name: str, seed: int, r: dict) -> str:
+    rep = r["report"]
+    inf = {k: v for k, v in rep["infractions"].items() if v}
+    s = (f"{name:10s} seed {seed}: legs {rep['legs_completed']}/{rep['legs_total']} infractions {inf or 0} "
+         f"x{rep['realtime_factor']:.1f} tick median {r['median_ms']} p99 {r['p99_ms']} max {r['max_ms']} ms, "
+         f"overruns {r['overruns']}/{r['ticks']}")
+    if "loc_mean_m" in r:
+        s += (f" | error mean {r['loc_mean_m']:.3f} m max {r['loc_max_m']:.3f} m ({r['loc_samples']} samples), "
+              f"{r['updates_per_s']:.1f} MCL updates per sim s, {r['cpu_ms_per_update']} CPU ms each")
+    return s
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--world", default="city")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--max-time", type=float, default=150.0)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        tree = localize_tree(args.world, tmp / "tree.yaml")
+        results = []
+        for k, seed in enumerate(args.seeds):
+            order = (False, True) if k % 2 == 0 else (True, False)
+            for no_pose in order:
+                r = run(args.world, tree if no_pose else None, seed, args.max_time, no_pose, tmp)
+                results.append((no_pose, seed, r))
+                print(line("Localize" if no_pose else "sim pose", seed, r), flush=True)
+        loc = [r for no_pose, _, r in results if no_pose and "loc_mean_m" in r]
+        if loc:
+            print(f"Localize over {len(loc)} runs: mean error {np.mean([r['loc_mean_m'] for r in loc]):.3f} m, "
+                  f"overruns {sum(r['overruns'] or 0 for r in loc)}/{sum(r['ticks'] or 0 for r in loc)} ticks; "
+                  f"sim pose: overruns {sum(r['overruns'] or 0 for p, _, r in results if not p)}/"
+                  f"{sum(r['ticks'] or 0 for p, _, r in results if not p)}")
+
+
+if __name__ == "__main__":
+    main()
