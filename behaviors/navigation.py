@@ -11,10 +11,9 @@ preemption (which stops and later restarts the mission branch) loses nothing:
   marked done only if it is still the goal when the wait at it ends.
 * ``/mission/start`` is the pose the mission started from (``RecordStart``); ``SelectGoal`` adds
   the return to it as the last leg, so ``/mission/legs`` is the goals and then the start.
-* ``/mission/replan`` asks ``PlanPath`` for a new route from where the car is (set by a leaf that
-  moved the car off its route, e.g. a recovery, or by ``FollowPath`` resuming away from it);
-  ``PlanPath`` clears it.
-* ``/mission/failure`` is why the current leg cannot be driven (``no_path: ...``), or None;
+* ``/mission/replan`` is a count: each increment asks ``PlanPath`` for a new route from where the
+  car is (behaviors.recovery.RequestReplan after backing up, ``FollowPath`` resuming away from it).
+* ``/mission/failed`` is why the current leg cannot be driven (``no_path: ...``), or None;
   ``MissionFailed`` holds the car and says so.
 
 A preempted leg resumes, it never restarts: the route stays on the blackboard, ``FollowPath``
@@ -108,7 +107,7 @@ class SelectGoal(RaceBehaviour):
     ``/mission/leg`` and ``/mission/leg_version``; writes ``/mission/legs`` (every leg's goal),
     ``/mission/goal`` (the ``(x, y)``, or None), ``/mission/state`` (``leg 2/4``, ``leg 4/4 (return
     to start)``, ``mission complete (4 legs)``, ``no goals``) and, on new goals, clears
-    ``/mission/failure``.
+    ``/mission/failed``.
 
     A new goals version restarts at the first goal, except when the old goals are a prefix of the
     new ones (an ``append``): then the goals already reached stay done. Emits
@@ -129,14 +128,14 @@ class SelectGoal(RaceBehaviour):
         "legs": Key("/mission/legs", Access.WRITE, "every leg's goal, the return to start last"),
         "goal": Key("/mission/goal", Access.WRITE, "(x, y) of the current leg, or None"),
         "state": Key("/mission/state", Access.WRITE),
-        "failure": Key("/mission/failure", Access.WRITE, "why the current leg cannot be driven, or None"),
+        "failed": Key("/mission/failed", Access.WRITE, "why the current leg cannot be driven, or None"),
     }
 
     def setup(self, **kwargs) -> None:
         super().setup(**kwargs)
         self.known_goals: list = []
         self.completed_version = None
-        self.write("failure", None)
+        self.write("failed", None)
 
     def legs(self, goals: list) -> list[tuple[float, float]]:
         legs = [(float(g[0]), float(g[1])) for g in goals]
@@ -156,7 +155,7 @@ class SelectGoal(RaceBehaviour):
             keep = 0 < len(old) <= len(goals) and [tuple(g) for g in goals[: len(old)]] == [tuple(g) for g in old]
             leg = min(leg, len(old)) if keep else 0
             self.write("leg_version", version)
-            self.write("failure", None)
+            self.write("failed", None)
         self.known_goals = goals
         legs = self.legs(goals)
         self.write("leg", leg)
@@ -207,7 +206,7 @@ class MissionComplete(RaceBehaviour):
 
 @register
 class MissionFailed(RaceBehaviour):
-    """While the current leg has failed (``/mission/failure`` set), hold the car and say why; RUNNING.
+    """While the current leg has failed (``/mission/failed`` set), hold the car and say why; RUNNING.
 
     FAILURE when nothing has failed. Writes ``/mission/state`` = ``mission_failed: <why>`` (so the
     status says it), proposes a stop at ``priority`` with the same reason, and emits
@@ -217,7 +216,7 @@ class MissionFailed(RaceBehaviour):
 
     PARAMS = {"priority": Param(str, "idle", "arbiter priority of the stop", choices=("idle", "mission"))}
     KEYS = {
-        "failure": Key("/mission/failure"),
+        "failed": Key("/mission/failed"),
         "leg": Key("/mission/leg"),
         "legs": Key("/mission/legs"),
         "state": Key("/mission/state", Access.WRITE),
@@ -228,7 +227,7 @@ class MissionFailed(RaceBehaviour):
         self.reported = None
 
     def update(self) -> Status:
-        failure = self.read("failure")
+        failure = self.read("failed")
         if not failure:
             self.reported = None
             return Status.FAILURE
@@ -257,13 +256,13 @@ class PlanPath(RaceBehaviour):
     The map is loaded, inflated and prepared for search in ``setup()``; a tick plans only when the
     goal, its leg or the goals version changed since the last route, and is otherwise a look-up.
 
-    A set ``/mission/replan`` (a recovery moved the car, or it resumed away from its route) plans
-    the same leg again from where the car is, and is cleared.
+    A change of ``/mission/replan`` (a count: a recovery backed the car up, or ``FollowPath``
+    resumed away from its route) plans the same leg again from where the car is.
 
     Reads ``/sensors/pose`` (bridges.types.Odometry), ``/mission/goal``, ``/mission/leg``,
     ``/mission/goals_version`` and ``/mission/replan``; writes ``/mission/path`` (N x 2 float array,
-    metres, map frame; None when planning failed), ``/mission/failure`` (``no_path: <why>`` while no
-    route exists, else None) and, on failure, ``/mission/state``. FAILURE, with the planner's
+    metres, map frame; None when planning failed), ``/mission/failed`` (``no_path: <why>`` while no
+    route exists; cleared when one is found) and, on failure, ``/mission/state``. FAILURE, with the planner's
     reason as feedback and a ``no_path`` event, when no route exists (retried every ``retry_s``)
     or there is no goal or no pose yet. Emits ``path_planned`` with the route's length.
     """
@@ -286,16 +285,14 @@ class PlanPath(RaceBehaviour):
         "goal": Key("/mission/goal"),
         "leg": Key("/mission/leg"),
         "goals_version": Key("/mission/goals_version"),
+        "replan": Key("/mission/replan", doc="count of replan requests (behaviors.recovery.RequestReplan)"),
         "path": Key("/mission/path", Access.WRITE, "route to the goal, N x 2 array (m, map frame)"),
         "state": Key("/mission/state", Access.WRITE),
-        "replan": Key("/mission/replan", Access.WRITE, "set to plan the current leg again from the car; "
-                      "PlanPath clears it"),
-        "failure": Key("/mission/failure", Access.WRITE),
+        "failed": Key("/mission/failed", Access.WRITE),
     }
 
     def setup(self, **kwargs) -> None:
         super().setup(**kwargs)
-        self.write("replan", False)
         try:
             occ = load_map(self.p.map)
             self.centerline = clean_polyline(load_centerline(self.p.centerline))
@@ -347,12 +344,8 @@ class PlanPath(RaceBehaviour):
         if goal is None:
             self.feedback_message = "no goal"
             return Status.FAILURE
-        token = (self.read("goals_version", 0), self.read("leg", 0), tuple(goal))
-        replan = bool(self.read("replan"))
-        if replan:
-            self.write("replan", False)
-            self.planned_for = None
-            self.failed_for = None
+        token = (self.read("goals_version", 0), self.read("leg", 0), tuple(goal), self.read("replan", 0))
+        replan = self.planned_for is not None and token[:3] == self.planned_for[:3] and token[3] != self.planned_for[3]
         if token == self.planned_for and self.read("path") is not None:
             self.feedback_message = f"route {self.length:.1f} m to {_fmt(goal)}"
             return Status.SUCCESS
@@ -373,14 +366,15 @@ class PlanPath(RaceBehaviour):
             self.failed_for, self.failed_at = token, now
             self.failure = f"no route from {_fmt((pose.x, pose.y))} to {_fmt(goal)}: {exc}"
             self.write("state", f"no route to {_fmt(goal)}")
-            self.write("failure", f"no_path: {self.failure}")
+            self.write("failed", f"no_path: {self.failure}")
             self.feedback_message = self.failure
             self.emit("no_path", goal=list(goal), start=[pose.x, pose.y], reason=str(exc))
             return Status.FAILURE
         self.plans += 1
         self.length = float(arc_lengths(route)[-1])
         self.write("path", route)
-        self.write("failure", None)
+        if str(self.read("failed") or "").startswith("no_path"):
+            self.write("failed", None)  # (a recovery's give-up is not this leaf's to clear)
         self.planned_for, self.failed_for = token, None
         self.feedback_message = f"route {self.length:.1f} m to {_fmt(goal)}"
         self.emit("path_planned", goal=list(goal), length_m=round(self.length, 2), vertices=len(route),
@@ -413,7 +407,7 @@ class FollowPath(RaceBehaviour):
 
     After a preemption it resumes where the car is on the same route; only a car farther than
     ``rejoin_distance`` from the route (it backed up, or was pushed off) asks for a new one
-    (``/mission/replan``) and holds until it comes.
+    (increments ``/mission/replan``) and holds until it comes.
 
     Reads ``/mission/path``, ``/sensors/pose`` and ``/sensors/pose_received``, ``/mission/leg`` and
     ``/mission/leg_version``; writes ``/mission/reached`` = (version, leg) on arrival and
@@ -514,7 +508,7 @@ class FollowPath(RaceBehaviour):
             self.resumed = False
             off = self._off_route(path, pose.x, pose.y)
             if off > self.p.rejoin_distance:
-                self.write("replan", True)
+                self.write("replan", self.read("replan", 0) + 1)
                 self.feedback_message = f"{off:.2f} m off the route: replanning"
                 self.emit("rejoin", off_route_m=round(off, 2))
                 self.propose(0.0, 0.0, Priority.MISSION, "replanning")

@@ -51,6 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-blur", type=float, default=0.0, help="Gaussian blur sigma in pixels (0: off)")
     parser.add_argument("--camera-latency", type=float, default=CameraParams.latency_s,
                         help=f"seconds from a frame's capture to its delivery ({CameraParams.latency_s:g})")
+    parser.add_argument("--no-pose", action="store_true",
+                        help="withhold the localized pose (pf/pose/odom): the service must localize itself")
     parser.add_argument("--trace", help="write the driven path (t, x, y every 0.1 s) to this CSV")
     parser.add_argument("--events", help="write the service's events (racetree/events, JSON lines) to this file")
     parser.add_argument("--max-time", type=float, default=600.0, help="stop after this many simulated seconds")
@@ -172,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     # The service gets the goals as given and drives back to its start itself (the tree's job);
     # the simulator still scores the return to start as the last leg.
     scored = mission_goals(world, goals, SimConfig.goal_tolerance) if not laps else []
-    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(scored), camera=camera)
+    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(scored), camera=camera, pose_enabled=not args.no_pose)
     tree = None
     if not args.no_service:
         tree = Path(args.tree).resolve() if args.tree else DEFAULT_TREES["track" if world.kind == "track" else "city"]

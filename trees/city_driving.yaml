@@ -3,11 +3,13 @@ doc: >
   Drive the city mission: record where it starts, visit the goals in order on the right-hand lane
   (the original team's three-part route: plan to the lane, follow the centerline 0.3175 m to its
   right, plan off it), stand still 5 s at each goal, drive back to the start, then hold the car.
-  An obstacle in the corridor ahead preempts everything with a safety stop; once it is clear the
-  leg resumes where the car is. Traffic rules come next, at traffic priority: yield to a person in
-  or entering the lane, stop before a red light's line and go on green, stop 0.5-1 m before a
-  stop sign and hold 3 s; each slows the car smoothly while the mission steers, and the leg
-  resumes where the car is. A leg that cannot be planned fails the mission with its reason.
+  Stuck for 3 s in front of something that stays, the car backs up 0.6 m, replans and goes on, and
+  gives up with mission_failed after 4 tries in one leg. An obstacle in the corridor along the arc
+  the car will drive preempts everything else with a safety stop. Traffic rules come next, at
+  traffic priority: yield to a person in or entering the lane, stop before a red light's line and
+  go on green, stop 0.5-1 m before a stop sign and hold 3 s; each slows the car smoothly while the
+  mission steers. After any preemption the leg resumes where the car is. A leg that cannot be
+  planned fails the mission with its reason.
 args:                                   # bound at run time: racetree run --set map=FILE; racetree sim
   map: ../maps/city/city.yaml           # binds them to the world it simulates
   centerline: ../maps/city/lane.json
@@ -18,14 +20,30 @@ root:
   memory: false
   children:
     - type: Sequence
+      name: Recovery
+      memory: true
+      children:
+        - type: Stuck
+          name: Stuck
+          after_s: 3.0
+          max_tries: 4
+        - type: BackUp
+          name: Back up
+          distance: 0.6
+          speed: 0.4
+        - type: RequestReplan
+          name: Replan
+          reason: recovery after backing up
+    - type: Sequence
       name: Safety
       memory: false
       children:
         - type: ObstacleAhead
           name: Obstacle ahead
-          distance: 0.5
+          distance: 0.75
           half_width: 0.3
           margin: 0.4
+          lidar_x: 0.27
           arc: path
           slow_zone: 1.0
         - type: Stop
