@@ -185,6 +185,9 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         Subclasses that override this call ``super().terminate(new_status)``."""
         if new_status == py_trees.common.Status.INVALID and self.arbiter is not None:
             self.arbiter.withdraw(self.name)
+            limit = getattr(self, "limit_source", None)  # a leaf that slows the car names its speed limit so
+            if limit is not None:
+                self.arbiter.withdraw_limit(limit)
 
     def now(self) -> float:
         return self.clock.now()

@@ -19,8 +19,10 @@ file): a world YAML's ``traffic_lights`` and ``stop_signs``, or the original tea
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import yaml
 from py_trees.common import Access, Status
 
@@ -29,6 +31,7 @@ from behaviors.proposals import Priority
 from behaviors.registry import register
 from skills.homography import Homography
 from skills.maps import MapError
+from skills.pedestrians import scan_points
 from skills.stoplight import (
     GREEN,
     NONE,
@@ -45,8 +48,20 @@ FRONT_OVERHANG = 0.4125  # m from base_link to the front bumper (sim.car.CarPara
 FOV_DEG = 100.0  # the course camera's horizontal field of view (fitted pinhole: f 269 px over 672 px)
 
 
-def load_traffic_map(path: str | Path) -> tuple[list[MappedLight], list[MappedLight]]:
-    """(lights, signs) of a world YAML or a ``stop_lights.json``; MapError names the file and entry."""
+@dataclass(frozen=True)
+class MappedCrosswalk:
+    """A painted crosswalk: centre, walking direction ``yaw``, ``length`` along it, ``width`` along the road."""
+
+    x: float
+    y: float
+    yaw: float
+    length: float
+    width: float
+
+
+def load_traffic_map(path: str | Path) -> tuple[list[MappedLight], list[MappedLight], list[MappedCrosswalk]]:
+    """(lights, signs, crosswalks) of a world YAML or a ``stop_lights.json``; MapError names the file
+    and entry."""
     path = Path(path)
     try:
         doc = yaml.safe_load(path.read_text())  # JSON is YAML
@@ -63,7 +78,31 @@ def load_traffic_map(path: str | Path) -> tuple[list[MappedLight], list[MappedLi
             signs = parse_traffic_map({"traffic_lights": doc["stop_signs"]}, str(path))
         except MapError as exc:
             raise MapError(str(exc).replace("traffic_lights", "stop_signs")) from None
-    return lights, signs
+    crosswalks = []
+    for i, c in enumerate(doc.get("crosswalks") or []):
+        try:
+            crosswalks.append(MappedCrosswalk(*(float(c[k]) for k in ("x", "y", "yaw", "length")),
+                                              float(c.get("width", 1.0))))
+        except (TypeError, KeyError, ValueError, AttributeError):
+            raise MapError(f"{path}: crosswalks[{i}] needs numbers x, y, yaw, length (and width), got {c!r}") from None
+    return lights, signs, crosswalks
+
+
+def crosswalk_ahead(pose, crosswalks: list[MappedCrosswalk], reach: float):
+    """(crosswalk, metres from base_link to its near stripes, the car's position along its walking
+    direction from its centre) of the nearest crosswalk the car is driving across, or None."""
+    c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+    best = None
+    for cw in crosswalks:
+        dx, dy = cw.x - pose.x, cw.y - pose.y
+        along = dx * c + dy * s - cw.width / 2.0  # to the near edge, along the car's heading
+        wc, ws = math.cos(cw.yaw), math.sin(cw.yaw)
+        offset = -(dx * wc + dy * ws)
+        across = abs(c * wc + s * ws) < 0.7  # driving across the stripes, not along them
+        if (across and -cw.width - 1.0 < along <= reach and abs(offset) <= cw.length / 2.0 + 0.5
+                and (best is None or along < best[1])):
+            best = (cw, along, offset)
+    return best
 
 
 def line_distance(pose, obj: MappedLight) -> float:
@@ -104,10 +143,10 @@ class _TrafficStop(RaceBehaviour):
     def setup(self, **kwargs) -> None:
         super().setup(**kwargs)
         try:
-            self.lights, self.signs = load_traffic_map(self.p.traffic)
+            self.lights, self.signs, self.crosswalks = load_traffic_map(self.p.traffic)
         except MapError as exc:
             raise MapError(f"{self.name}: {exc}") from exc
-        self.fov = math.radians(self.p.fov_deg)
+        self.fov = math.radians(self.p.fov_deg) if "fov_deg" in self.PARAMS else None  # the camera leaves
         self.frame_stamp = None
         self.limit_source = f"{self.name} (approach)"
         self.stopped_for = None  # what a stopped_for event went out for
@@ -142,8 +181,9 @@ class _TrafficStop(RaceBehaviour):
         self.arbiter.withdraw_limit(self.limit_source)
         reason = f"stopped_for {what} at {_fmt(obj)}"
         self.propose(0.0, 0.0, Priority.TRAFFIC, reason)
-        if self.stopped_for != (what, obj):
-            self.stopped_for = (what, obj)
+        last = self.stopped_for
+        if last is None or last[0] != what or math.hypot(last[1].x - obj.x, last[1].y - obj.y) > 1.0:
+            self.stopped_for = (what, obj)  # (a re-measured sign is still the same sign)
             self.emit("stopped_for", what=what, position=[round(obj.x, 2), round(obj.y, 2)], **fields)
         self.feedback_message = reason
         return Status.RUNNING
@@ -350,3 +390,127 @@ class StopForSign(_TrafficStop):
             return self.release("stop sign done")
         room = d - self.p.stop_at if not close or abs(speed) > 0.05 else 0.0
         return self.approach(room, speed, "stop sign", self.sign, creep=self.p.window, distance=round(d, 2))
+
+
+@register
+class StopForCrosswalk(_TrafficStop):
+    """Stop before a mapped crosswalk while someone is on it in the car's way; pass it when clear.
+
+    A person already walking across is seen late by a tracker that must first see them move, and
+    a car that stops for them on the stripes is walked into. The crosswalk is known (the traffic
+    map's ``crosswalks``) and its floor is free, so LiDAR returns on it are people: while
+    ``min_points`` returns lie on the crosswalk (``margin`` beyond its stripes along the road)
+    within ``block_lateral`` of where the car crosses it, the car slows with a speed limit and
+    stops ``stop_gap`` before the stripes (RUNNING), until the way has been clear ``clear_s``. A
+    person standing at the far end of the crosswalk, out of the car's way, does not hold it. Once
+    the car's front is on the stripes it drives on (the safety branch guards what is in front).
+
+    Reads ``/sensors/scan``, ``/sensors/scan_received``, ``/sensors/pose``,
+    ``/sensors/pose_received`` and ``/sensors/odom``. Emits ``stopped_for`` (what: pedestrian on
+    crosswalk, position of the nearest return) and ``crosswalk_clear``.
+    """
+
+    PARAMS = {
+        "traffic": _TrafficStop.COMMON_PARAMS["traffic"],
+        "reach": Param(float, 6.0, "m ahead within which a crosswalk is watched", minimum=0.5),
+        "decel": _TrafficStop.COMMON_PARAMS["decel"],
+        "max_age": _TrafficStop.COMMON_PARAMS["max_age"],
+        "stop_gap": Param(float, 0.4, "m between the front bumper and the stripes when stopped", minimum=0.0),
+        "front": Param(float, FRONT_OVERHANG, "m from the car's origin to its front bumper", minimum=0.0),
+        "margin": Param(float, 0.3, "m beyond the stripes, along the road, that still count", minimum=0.0),
+        "block_lateral": Param(float, 1.0, "m across the road from the car's line within which a person "
+                               "is in its way", minimum=0.1),
+        "min_points": Param(int, 3, "returns that make a person", minimum=1),
+        "clear_s": Param(float, 0.8, "s the crosswalk must be clear before the car goes", minimum=0.0),
+        "lidar_x": Param(float, 0.27, "LiDAR position ahead of the car's origin, m"),
+    }
+    KEYS = {
+        "scan": Key("/sensors/scan"),
+        "scan_received": Key("/sensors/scan_received"),
+        "pose": Key("/sensors/pose"),
+        "pose_received": Key("/sensors/pose_received"),
+        "odom": Key("/sensors/odom"),
+    }
+
+    def setup(self, **kwargs) -> None:
+        super().setup(**kwargs)
+        self.blocked_until = -math.inf
+        self.scan_stamp = None
+        self.people = None  # the returns on the crosswalk ahead, last scan
+
+    def _ahead(self, pose):
+        """(crosswalk, metres from base_link to its near stripes, the car's offset along it) or None."""
+        return crosswalk_ahead(pose, self.crosswalks, self.p.reach)
+
+    def _on_it(self, scan, pose, cw: MappedCrosswalk, offset: float):
+        """The returns on ``cw`` in the car's way (map frame, N x 2)."""
+        pts = scan_points(scan.ranges, scan.angles, scan.range_min, self.p.reach + 4.0, self.p.lidar_x)
+        c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+        mx, my = pose.x + c * pts[:, 0] - s * pts[:, 1], pose.y + s * pts[:, 0] + c * pts[:, 1]
+        wc, ws = math.cos(cw.yaw), math.sin(cw.yaw)
+        u = (mx - cw.x) * wc + (my - cw.y) * ws  # along the walking direction
+        v = -(mx - cw.x) * ws + (my - cw.y) * wc  # along the road
+        hit = (np.abs(v) <= cw.width / 2.0 + self.p.margin) & (np.abs(u) <= cw.length / 2.0) & \
+              (np.abs(u - offset) <= self.p.block_lateral)
+        return np.column_stack([mx[hit], my[hit]])
+
+    def update(self) -> Status:
+        pose, speed = self.fresh()
+        scan, received = self.read("scan"), self.read("scan_received")
+        if pose is None or scan is None or received is None or self.now() - received > self.p.max_age:
+            return self.release("no fresh pose and scan")  # blind is the safety branch's business
+        ahead = self._ahead(pose)
+        if ahead is None:
+            return self._clear("no crosswalk ahead")
+        cw, along, offset = ahead
+        room = along - self.p.front - self.p.stop_gap
+        if along - self.p.front < 0.0:
+            return self._clear("on the crosswalk: driving on")
+        if scan.stamp != self.scan_stamp:
+            self.scan_stamp = scan.stamp
+            on = self._on_it(scan, pose, cw, offset)
+            if len(on) >= self.p.min_points:
+                self.people = on
+                self.blocked_until = self.now() + self.p.clear_s
+        if self.now() >= self.blocked_until or self.people is None:
+            return self._clear(f"crosswalk at {_fmt(cw)} clear, {along:.1f} m")
+        near = self.people[np.argmin(np.hypot(self.people[:, 0] - pose.x, self.people[:, 1] - pose.y))]
+        return self.approach(room, speed, "pedestrian on crosswalk", cw, person=[round(float(near[0]), 2),
+                                                                               round(float(near[1]), 2)])
+
+    def _clear(self, message: str) -> Status:
+        if self.stopped_for is not None:
+            self.emit("crosswalk_clear")
+        self.people = None
+        return self.release(message)
+
+
+@register
+class OnCrosswalk(_TrafficStop):
+    """SUCCESS while the car's body is on a mapped crosswalk's stripes (``margin`` around them), else
+    FAILURE. Guard a yield with its inverse: a car that stops on the stripes is walked into; it
+    clears them instead (the safety branch still stops it for anything in front).
+
+    Reads ``/sensors/pose`` and ``/sensors/pose_received``.
+    """
+
+    PARAMS = {
+        "traffic": _TrafficStop.COMMON_PARAMS["traffic"],
+        "max_age": _TrafficStop.COMMON_PARAMS["max_age"],
+        "front": Param(float, FRONT_OVERHANG, "m from the car's origin to its front bumper", minimum=0.0),
+        "rear": Param(float, 0.0875, "m from the car's origin to its rear bumper", minimum=0.0),
+        "margin": Param(float, 0.2, "m around the stripes that count as on them", minimum=0.0),
+    }
+    KEYS = {"pose": Key("/sensors/pose"), "pose_received": Key("/sensors/pose_received"),
+            "odom": Key("/sensors/odom")}
+
+    def update(self) -> Status:
+        pose, _ = self.fresh()
+        ahead = crosswalk_ahead(pose, self.crosswalks, self.p.front + self.p.margin) if pose is not None else None
+        if ahead is not None:
+            cw, along, _ = ahead
+            if along - self.p.margin < self.p.front and along + cw.width + self.p.margin > -self.p.rear:
+                self.feedback_message = f"on the crosswalk at {_fmt(cw)}"
+                return Status.SUCCESS
+        self.feedback_message = "not on a crosswalk"
+        return Status.FAILURE

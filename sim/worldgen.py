@@ -14,7 +14,8 @@ deterministic, so regenerating gives the same files; maps are 0.05 m/px PNGs to 
   path (its map and centerline are not copied, nor shipped: the world file names them relative to
   itself, as the checkout sees them), with the three lights at the positions the original team
   measured (stop_lights.json), a stop sign, a crosswalk with a pedestrian and goals placed like the
-  course handout's (city_driving_handout.png). Skipped when the data is absent.
+  course handout's (city_driving_handout.png): one loop, start -> the diagonal -> round the far
+  corner -> back along the first corridor -> start. Skipped when the data is absent.
 """
 
 from __future__ import annotations
@@ -209,7 +210,7 @@ def make_basement(out: Path, data: Path = BASEMENT_DATA) -> Path | None:
     sx, sy = _side(start, h0, OFFSET)
     diag = (lane[2], lane[3])
     g1, hd = _along(*diag, 3.0)  # goal 1: on the diagonal past its first bend (handout's star 1)
-    g3, hb = _along(lane[2], lane[1], 2.0)  # goal 3: back up near the start, the other side (star 3)
+    g2, h2 = _along(lane[8], lane[9], 2.0)  # goal 2: round the far corner (star 2), on the way on
     cw, _ = _along(*diag, 5.0)  # the handout's first crosswalk, just past goal 1
     walk = hd + math.pi / 2
     w = np.array([math.cos(walk), math.sin(walk)])
@@ -233,7 +234,9 @@ def make_basement(out: Path, data: Path = BASEMENT_DATA) -> Path | None:
         "pedestrians": [{"path": ped, "speed": 0.7, "period_s": 12.0}],
         "crosswalks": [{"x": round(float(cw[0]), 3), "y": round(float(cw[1]), 3), "yaw": round(_wrap(walk), 4),
                         "length": 2.4, "width": 1.2}],
-        "goals": [list(_side(g1, hd, OFFSET)), [-58.0, 34.0], list(_side(g3, hb, OFFSET))],
+        # goal 3 (star 3 is near the start): on the way back along the wide first corridor, 4 m short of
+        # the start, where the car drives east after the last corner; a U-turn in a corridor is no mission
+        "goals": [list(_side(g1, hd, OFFSET)), list(_side(g2, h2, OFFSET)), [round(float(lane[0][0]) - 4.0, 3), -1.2]],
         "surface": {"floor_bgr": [120, 125, 128], "line_bgr": [40, 170, 235], "line_width": 0.05, "wall_height": 2.5},
     }
     _write_world(out / "world.yaml", world, "the course's Stata basement city course, the map by path "

@@ -54,8 +54,21 @@ root:
       name: Traffic
       memory: false
       children:
-        - type: YieldToPedestrian
-          name: Yield to pedestrian
+        - type: StopForCrosswalk
+          name: Stop for crosswalk
+          traffic: $traffic
+        - type: Sequence
+          name: Pedestrians
+          memory: false
+          children:
+            - type: Inverter               # on the stripes the car clears them: stopping there gets it walked into
+              name: Not on a crosswalk
+              child:
+                type: OnCrosswalk
+                name: On a crosswalk
+                traffic: $traffic
+            - type: YieldToPedestrian
+              name: Yield to pedestrian
         - type: StopForLight
           name: Stop for light
           traffic: $traffic
