@@ -1,0 +1,122 @@
+"""The traffic leaves on hand-made inputs: the traffic map, the light/sign line, the crosswalk stop.
+
+A real blackboard, clock and arbiter; scans and poses written by hand. (The camera leaves are run
+end to end in tests/test_city_traffic_e2e.py, on the simulator's frames.)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import py_trees
+import pytest
+from py_trees.common import Access, Status
+
+from behaviors.proposals import Priority
+from behaviors.traffic import OnCrosswalk, StopForCrosswalk, line_distance, load_traffic_map
+from bridges.types import Odometry, Scan
+from racetree.arbiter import Arbiter
+from racetree.bus import Events
+from racetree.clock import SimClock
+from skills.maps import MapError
+from skills.stoplight import MappedLight
+
+WORLD = """
+map: m.yaml
+traffic_lights: [{x: 8.0, y: 0.8, yaw: 3.1416, red_s: 5, green_s: 5}]
+stop_signs: [{x: 15.0, y: 0.8, yaw: 3.1416}]
+crosswalks: [{x: 10.0, y: 2.0, yaw: 1.5708, length: 3.0, width: 1.2}]
+"""
+
+
+@pytest.fixture(autouse=True)
+def clean_blackboard():
+    py_trees.blackboard.Blackboard.clear()
+    yield
+    py_trees.blackboard.Blackboard.clear()
+
+
+def test_the_traffic_map_reads_a_world_file_or_stop_lights_json(tmp_path):
+    world = tmp_path / "world.yaml"
+    world.write_text(WORLD)
+    lights, signs, crosswalks = load_traffic_map(world)
+    assert [(lt.x, lt.y) for lt in lights] == [(8.0, 0.8)] and signs[0].x == 15.0
+    assert crosswalks[0].length == 3.0 and crosswalks[0].width == 1.2
+    lights_json = tmp_path / "stop_lights.json"
+    lights_json.write_text('{"traffic_lights": [{"x": -10.8, "y": 16.7}]}')
+    lights, signs, crosswalks = load_traffic_map(lights_json)
+    assert lights[0].yaw is None and signs == [] and crosswalks == []
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("stop_signs: [{x: 1}]\n")
+    with pytest.raises(MapError, match=r"stop_signs\[0\]"):
+        load_traffic_map(bad)
+
+
+def test_the_line_is_across_the_objects_facing_or_the_cars_heading():
+    car = Odometry(0.0, 5.0, 1.7, 0.0)
+    assert line_distance(car, MappedLight(8.0, 0.8, math.pi)) == pytest.approx(3.0)  # faces the car
+    assert line_distance(car, MappedLight(8.0, 0.8, None)) == pytest.approx(3.0)  # no yaw: along the heading
+    assert line_distance(Odometry(0.0, 9.0, 1.7, 0.0), MappedLight(8.0, 0.8, math.pi)) == pytest.approx(-1.0)
+
+
+class Rig:
+    def __init__(self, leaf, tmp_path):
+        self.clock = SimClock()
+        self.clock.set(0.0)
+        self.arbiter = Arbiter(self.clock)
+        self.events = Events(None, self.clock)
+        self.bb = py_trees.blackboard.Client(name="rig")
+        for key in ("/sensors/pose", "/sensors/pose_received", "/sensors/scan", "/sensors/scan_received",
+                    "/sensors/odom"):
+            self.bb.register_key(key=key, access=Access.WRITE)
+        self.leaf = leaf
+        leaf.setup(clock=self.clock, arbiter=self.arbiter, events=self.events, profile=None)
+
+    def tick(self, t, x, speed=2.0, person=None):
+        """The car at (x, 1.7) heading +x; ``person`` (x, y) puts a few LiDAR returns there."""
+        self.clock.set(t)
+        pose = Odometry(t, x, 1.7, 0.0, speed)
+        self.bb.set("/sensors/pose", pose)
+        self.bb.set("/sensors/pose_received", t)
+        self.bb.set("/sensors/odom", pose)
+        ranges = np.full(1081, np.inf, np.float32)
+        angles = -math.radians(135) + np.arange(1081) * math.radians(270) / 1080
+        if person is not None:
+            dx, dy = person[0] - (x + 0.27), person[1] - 1.7
+            k = int(np.argmin(np.abs(angles - math.atan2(dy, dx))))
+            ranges[k - 2:k + 3] = math.hypot(dx, dy)
+        self.bb.set("/sensors/scan", Scan(t, -math.radians(135), math.radians(270) / 1080, 0.06, 10.0, ranges))
+        self.bb.set("/sensors/scan_received", t)
+        self.leaf.tick_once()
+        return self.leaf.status, self.arbiter.decide()
+
+
+def test_a_person_on_the_crosswalk_in_the_cars_way_stops_it_before_the_stripes(tmp_path):
+    world = tmp_path / "world.yaml"
+    world.write_text(WORLD)
+    rig = Rig(StopForCrosswalk("Stop for crosswalk", traffic=str(world)), tmp_path)
+    # clear: nothing proposed, no limit
+    status, d = rig.tick(0.0, 6.0)
+    assert status == Status.FAILURE and d.reason == "no fresh proposal"
+    # someone walking across, in the car's way: a limit slows the car first, then a stop before the stripes
+    status, d = rig.tick(0.1, 6.0, person=(10.0, 2.0))
+    assert status == Status.FAILURE and "slowing for pedestrian on crosswalk" in rig.arbiter._limits[
+        "Stop for crosswalk (approach)"].reason
+    status, d = rig.tick(0.2, 10.0 - 0.6 - 0.4125 - 0.4, speed=0.0, person=(10.0, 2.2))
+    assert status == Status.RUNNING and d.priority == Priority.TRAFFIC and d.speed == 0.0
+    assert d.reason == "stopped_for pedestrian on crosswalk at (10.00, 2.00)"
+    assert [e["what"] for e in rig.events.recent if e["type"] == "stopped_for"] == ["pedestrian on crosswalk"]
+    # someone standing at the far end, out of the car's way, does not hold it (after clear_s)
+    status, _ = rig.tick(1.5, 8.6, speed=0.0, person=(10.0, 3.4))
+    assert status == Status.FAILURE and "crosswalk_clear" in [e["type"] for e in rig.events.recent]
+
+
+def test_on_a_crosswalk_is_the_body_on_the_stripes(tmp_path):
+    world = tmp_path / "world.yaml"
+    world.write_text(WORLD)
+    rig = Rig(OnCrosswalk("On a crosswalk", traffic=str(world)), tmp_path)
+    assert rig.tick(0.0, 8.0)[0] == Status.FAILURE  # front 0.99 m short of the stripes
+    assert rig.tick(0.1, 9.3)[0] == Status.SUCCESS  # front over them
+    assert rig.tick(0.2, 10.5)[0] == Status.SUCCESS  # body astride them
+    assert rig.tick(0.3, 11.2)[0] == Status.FAILURE  # rear past them (and the margin)
