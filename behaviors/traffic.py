@@ -30,7 +30,7 @@ from behaviors.base import Key, Param, RaceBehaviour
 from behaviors.proposals import Priority
 from behaviors.registry import register
 from skills.homography import Homography
-from skills.maps import MapError
+from skills.maps import MapError, load_map
 from skills.pedestrians import scan_points
 from skills.stoplight import (
     GREEN,
@@ -404,6 +404,7 @@ class StopForCrosswalk(_TrafficStop):
     stops ``stop_gap`` before the stripes (RUNNING), until the way has been clear ``clear_s``. A
     person standing at the far end of the crosswalk, out of the car's way, does not hold it. Once
     the car's front is on the stripes it drives on (the safety branch guards what is in front).
+    Returns within ``wall_clearance`` of the map's walls are the walls at the crosswalk's ends.
 
     Reads ``/sensors/scan``, ``/sensors/scan_received``, ``/sensors/pose``,
     ``/sensors/pose_received`` and ``/sensors/odom``. Emits ``stopped_for`` (what: pedestrian on
@@ -412,6 +413,8 @@ class StopForCrosswalk(_TrafficStop):
 
     PARAMS = {
         "traffic": _TrafficStop.COMMON_PARAMS["traffic"],
+        "map": Param("path", doc="ROS map_server YAML: returns next to its walls are not people"),
+        "wall_clearance": Param(float, 0.15, "m from a wall within which a return is the wall", minimum=0.0),
         "reach": Param(float, 6.0, "m ahead within which a crosswalk is watched", minimum=0.5),
         "decel": _TrafficStop.COMMON_PARAMS["decel"],
         "max_age": _TrafficStop.COMMON_PARAMS["max_age"],
@@ -434,6 +437,11 @@ class StopForCrosswalk(_TrafficStop):
 
     def setup(self, **kwargs) -> None:
         super().setup(**kwargs)
+        try:
+            self.floor = load_map(self.p.map)
+        except MapError as exc:
+            raise MapError(f"{self.name}: {exc}") from exc
+        self.open_floor = self.floor.inflated_free(self.p.wall_clearance)  # where a return can only be a person
         self.blocked_until = -math.inf
         self.scan_stamp = None
         self.people = None  # the returns on the crosswalk ahead, last scan
@@ -452,7 +460,12 @@ class StopForCrosswalk(_TrafficStop):
         v = -(mx - cw.x) * ws + (my - cw.y) * wc  # along the road
         hit = (np.abs(v) <= cw.width / 2.0 + self.p.margin) & (np.abs(u) <= cw.length / 2.0) & \
               (np.abs(u - offset) <= self.p.block_lateral)
-        return np.column_stack([mx[hit], my[hit]])
+        mx, my = mx[hit], my[hit]
+        r, c = self.floor.world_to_cell(mx, my)
+        inside = self.floor.in_bounds(r, c)
+        person = np.zeros(len(mx), dtype=bool)
+        person[inside] = self.open_floor[r[inside], c[inside]]
+        return np.column_stack([mx[person], my[person]])
 
     def update(self) -> Status:
         pose, speed = self.fresh()

@@ -95,7 +95,11 @@ class Rig:
 def test_a_person_on_the_crosswalk_in_the_cars_way_stops_it_before_the_stripes(tmp_path):
     world = tmp_path / "world.yaml"
     world.write_text(WORLD)
-    rig = Rig(StopForCrosswalk("Stop for crosswalk", traffic=str(world)), tmp_path)
+    from sim.testing import box_world
+
+    room = box_world(tmp_path / "room", size=(20.0, 3.0))  # free floor x 0.5-20.5, y 0.5-3.5
+    rig = Rig(StopForCrosswalk("Stop for crosswalk", traffic=str(world), map=str(room.parent / "room.yaml")),
+              tmp_path)
     # clear: nothing proposed, no limit
     status, d = rig.tick(0.0, 6.0)
     assert status == Status.FAILURE and d.reason == "no fresh proposal"
@@ -107,6 +111,14 @@ def test_a_person_on_the_crosswalk_in_the_cars_way_stops_it_before_the_stripes(t
     assert status == Status.RUNNING and d.priority == Priority.TRAFFIC and d.speed == 0.0
     assert d.reason == "stopped_for pedestrian on crosswalk at (10.00, 2.00)"
     assert [e["what"] for e in rig.events.recent if e["type"] == "stopped_for"] == ["pedestrian on crosswalk"]
+    # a return on the wall at the crosswalk's end is not a person; one on its floor is
+    wide = StopForCrosswalk("wide", traffic=str(world), map=str(room.parent / "room.yaml"), block_lateral=2.5)
+    wide.setup(clock=rig.clock, arbiter=rig.arbiter, events=rig.events, profile=None)
+    car = Odometry(0.0, 8.0, 1.7, 0.0)
+    cw = wide.crosswalks[0]
+    for person, seen in (((10.0, 3.52), 0), ((10.0, 3.1), 5)):
+        rig.tick(1.2, 8.0, speed=0.0, person=person)
+        assert len(wide._on_it(rig.bb.get("/sensors/scan"), car, cw, -0.3)) == seen
     # someone standing at the far end, out of the car's way, does not hold it (after clear_s)
     status, _ = rig.tick(1.5, 8.6, speed=0.0, person=(10.0, 3.4))
     assert status == Status.FAILURE and "crosswalk_clear" in [e["type"] for e in rig.events.recent]

@@ -57,6 +57,7 @@ root:
         - type: StopForCrosswalk
           name: Stop for crosswalk
           traffic: $traffic
+          map: $map
         - type: Sequence
           name: Pedestrians
           memory: false
