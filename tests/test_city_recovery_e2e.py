@@ -17,25 +17,16 @@ import yaml
 from skills.maps import OccupancyMap, save_centerline, save_map
 
 ROOT = Path(__file__).resolve().parents[1]
-TRAFFIC = """    - type: Sequence
-      name: Traffic
-      memory: false
-      children:
-        - type: YieldToPedestrian
-          name: Yield to pedestrian
-"""
-
-
 def city_tree(directory: Path, map_yaml: Path, lane: Path, traffic: bool) -> Path:
-    """trees/city_driving.yaml on this world's map, with a Traffic branch holding YieldToPedestrian."""
-    text = (ROOT / "trees" / "city_driving.yaml").read_text()
-    text = text.replace("../maps/city/city.yaml", str(map_yaml)).replace("../maps/city/lane.json", str(lane))
-    marker = "    # A Traffic branch"
-    assert marker in text
-    if traffic:
-        text = text.replace(marker, TRAFFIC + marker)
+    """trees/city_driving.yaml on this world's map, with its Traffic branch (YieldToPedestrian among
+    the traffic leaves; this world has no lights, signs or crosswalks) or without it."""
+    doc = yaml.safe_load((ROOT / "trees" / "city_driving.yaml").read_text())
+    if not traffic:
+        doc["root"]["children"] = [c for c in doc["root"]["children"] if c.get("name") != "Traffic"]
+    # racetree sim binds these from the world it simulates; the defaults name the same files
+    doc["args"] = {"map": str(map_yaml), "centerline": str(lane), "traffic": str(map_yaml.parent / "world.yaml")}
     path = directory / "tree.yaml"
-    path.write_text(text)
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path
 
 

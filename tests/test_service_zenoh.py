@@ -194,7 +194,7 @@ def test_a_freshness_guard_subscribes_to_its_own_sensor_only(tmp_path):
     assert channels_read() == ("odom",)
 
 
-@pytest.mark.parametrize("tree,expected", [("city_driving", ("scan", "odom", "pose")),
+@pytest.mark.parametrize("tree,expected", [("city_driving", ("scan", "image", "odom", "pose")),
                                            ("track_racing", ("scan", "image", "odom", "pose"))])
 def test_the_shipped_trees_read_these_sensors(tree, expected):
     py_trees.blackboard.Blackboard.clear()
