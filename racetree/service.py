@@ -101,7 +101,9 @@ class Service:
         if isinstance(self.clock, SimClock):
             self.bus.subscribe_ros("clock", self.clock.receive, lambda reason: self._sensor_dropped("clock", reason))
         self.bus.json_queryable("status", self.status)
-        self.tree.setup(timeout=15.0, clock=self.clock, arbiter=self.arbiter, events=self.events, profile=profile)
+        # 60 s: the leaves load maps and compile their numba kernels here, and on a loaded 2-core host
+        # (a campaign beside other jobs) that took more than 15 s.
+        self.tree.setup(timeout=60.0, clock=self.clock, arbiter=self.arbiter, events=self.events, profile=profile)
         self.alive_key = self.bus.declare_alive(name)
 
     # --- input callbacks (Zenoh threads): decode, validate, enqueue; never touch the tree -------
