@@ -72,14 +72,16 @@ def table(results: list[dict]) -> str:
             lines.append(f"| {r['world']} | {r['seed']} | error | | | | {r['error'][-80:]!r} |")
             continue
         bad = ", ".join(f"{k} {v}" for k, v in r["infractions"].items() if v) or "0"
+        seen = Counter(r["stops"])  # each distinct stop once, in order, with how often it happened
+        stops = "; ".join(f"{s}" + (f" x{seen[s]}" if seen[s] > 1 else "") for s in dict.fromkeys(r["stops"]))
         lines.append(f"| {r['world']} | {r['seed']} | {'ok' if r['ok'] else 'FAIL'} | {r['legs']} | {r['mission_s']:.1f} "
-                     f"| {bad} | {'; '.join(r['stops']) or '-'} |")
+                     f"| {bad} | {stops or '-'} |")
     lines.append("")
     for world in dict.fromkeys(r["world"] for r in results):
         rs = [r for r in results if r["world"] == world]
         done = [r for r in rs if r["ok"]]
         mean = sum(r["mission_s"] for r in done) / len(done) if done else float("nan")
-        kinds = Counter(s.split(" at ")[0] for r in rs for s in r.get("stops", []))
+        kinds = Counter(s.split(" at ")[0].split(":")[0] for r in rs for s in r.get("stops", []))
         lines.append(f"- {world}: {len(done)}/{len(rs)} clean missions, mean mission time {mean:.1f} s (clean runs); "
                      f"stops: {', '.join(f'{k} x{v}' for k, v in kinds.most_common()) or 'none'}")
     return "\n".join(lines)
