@@ -9,14 +9,25 @@ lamp is more than a colour, and each test below removes one kind of impostor:
    in the mask; the blob's outer contour still encloses them.
 2. *Shape*: one blob, small (a lamp, not the floor), about as wide as tall, and filled once its
    white centre is counted, as a disc is and a stripe of tape or a lettered banner is not.
-3. *Lit*: its bright pixels reach near-saturation (``lit_v``). A stop sign's red is paint, well
-   below the brightness of a lamp behind a lens; so is red clothing.
-4. *Housing*: the ring just outside the lamp is dark, as a light's black housing is. This is the
-   test the red floor, the banners on the track walls and the sign on its white board all fail.
+3. *Lit*: its bright pixels come near saturation (``lit_v``; less for a lamp of a few pixels,
+   which the optics' blur dims) and nothing around is brighter. A stop sign's red is paint,
+   darker than the lamp behind a lens and than the sign's own white border; so is red clothing.
+4. *Housing*: the ring just outside the lamp is dark, as a light's black housing is, and the
+   blob's own edge meets dark pixels, not a light rim. This is the test the red floor, the
+   banners on the track walls and a sign on its white board fail.
 
 The green lamp is found the same way with the green band, and :func:`read_light` reports the
 stronger of the two. :class:`LightState` makes one odd frame irrelevant, and the map gate
-(:func:`light_ahead`) makes a detection count only where a mapped light can be.
+(:func:`light_ahead`) makes a detection count only where a mapped light can be. Per camera frame,
+a behaviour does::
+
+    reading = read_light(frame)                                   # red / green / none, score, box
+    if light_ahead((x, y, yaw), speed, lights, fov) is None:      # no mapped light to stand for
+        reading = LightReading(NONE, 0.0, None)
+    state = tracker.update(reading.state)                         # tracker = LightState(frames=3)
+
+with ``lights`` from :func:`load_traffic_map` (or ``MappedLight(l.x, l.y, l.yaw)`` for a world's
+lights) and ``fov = horizontal_fov(focal_px, width_px)`` of the camera.
 """
 
 from __future__ import annotations
@@ -49,7 +60,8 @@ class LightParams:
     min_px: int = 3  # lamp diameter range, pixels (a 9 cm lamp is 3 px at 8 m on the course camera)
     max_px_frac: float = 0.16  # ... up to this fraction of the image height
     aspect: tuple[float, float] = (0.55, 1.8)  # box width / height
-    fill_min: float = 0.55  # lamp pixels (coloured or white-hot) over the box; a disc fills 0.79
+    fill_min: float = 0.45  # lamp pixels (coloured or white-hot) over the box; a disc fills 0.79, one of
+    # 5 px as little as 0.5
     core_v: int = 200  # a white-hot centre pixel counts as lamp
     lit_v: int = 200  # the 90th percentile of the coloured pixels' value reaches this ...
     brightest: float = 0.88  # ... and this fraction of the brightest pixel around the lamp
@@ -103,7 +115,6 @@ def find_red_light(image_bgr: np.ndarray, params: LightParams | None = None) -> 
 def _best_lamp(mask: np.ndarray, value: np.ndarray, max_px: int, p: LightParams):
     """(score, (x0, y0, x1, y1)) of the best lamp-like blob of ``mask``, or None."""
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    rows, cols = mask.shape
     best = None
     for c in contours:
         x, y, w, h = cv2.boundingRect(c)
@@ -177,7 +188,7 @@ def _judge_lamp(mask: np.ndarray, value: np.ndarray, box: tuple[int, int, int, i
     dark = (np.count_nonzero(outer < p.dark_v) - np.count_nonzero(v_box < p.dark_v)) / n_ring
     if dark < p.housing_min:
         return None
-    score = dark * min(1.0, fill / 0.79)
+    score = float(dark * min(1.0, fill / 0.79))
     return score if score >= p.min_score else None
 
 
@@ -214,7 +225,11 @@ class LightState:
         return self._state
 
     def reset(self, state: str = NONE) -> None:
-        self.__init__(self.frames, state)
+        """Forget the history and hold ``state`` (e.g. when the car leaves the light behind)."""
+        if state not in STATES:
+            raise ValueError(f"LightState.reset: unknown state {state!r} (one of {STATES})")
+        self._state = self._candidate = state
+        self._count = 0
 
 
 # --- the map gate ------------------------------------------------------------------------------

@@ -3,11 +3,12 @@
 Two backends give the same :class:`Detection`:
 
 - ``classical`` (the default; no model file): a stop sign is a red octagon with a white border
-  and a white legend. Red pixels are grouped into outer contours; a contour must be convex and
-  solid, fill its box as an octagon does (a disc fills 0.79, an octagon 0.83, a lane-shaped patch
-  of red floor much less), have seven to nine corners once it is big enough to show them, carry
-  white inside (the legend, once it is big enough to be drawn) and have a light border around it.
-  The border is what tells a sign from a lit red lamp, whose surround is a black housing.
+  and a white legend. Red pixels are grouped into outer contours; a contour's convex hull must
+  fill its box as an octagon does (a disc fills 0.79, an octagon 0.83, a lane-shaped patch of red
+  floor much less), be red or white all over (the legend), show seven to nine corners and white
+  inside once it is big enough to, and have a border lighter than its red all round. The border
+  is what tells a sign from a lit red lamp, whose surround is a black housing. A sign cut by the
+  top edge of the frame (0.5 m ahead) is judged by what is left: its width and its legend.
 - ``yolo`` (:class:`YoloOnnx`): a YOLO-family detector exported to ONNX, run with onnxruntime from a
   path the user gives (COCO class 11 is "stop sign", as the original team's YOLOv5n used). This
   module does the letterbox, the decoding of YOLOv5 ``(1, N, 5 + C)`` and YOLOv8 ``(1, 4 + C, N)``
@@ -16,7 +17,14 @@ Two backends give the same :class:`Detection`:
 :func:`sign_ground_point` puts a box's sign on the ground. The homography holds for floor pixels
 only, so the sign's *base* pixel is estimated from the box: below the box bottom by a multiple of
 the box size. The original team used 1.5 box heights for their sign; the simulator's sign implies
-:data:`SIM_BASE_FACTOR` for the classical box.
+:data:`SIM_BASE_FACTOR` for the classical box, whose top and bottom edges are measured to a
+fraction of a pixel (at 5 m one pixel of the base row is 8 % of the distance). Per frame::
+
+    dets = detect_stop_signs(frame)                    # or detect_stop_signs(frame, model=yolo)
+    ground = sign_ground_point(dets[0].box, homography) if dets else None   # (x, y) or None
+
+with ``sign_ground_point(box, homography, ORIGINAL_BASE_FACTOR, edge_px=0.0)`` for a YOLO box on
+the course's real sign.
 """
 
 from __future__ import annotations
@@ -193,7 +201,7 @@ def _judge_sign(contour: np.ndarray, rect, hsv: np.ndarray, red: np.ndarray, p: 
     border = np.count_nonzero(ring & (win[..., 2] >= p.border_rel * red_v)) / n_ring
     if border < p.border_min:
         return None
-    score = border * solidity
+    score = float(border * solidity)
     return score if score >= p.min_score else None
 
 
