@@ -70,8 +70,9 @@ class LightParams:
     ring: float = 0.25  # housing ring width, as a fraction of the lamp's size (>= 1 px)
     dark_v: int = 120  # housing pixels are darker than this
     housing_min: float = 0.55  # fraction of the ring that must be dark
-    rim_rel: float = 0.6  # a rim pixel is light at this fraction of the lamp's brightness ...
-    rim_max: float = 0.65  # ... and a blob with more of its rim light is paint (a sign), not a lamp
+    rim_v: float = 0.6  # an edge pixel is pale at this fraction of the blob's brightness ...
+    rim_s: float = 0.75  # ... and of its saturation; a lamp's edge has up to 0.17 of them pale,
+    rim_max: float = 0.3  # a far sign's (its white border blurred in) 0.43 and more
     min_score: float = 0.45
 
 
@@ -94,12 +95,11 @@ def read_light(image_bgr: np.ndarray, params: LightParams | None = None) -> Ligh
     h = img.shape[0]
     r0, r1 = int(p.band[0] * h), max(int(p.band[1] * h), int(p.band[0] * h) + 1)
     hsv = cv2.cvtColor(img[r0:r1], cv2.COLOR_BGR2HSV)
-    value = hsv[..., 2]
     max_px = max(p.min_px, int(p.max_px_frac * h))
     best = LightReading(NONE, 0.0, None)
     for state, hue in ((RED, p.red_hue), (GREEN, p.green_hue)):
         mask = hue_mask(hsv, hue, p.s_min, p.v_min)
-        found = _best_lamp(mask, value, max_px, p)
+        found = _best_lamp(mask, hsv, max_px, p)
         if found is not None and found[0] > best.score:
             score, (x0, y0, x1, y1) = found
             best = LightReading(state, score, Box(x0, y0 + r0, x1, y1 + r0))
@@ -112,8 +112,9 @@ def find_red_light(image_bgr: np.ndarray, params: LightParams | None = None) -> 
     return reading.box if reading.state == RED else None
 
 
-def _best_lamp(mask: np.ndarray, value: np.ndarray, max_px: int, p: LightParams):
+def _best_lamp(mask: np.ndarray, hsv: np.ndarray, max_px: int, p: LightParams):
     """(score, (x0, y0, x1, y1)) of the best lamp-like blob of ``mask``, or None."""
+    value = hsv[..., 2]
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     best = None
     for c in contours:
@@ -122,25 +123,29 @@ def _best_lamp(mask: np.ndarray, value: np.ndarray, max_px: int, p: LightParams)
             continue
         box = _lamp_square(value, x, y, w, h)
         found = _judge_lamp(mask, value, box, p)
-        if found is not None and (best is None or found > best[0]) and not _light_rim(c, value, x, y, w, h, p):
+        if found is not None and (best is None or found > best[0]) and not _pale_rim(c, hsv, x, y, w, h, p):
             best = (found, box)
     return best
 
 
-def _light_rim(contour: np.ndarray, value: np.ndarray, x: int, y: int, w: int, h: int, p: LightParams) -> bool:
-    """Whether the pixels just outside the blob are mostly about as bright as it: a painted red
-    with a white rim (a stop sign's border, blurred into it), not a lamp, whose edge meets its
-    housing. Only a candidate that passed every other test gets here."""
-    rows, cols = value.shape
+def _pale_rim(contour: np.ndarray, hsv: np.ndarray, x: int, y: int, w: int, h: int, p: LightParams) -> bool:
+    """Whether the blob's edge is mostly pale: about as bright as the blob but less saturated, as
+    where a stop sign's red meets its white border (blurred into the red or not). A lamp's edge
+    meets its black housing and only darkens. Only a candidate that passed every other test gets
+    here."""
+    rows, cols = hsv.shape[:2]
     X0, Y0, X1, Y1 = max(x - 1, 0), max(y - 1, 0), min(x + w + 1, cols), min(y + h + 1, rows)
-    win = value[Y0:Y1, X0:X1]
-    blob = np.zeros(win.shape, dtype=np.uint8)
+    win = hsv[Y0:Y1, X0:X1]
+    blob = np.zeros(win.shape[:2], dtype=np.uint8)
     cv2.drawContours(blob, [contour - np.array([X0, Y0])], -1, 1, -1)
-    ring = cv2.dilate(blob, np.ones((3, 3), np.uint8)) > blob
-    if not ring.any():
-        return False
-    lit = float(np.percentile(win[blob > 0], 90))
-    return np.count_nonzero(win[ring] >= p.rim_rel * lit) > p.rim_max * np.count_nonzero(ring)
+    cross = np.ones((3, 3), np.uint8)
+    edge = cv2.dilate(blob, cross) > cv2.erode(blob, cross)  # one pixel either side of the contour
+    inside = blob > 0
+    s, v = win[..., 1], win[..., 2]
+    lit = float(np.percentile(v[inside], 90))
+    sat = float(np.median(s[inside]))
+    pale = (v >= p.rim_v * lit) & (s <= p.rim_s * sat)
+    return np.count_nonzero(pale & edge) > p.rim_max * np.count_nonzero(edge)
 
 
 def _lamp_square(value: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[int, int, int, int]:
