@@ -108,10 +108,14 @@ def detect_stop_signs(image_bgr: np.ndarray, model: YoloOnnx | None = None,
         x, y, w, h = cv2.boundingRect(c)
         if min(w, h) < p.min_px and y > 0:  # (one cut by the top edge is judged by its width)
             continue
-        score = _judge_sign(c, (x, y, w, h), hsv, red, p)
-        if score is not None:
-            top, bottom = _rows_subpixel(img, red, x, y, w, h)
-            out.append(Detection(Box(x, top, x + w, bottom), score, "classical"))
+        judged = _judge_sign(c, (x, y, w, h), hsv, red, p)
+        if judged is not None:
+            score, legend = judged
+            top, bottom = _edges_subpixel(img, red, x, y, w, h)
+            left, right = float(x), float(x + w)
+            if not legend:  # no letters reach into the side strips: measure them too
+                left, right = _edges_subpixel(img.transpose(1, 0, 2), red.T, y, x, h, w)
+            out.append(Detection(Box(left, top, right, bottom), score, "classical"))
     # A piece of red between the letters of a near sign is a sign-like blob of its own.
     out = [d for d in out if not any(o is not d and _inside(d.box, o.box) for o in out)]
     out.sort(key=lambda d: -d.score)
@@ -122,15 +126,16 @@ def _inside(a: Box, b: Box) -> bool:
     return a.x0 >= b.x0 and a.x1 <= b.x1 and a.y0 >= b.y0 and a.y1 <= b.y1 and (a.width * a.height < b.width * b.height)
 
 
-def _rows_subpixel(img: np.ndarray, red: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[float, float]:
-    """The sign's top and bottom edges to a fraction of a pixel (pixel row i spans i to i + 1).
+def _edges_subpixel(img: np.ndarray, red: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[float, float]:
+    """The sign's top and bottom edges to a fraction of a pixel (pixel row i spans i to i + 1);
+    its left and right edges when given the image and mask transposed.
 
-    The ground distance hangs on the bottom edge and the height: at 5 m one pixel is 8 % of it,
+    The ground distance hangs on the bottom edge and the size: at 5 m one pixel is 8 % of it,
     and a mask's box is off by one where anti-aliasing and blur soften the edge. Across the
     middle columns each pixel's redness (R - max(G, B), linear in how much of the pixel the red
     covers) over the sign's full redness is the covered fraction; summed down a strip that
-    starts inside the red (below the legend) and ends outside, it is the edge's distance from
-    the strip's start. A top edge cut by the frame stays where the box says."""
+    starts inside the red (clear of the legend) and ends outside, it is the edge's distance from
+    the strip's start. An edge cut by the frame stays where the box says."""
     rows, cols = red.shape
     c0, c1 = x + int(0.35 * w), max(x + int(0.65 * w), x + int(0.35 * w) + 1)
     k = max(2, int(0.2 * h))
@@ -153,8 +158,9 @@ def _rows_subpixel(img: np.ndarray, red: np.ndarray, x: int, y: int, w: int, h: 
     return top, bottom
 
 
-def _judge_sign(contour: np.ndarray, rect, hsv: np.ndarray, red: np.ndarray, p: SignParams) -> float | None:
-    """The sign score of one red contour, None when a test fails."""
+def _judge_sign(contour: np.ndarray, rect, hsv: np.ndarray, red: np.ndarray,
+                p: SignParams) -> tuple[float, bool] | None:
+    """(score, whether a legend shows) of one red contour, None when a test fails."""
     x, y, w, h = rect
     rows, cols = hsv.shape[:2]
     if x == 0 or x + w == cols or y + h == rows:
@@ -191,6 +197,9 @@ def _judge_sign(contour: np.ndarray, rect, hsv: np.ndarray, red: np.ndarray, p: 
         return None
     if (size >= p.legend_px or clipped) and np.count_nonzero(white & inside_b) / n_in < p.legend_min:
         return None
+    # White well inside the red: a legend, which would spoil a sub-pixel measure of the sides.
+    core = cv2.erode(inside, np.ones((5, 5), np.uint8)) > 0
+    legend = np.count_nonzero(white & core) >= 2
     # The border: light all round, as a sign's white rim is and a lamp's black housing is not.
     ring = cv2.dilate(inside, np.ones((2 * k + 1, 2 * k + 1), np.uint8)) > inside
     n_ring = np.count_nonzero(ring)
@@ -202,7 +211,7 @@ def _judge_sign(contour: np.ndarray, rect, hsv: np.ndarray, red: np.ndarray, p: 
     if border < p.border_min:
         return None
     score = float(border * solidity)
-    return score if score >= p.min_score else None
+    return (score, legend) if score >= p.min_score else None
 
 
 def sign_ground_point(box: Box, homography: Homography, base_factor: float = SIM_BASE_FACTOR,
@@ -210,13 +219,14 @@ def sign_ground_point(box: Box, homography: Homography, base_factor: float = SIM
     """Where the sign of ``box`` stands on the ground: (x forward, y left) in metres in the frame
     the homography maps to (the car's), or None when that base pixel is at or above the horizon.
 
-    The base pixel is below the box's bottom centre by ``base_factor`` times the box height, or
-    times its width when the box touches the frame's top edge (a near sign is cut there and keeps
-    its width). ``edge_px`` is how far the box overstates the sign at each edge (the simulator's
+    The base pixel is below the box's bottom centre by ``base_factor`` times the box size: the
+    mean of its height and width (equal for the octagon, and two measurements are steadier than
+    one), or its width when the box touches the frame's top edge (a near sign is cut there and
+    keeps its width). ``edge_px`` is how far the box overstates the sign at each edge (the simulator's
     anti-aliased sign: :data:`SIM_EDGE_PX`; a tight box: 0). Use :data:`ORIGINAL_BASE_FACTOR` (1.5) for the original team's rule
     and :data:`SIM_BASE_FACTOR` for the classical box on the simulator's sign.
     """
-    size = (box.width if box.y0 <= 0 else box.height) - 2 * edge_px
+    size = (box.width if box.y0 <= 0 else (box.width + box.height) / 2) - 2 * edge_px
     u = (box.x0 + box.x1) / 2.0 - 0.5  # the homography's pixel (i, j) is the pixel's centre
     v = box.y1 - edge_px + base_factor * size - 0.5
     xy = homography.to_ground(np.array([[u, v]]))[0]
