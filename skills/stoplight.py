@@ -63,7 +63,7 @@ class LightParams:
     fill_min: float = 0.45  # lamp pixels (coloured or white-hot) over the box; a disc fills 0.79, one of
     # 5 px as little as 0.5
     core_v: int = 200  # a white-hot centre pixel counts as lamp
-    lit_v: int = 200  # the 90th percentile of the coloured pixels' value reaches this ...
+    lit_v: int = 175  # the 90th percentile of the coloured pixels' value reaches this ...
     brightest: float = 0.88  # ... and this fraction of the brightest pixel around the lamp
     small_px: int = 6  # a lamp this small (a light 6 m off or more) is dimmed by the optics' blur ...
     small_lit_v: int = 165  # ... so its coloured pixels need only reach this
@@ -182,10 +182,12 @@ def _judge_lamp(mask: np.ndarray, value: np.ndarray, box: tuple[int, int, int, i
     k = max(1, int(round(p.ring * size)))
     X0, Y0, X1, Y1 = max(x0 - k, 0), max(y0 - k, 0), min(x1 + k, cols), min(y1 + k, rows)
     outer = value[Y0:Y1, X0:X1]
+    around = outer.copy()
+    around[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = 0  # the lamp's own white-hot centre may outshine it
     # A lamp is the brightest thing around it; a painted red (a stop sign, clothing) is darker
     # than the white beside it, however the exposure scales both.
     need = p.lit_v if size > p.small_px else p.small_lit_v
-    if lit < need or lit < p.brightest * float(outer.max()):
+    if lit < need or lit < p.brightest * float(around.max()):
         return None
     n_ring = outer.size - v_box.size
     if n_ring < 0.5 * ((size + 2 * k) ** 2 - size * size):  # mostly off the frame: no housing to see
