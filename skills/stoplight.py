@@ -73,6 +73,7 @@ class LightParams:
     rim_v: float = 0.6  # an edge pixel is pale at this fraction of the blob's brightness ...
     rim_s: float = 0.75  # ... and of its saturation; a lamp's edge has up to 0.17 of them pale,
     rim_max: float = 0.3  # a far sign's (its white border blurred in) 0.43 and more
+    saturated_v: int = 235  # a lamp's inside at this value is saturated: its edge cannot be brighter
     min_score: float = 0.45
 
 
@@ -123,29 +124,36 @@ def _best_lamp(mask: np.ndarray, hsv: np.ndarray, max_px: int, p: LightParams):
             continue
         box = _lamp_square(value, x, y, w, h)
         found = _judge_lamp(mask, value, box, p)
-        if found is not None and (best is None or found > best[0]) and not _pale_rim(c, hsv, x, y, w, h, p):
+        if found is not None and (best is None or found > best[0]) and not _painted(c, hsv, x, y, w, h, p):
             best = (found, box)
     return best
 
 
-def _pale_rim(contour: np.ndarray, hsv: np.ndarray, x: int, y: int, w: int, h: int, p: LightParams) -> bool:
-    """Whether the blob's edge is mostly pale: about as bright as the blob but less saturated, as
-    where a stop sign's red meets its white border (blurred into the red or not). A lamp's edge
-    meets its black housing and only darkens. Only a candidate that passed every other test gets
-    here."""
+def _painted(contour: np.ndarray, hsv: np.ndarray, x: int, y: int, w: int, h: int, p: LightParams) -> bool:
+    """Whether the blob looks like paint with a white border (a stop sign), not a lamp: its edge
+    is mostly pale (about as bright as the blob but less saturated, where the red meets the
+    border, blurred into it or not), or brighter than its unsaturated inside. A lamp's edge
+    meets its black housing and only darkens. Only a candidate that passed every other test
+    gets here."""
     rows, cols = hsv.shape[:2]
     X0, Y0, X1, Y1 = max(x - 1, 0), max(y - 1, 0), min(x + w + 1, cols), min(y + h + 1, rows)
     win = hsv[Y0:Y1, X0:X1]
     blob = np.zeros(win.shape[:2], dtype=np.uint8)
     cv2.drawContours(blob, [contour - np.array([X0, Y0])], -1, 1, -1)
     cross = np.ones((3, 3), np.uint8)
-    edge = cv2.dilate(blob, cross) > cv2.erode(blob, cross)  # one pixel either side of the contour
+    inner = cv2.erode(blob, cross)
+    edge = cv2.dilate(blob, cross) > inner  # one pixel either side of the contour
     inside = blob > 0
     s, v = win[..., 1], win[..., 2]
     lit = float(np.percentile(v[inside], 90))
     sat = float(np.median(s[inside]))
     pale = (v >= p.rim_v * lit) & (s <= p.rim_s * sat)
-    return np.count_nonzero(pale & edge) > p.rim_max * np.count_nonzero(edge)
+    if np.count_nonzero(pale & edge) > p.rim_max * np.count_nonzero(edge):
+        return True
+    if not inner.any():
+        return False
+    core = float(np.median(v[inner > 0]))
+    return core < p.saturated_v and float(np.median(v[inside & (inner == 0)])) >= core
 
 
 def _lamp_square(value: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[int, int, int, int]:

@@ -62,7 +62,7 @@ def test_simulated_signs_half_to_6_m_found_and_placed(tmp_path):
         if dets:
             d, g = math.hypot(*s.ground), sign_ground_point(dets[0].box, h)
             close += g is not None and abs(math.hypot(*g) - d) <= max(0.1 * d, 0.1)
-    assert found >= 0.9 * n and close >= 0.85 * n
+    assert found >= 0.9 * n and close >= 0.9 * n
     distractors = [(), ("light_red",), ("light_green",), ("pedestrian",), ("stop_sign_back",)]
     false = [detect_stop_signs(maker.scene(rng, None, 3.0, distractors[i % 5]).image) for i in range(n)]
     assert [d for d in false if d] == []
