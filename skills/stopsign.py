@@ -81,7 +81,7 @@ class SignParams:
     solidity_min: float = 0.88  # red or white pixels over the convex hull
     corners_px: int = 28  # from this size on, the polygon must show 7-9 corners ...
     legend_px: int = 30  # ... and white must be inside (the legend)
-    legend_min: float = 0.04  # fraction of the box that is white, inside the contour
+    legend_min: float = 0.04  # fraction of the hull that is white
     white_s: int = 130  # white: low saturation (a blurred legend is pink) ...
     white_v: int = 140  # ... and bright
     ring: float = 0.03  # border ring width, as a fraction of the sign's size (>= 1 px)
