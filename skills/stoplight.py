@@ -9,14 +9,25 @@ lamp is more than a colour, and each test below removes one kind of impostor:
    in the mask; the blob's outer contour still encloses them.
 2. *Shape*: one blob, small (a lamp, not the floor), about as wide as tall, and filled once its
    white centre is counted, as a disc is and a stripe of tape or a lettered banner is not.
-3. *Lit*: its bright pixels reach near-saturation (``lit_v``). A stop sign's red is paint, well
-   below the brightness of a lamp behind a lens; so is red clothing.
-4. *Housing*: the ring just outside the lamp is dark, as a light's black housing is. This is the
-   test the red floor, the banners on the track walls and the sign on its white board all fail.
+3. *Lit*: its bright pixels come near saturation (``lit_v``; less for a lamp of a few pixels,
+   which the optics' blur dims) and nothing around is brighter. A stop sign's red is paint,
+   darker than the lamp behind a lens and than the sign's own white border; so is red clothing.
+4. *Housing*: the ring just outside the lamp is dark, as a light's black housing is, and the
+   blob's own edge meets dark pixels, not a light rim. This is the test the red floor, the
+   banners on the track walls and a sign on its white board fail.
 
 The green lamp is found the same way with the green band, and :func:`read_light` reports the
 stronger of the two. :class:`LightState` makes one odd frame irrelevant, and the map gate
-(:func:`light_ahead`) makes a detection count only where a mapped light can be.
+(:func:`light_ahead`) makes a detection count only where a mapped light can be. Per camera frame,
+a behaviour does::
+
+    reading = read_light(frame)                                   # red / green / none, score, box
+    if light_ahead((x, y, yaw), speed, lights, fov) is None:      # no mapped light to stand for
+        reading = LightReading(NONE, 0.0, None)
+    state = tracker.update(reading.state)                         # tracker = LightState(frames=3)
+
+with ``lights`` from :func:`load_traffic_map` (or ``MappedLight(l.x, l.y, l.yaw)`` for a world's
+lights) and ``fov = horizontal_fov(focal_px, width_px)`` of the camera.
 """
 
 from __future__ import annotations
@@ -49,17 +60,20 @@ class LightParams:
     min_px: int = 3  # lamp diameter range, pixels (a 9 cm lamp is 3 px at 8 m on the course camera)
     max_px_frac: float = 0.16  # ... up to this fraction of the image height
     aspect: tuple[float, float] = (0.55, 1.8)  # box width / height
-    fill_min: float = 0.55  # lamp pixels (coloured or white-hot) over the box; a disc fills 0.79
+    fill_min: float = 0.45  # lamp pixels (coloured or white-hot) over the box; a disc fills 0.79, one of
+    # 5 px as little as 0.5
     core_v: int = 200  # a white-hot centre pixel counts as lamp
-    lit_v: int = 200  # the 90th percentile of the coloured pixels' value reaches this ...
+    lit_v: int = 175  # the 90th percentile of the coloured pixels' value reaches this ...
     brightest: float = 0.88  # ... and this fraction of the brightest pixel around the lamp
     small_px: int = 6  # a lamp this small (a light 6 m off or more) is dimmed by the optics' blur ...
     small_lit_v: int = 165  # ... so its coloured pixels need only reach this
     ring: float = 0.25  # housing ring width, as a fraction of the lamp's size (>= 1 px)
     dark_v: int = 120  # housing pixels are darker than this
     housing_min: float = 0.55  # fraction of the ring that must be dark
-    rim_rel: float = 0.6  # a rim pixel is light at this fraction of the lamp's brightness ...
-    rim_max: float = 0.65  # ... and a blob with more of its rim light is paint (a sign), not a lamp
+    rim_v: float = 0.6  # an edge pixel is pale at this fraction of the blob's brightness ...
+    rim_s: float = 0.75  # ... and of its saturation; a lamp's edge has up to 0.17 of them pale,
+    rim_max: float = 0.3  # a far sign's (its white border blurred in) 0.43 and more
+    saturated_v: int = 235  # a lamp's inside at this value is saturated: its edge cannot be brighter
     min_score: float = 0.45
 
 
@@ -82,12 +96,11 @@ def read_light(image_bgr: np.ndarray, params: LightParams | None = None) -> Ligh
     h = img.shape[0]
     r0, r1 = int(p.band[0] * h), max(int(p.band[1] * h), int(p.band[0] * h) + 1)
     hsv = cv2.cvtColor(img[r0:r1], cv2.COLOR_BGR2HSV)
-    value = hsv[..., 2]
     max_px = max(p.min_px, int(p.max_px_frac * h))
     best = LightReading(NONE, 0.0, None)
     for state, hue in ((RED, p.red_hue), (GREEN, p.green_hue)):
         mask = hue_mask(hsv, hue, p.s_min, p.v_min)
-        found = _best_lamp(mask, value, max_px, p)
+        found = _best_lamp(mask, hsv, max_px, p)
         if found is not None and found[0] > best.score:
             score, (x0, y0, x1, y1) = found
             best = LightReading(state, score, Box(x0, y0 + r0, x1, y1 + r0))
@@ -100,10 +113,10 @@ def find_red_light(image_bgr: np.ndarray, params: LightParams | None = None) -> 
     return reading.box if reading.state == RED else None
 
 
-def _best_lamp(mask: np.ndarray, value: np.ndarray, max_px: int, p: LightParams):
+def _best_lamp(mask: np.ndarray, hsv: np.ndarray, max_px: int, p: LightParams):
     """(score, (x0, y0, x1, y1)) of the best lamp-like blob of ``mask``, or None."""
+    value = hsv[..., 2]
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    rows, cols = mask.shape
     best = None
     for c in contours:
         x, y, w, h = cv2.boundingRect(c)
@@ -111,25 +124,36 @@ def _best_lamp(mask: np.ndarray, value: np.ndarray, max_px: int, p: LightParams)
             continue
         box = _lamp_square(value, x, y, w, h)
         found = _judge_lamp(mask, value, box, p)
-        if found is not None and (best is None or found > best[0]) and not _light_rim(c, value, x, y, w, h, p):
+        if found is not None and (best is None or found > best[0]) and not _painted(c, hsv, x, y, w, h, p):
             best = (found, box)
     return best
 
 
-def _light_rim(contour: np.ndarray, value: np.ndarray, x: int, y: int, w: int, h: int, p: LightParams) -> bool:
-    """Whether the pixels just outside the blob are mostly about as bright as it: a painted red
-    with a white rim (a stop sign's border, blurred into it), not a lamp, whose edge meets its
-    housing. Only a candidate that passed every other test gets here."""
-    rows, cols = value.shape
+def _painted(contour: np.ndarray, hsv: np.ndarray, x: int, y: int, w: int, h: int, p: LightParams) -> bool:
+    """Whether the blob looks like paint with a white border (a stop sign), not a lamp: its edge
+    is mostly pale (about as bright as the blob but less saturated, where the red meets the
+    border, blurred into it or not), or brighter than its unsaturated inside. A lamp's edge
+    meets its black housing and only darkens. Only a candidate that passed every other test
+    gets here."""
+    rows, cols = hsv.shape[:2]
     X0, Y0, X1, Y1 = max(x - 1, 0), max(y - 1, 0), min(x + w + 1, cols), min(y + h + 1, rows)
-    win = value[Y0:Y1, X0:X1]
-    blob = np.zeros(win.shape, dtype=np.uint8)
+    win = hsv[Y0:Y1, X0:X1]
+    blob = np.zeros(win.shape[:2], dtype=np.uint8)
     cv2.drawContours(blob, [contour - np.array([X0, Y0])], -1, 1, -1)
-    ring = cv2.dilate(blob, np.ones((3, 3), np.uint8)) > blob
-    if not ring.any():
+    cross = np.ones((3, 3), np.uint8)
+    inner = cv2.erode(blob, cross)
+    edge = cv2.dilate(blob, cross) > inner  # one pixel either side of the contour
+    inside = blob > 0
+    s, v = win[..., 1], win[..., 2]
+    lit = float(np.percentile(v[inside], 90))
+    sat = float(np.median(s[inside]))
+    pale = (v >= p.rim_v * lit) & (s <= p.rim_s * sat)
+    if np.count_nonzero(pale & edge) > p.rim_max * np.count_nonzero(edge):
+        return True
+    if not inner.any():
         return False
-    lit = float(np.percentile(win[blob > 0], 90))
-    return np.count_nonzero(win[ring] >= p.rim_rel * lit) > p.rim_max * np.count_nonzero(ring)
+    core = float(np.median(v[inner > 0]))
+    return core < p.saturated_v and float(np.median(v[inside & (inner == 0)])) >= core
 
 
 def _lamp_square(value: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[int, int, int, int]:
@@ -166,10 +190,12 @@ def _judge_lamp(mask: np.ndarray, value: np.ndarray, box: tuple[int, int, int, i
     k = max(1, int(round(p.ring * size)))
     X0, Y0, X1, Y1 = max(x0 - k, 0), max(y0 - k, 0), min(x1 + k, cols), min(y1 + k, rows)
     outer = value[Y0:Y1, X0:X1]
+    around = outer.copy()
+    around[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = 0  # the lamp's own white-hot centre may outshine it
     # A lamp is the brightest thing around it; a painted red (a stop sign, clothing) is darker
     # than the white beside it, however the exposure scales both.
     need = p.lit_v if size > p.small_px else p.small_lit_v
-    if lit < need or lit < p.brightest * float(outer.max()):
+    if lit < need or lit < p.brightest * float(around.max()):
         return None
     n_ring = outer.size - v_box.size
     if n_ring < 0.5 * ((size + 2 * k) ** 2 - size * size):  # mostly off the frame: no housing to see
@@ -177,7 +203,7 @@ def _judge_lamp(mask: np.ndarray, value: np.ndarray, box: tuple[int, int, int, i
     dark = (np.count_nonzero(outer < p.dark_v) - np.count_nonzero(v_box < p.dark_v)) / n_ring
     if dark < p.housing_min:
         return None
-    score = dark * min(1.0, fill / 0.79)
+    score = float(dark * min(1.0, fill / 0.79))
     return score if score >= p.min_score else None
 
 
@@ -214,7 +240,11 @@ class LightState:
         return self._state
 
     def reset(self, state: str = NONE) -> None:
-        self.__init__(self.frames, state)
+        """Forget the history and hold ``state`` (e.g. when the car leaves the light behind)."""
+        if state not in STATES:
+            raise ValueError(f"LightState.reset: unknown state {state!r} (one of {STATES})")
+        self._state = self._candidate = state
+        self._count = 0
 
 
 # --- the map gate ------------------------------------------------------------------------------
