@@ -66,9 +66,14 @@ def corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: float,
 
 @njit(cache=True, nogil=True)
 def _in_corridor(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, half_width: float, range_min: float,
-                 x_offset: float) -> np.ndarray:
-    """x of the finite returns at or beyond ``range_min`` with x > 0 and |y| <= half_width, in beam
-    order; x = r cos + x_offset and y = r sin, rounded as numpy rounds them (no fused multiply-add)."""
+                 x_offset: float, k: float = 0.0) -> np.ndarray:
+    """Of the finite returns at or beyond ``range_min``, in beam order, with x = r cos + x_offset
+    and y = r sin: straight (``k`` = 0), x of those with x > 0 and |y| <= half_width, rounded as
+    numpy rounds them (no fused multiply-add); along the arc of curvature ``k``, the arc length
+    of those within half_width of it (:func:`arc_corridor_returns`)."""
+    radius = 1.0 / k if k != 0.0 else 0.0  # signed: the centre is at (0, radius), left for a left turn
+    abs_r = abs(radius)
+    sign = 1.0 if k > 0 else -1.0
     out = np.empty(r.shape[0])
     n = 0
     for i in range(r.shape[0]):
@@ -76,11 +81,20 @@ def _in_corridor(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, half_width
         if not (math.isfinite(ri) and ri >= range_min):
             continue
         x = ri * cos_a[i] + x_offset
-        if x > 0.0 and abs(ri * sin_a[i]) <= half_width:
-            out[n] = x
+        if k == 0.0:
+            if x > 0.0 and abs(ri * sin_a[i]) <= half_width:
+                out[n] = x
+                n += 1
+            continue
+        dy = ri * sin_a[i] - radius
+        if abs(math.hypot(x, dy) - abs_r) > half_width:
+            continue
+        # angle swept about the centre from the car (at angle -pi/2 * sign) to the return
+        swept = (sign * (math.atan2(dy, x) + sign * 0.5 * math.pi)) % (2.0 * math.pi)
+        if 0.0 < swept <= math.pi:
+            out[n] = swept * abs_r
             n += 1
     return out[:n].copy()
-
 
 def corridor_clearance(ranges: np.ndarray, angles: np.ndarray, half_width: float,
                        range_min: float = 0.0, x_offset: float = 0.0) -> float:
@@ -115,34 +129,7 @@ def arc_corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: flo
         a = np.asarray(angles, dtype=np.float64)
         directions = (np.cos(a), np.sin(a))
     cos_a, sin_a = directions
-    return _in_arc(r, cos_a, sin_a, float(half_width), float(range_min), float(x_offset), k)
-
-
-@njit(cache=True, nogil=True)
-def _in_arc(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, half_width: float, range_min: float,
-            x_offset: float, k: float) -> np.ndarray:
-    """Arc length of the finite returns at or beyond ``range_min`` inside the curved corridor."""
-    radius = 1.0 / k  # signed: the centre is at (0, radius), left of the car for a left turn
-    abs_r = abs(radius)
-    sign = 1.0 if k > 0 else -1.0
-    out = np.empty(r.shape[0])
-    n = 0
-    for i in range(r.shape[0]):
-        ri = r[i]
-        if not (math.isfinite(ri) and ri >= range_min):
-            continue
-        x = ri * cos_a[i] + x_offset
-        y = ri * sin_a[i]
-        dy = y - radius
-        if abs(math.hypot(x, dy) - abs_r) > half_width:
-            continue
-        # angle swept about the centre from the car (at angle -pi/2 * sign) to the return
-        swept = sign * (math.atan2(dy, x) + sign * 0.5 * math.pi)
-        swept = swept % (2.0 * math.pi)
-        if 0.0 < swept <= math.pi:
-            out[n] = swept * abs_r
-            n += 1
-    return out[:n].copy()
+    return _in_corridor(r, cos_a, sin_a, float(half_width), float(range_min), float(x_offset), k)
 
 
 def slow_speed(clearance: float, stop_reach: float, decel: float, floor: float) -> float:

@@ -11,6 +11,7 @@ from behaviors.pedestrians import YieldToPedestrian
 from behaviors.proposals import Priority, Proposal
 from bridges.types import Odometry, Scan
 from racetree.arbiter import Arbiter
+from racetree.bus import Events
 from racetree.clock import SimClock
 from skills.pedestrians import Tracker, clusters, in_the_way, scan_points, to_map
 
@@ -105,17 +106,9 @@ def step(node, w, clock, t, posts, car_x=0.0, speed=0.0):
     return node.status
 
 
-class Events:
-    def __init__(self):
-        self.seen = []
-
-    def emit(self, kind, **fields):
-        self.seen.append((kind, fields))
-
-
 def test_yield_stops_for_a_crossing_pedestrian_and_lets_the_car_go_when_clear(rig):
     node, w, clock, arbiter = rig
-    node.events = Events()
+    node.events = Events(None, clock)
     # a pillar that never moves, 1 m right of the lane and 3 m ahead: not a person
     for k in range(40):
         assert step(node, w, clock, 0.025 * k, [(3.0, -1.0)]) == Status.FAILURE
@@ -131,8 +124,8 @@ def test_yield_stops_for_a_crossing_pedestrian_and_lets_the_car_go_when_clear(ri
     d = arbiter.decide()
     assert (d.speed, d.priority, d.reason) == (0.0, Priority.TRAFFIC, "yielding to pedestrian")
     assert node.read("pedestrian")["distance"] == pytest.approx(1.6 - 0.25, abs=0.2)
-    assert [k for k, _ in node.events.seen] == ["stopped_for"]
-    assert node.events.seen[0][1]["position"][0] == pytest.approx(1.6 - 0.2, abs=0.15)
+    assert [e["type"] for e in node.events.recent] == ["stopped_for"]
+    assert node.events.recent[0]["position"][0] == pytest.approx(1.6 - 0.2, abs=0.15)
     # it goes on across; the car waits until it is out and clear_s has passed
     while y > -1.6:
         t += 0.025
@@ -144,7 +137,7 @@ def test_yield_stops_for_a_crossing_pedestrian_and_lets_the_car_go_when_clear(ri
         t += 0.025
         status = step(node, w, clock, t, [(3.0, -1.0), (1.6, -1.6)])
     assert status == Status.FAILURE and node.read("pedestrian") is None
-    assert [k for k, _ in node.events.seen] == ["stopped_for", "yield_clear"]
+    assert [e["type"] for e in node.events.recent] == ["stopped_for", "yield_clear"]
 
 
 def test_yield_slows_the_car_towards_a_person_far_ahead_and_keeps_the_mission_steering(rig):

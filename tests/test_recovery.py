@@ -11,18 +11,11 @@ from behaviors.proposals import Priority
 from behaviors.recovery import BackUp, RequestReplan, Stuck
 from bridges.types import Odometry, Scan
 from racetree.arbiter import Arbiter
+from racetree.bus import Events
 from racetree.clock import SimClock
 from skills.safety import rear_intrusions
 
 ANGLES = np.linspace(-3 * math.pi / 4, 3 * math.pi / 4, 1081)
-
-
-class Events:
-    def __init__(self):
-        self.seen = []
-
-    def emit(self, kind, **fields):
-        self.seen.append((kind, fields))
 
 
 @pytest.fixture
@@ -44,7 +37,7 @@ def rig():
 def test_stuck_waits_for_a_lasting_stop_then_gives_up_after_max_tries(rig):
     clock, arbiter, w = rig
     node = Stuck(name="stuck", after_s=2.0, max_tries=2)
-    node.setup(clock=clock, arbiter=arbiter, events=Events())
+    node.setup(clock=clock, arbiter=arbiter, events=Events(None, clock))
     w.set("/sensors/odom", Odometry(0, 0, 0, 0, 0.0))
 
     def at(t, distance=0.6, blocked=True):
@@ -62,7 +55,7 @@ def test_stuck_waits_for_a_lasting_stop_then_gives_up_after_max_tries(rig):
     assert at(7.0) == Status.FAILURE and at(9.0) == Status.FAILURE  # a third time: it gives up
     assert node.read("failed").startswith("stuck 0.60 m from an obstacle after 2 recoveries")
     assert node.read("state").startswith("mission failed: ")
-    assert [k for k, _ in node.events.seen] == ["recovery", "recovery", "mission_failed"]
+    assert [e["type"] for e in node.events.recent] == ["recovery", "recovery", "mission_failed"]
     assert at(20.0) == Status.FAILURE  # and stays given up in that leg
     w.set("/mission/leg", 1)  # the next leg starts afresh
     assert at(21.0) == Status.FAILURE and at(23.0) == Status.SUCCESS and node.read("failed") is None
@@ -103,7 +96,7 @@ def test_rear_intrusions_ignore_a_wall_beside_the_car_and_see_someone_stepping_i
 def test_backup_reverses_its_distance_with_the_nose_swinging_towards_the_route(rig):
     clock, arbiter, w = rig
     node = BackUp(name="back", distance=0.5, speed=0.4)
-    node.setup(clock=clock, arbiter=arbiter, events=Events())
+    node.setup(clock=clock, arbiter=arbiter, events=Events(None, clock))
     w.set("/sensors/scan", scan_with(side_wall()))
     w.set("/sensors/odom", Odometry(0, 0.0, 0.0, 0.0, 0.0))
     w.set("/sensors/pose", Odometry(0, 0.0, 0.0, 0.0, 0.0))
@@ -125,7 +118,7 @@ def test_backup_reverses_its_distance_with_the_nose_swinging_towards_the_route(r
 def test_backup_stops_when_someone_steps_in_behind(rig):
     clock, arbiter, w = rig
     node = BackUp(name="back", distance=0.5, speed=0.4)
-    node.setup(clock=clock, arbiter=arbiter, events=Events())
+    node.setup(clock=clock, arbiter=arbiter, events=Events(None, clock))
     w.set("/sensors/scan", scan_with(side_wall()))
     w.set("/sensors/odom", Odometry(0, 0.0, 0.0, 0.0, 0.0))
     node.tick_once()
@@ -135,7 +128,7 @@ def test_backup_stops_when_someone_steps_in_behind(rig):
     w.set("/sensors/scan", scan_with(person))
     clock.set(0.1)
     node.tick_once()
-    assert node.status == Status.FAILURE and node.events.seen[0][0] == "backup_blocked"
+    assert node.status == Status.FAILURE and node.events.recent[0]["type"] == "backup_blocked"
 
 
 def test_request_replan_makes_plan_path_plan_again(rig, tmp_path):
@@ -146,9 +139,9 @@ def test_request_replan_makes_plan_path_plan_again(rig, tmp_path):
     save_map(OccupancyMap(grid, 0.1, (0.0, 0.0, 0.0)), tmp_path / "m.yaml")
     save_centerline(np.array([[1.0, 3.0], [9.0, 3.0]]), tmp_path / "c.json")
     plan = PlanPath(name="plan", map=str(tmp_path / "m.yaml"), centerline=str(tmp_path / "c.json"))
-    plan.setup(clock=clock, arbiter=arbiter, events=Events())
+    plan.setup(clock=clock, arbiter=arbiter, events=Events(None, clock))
     replan = RequestReplan(name="replan")
-    replan.setup(clock=clock, arbiter=arbiter, events=Events())
+    replan.setup(clock=clock, arbiter=arbiter, events=Events(None, clock))
     w.register_key("/mission/goal", access=Access.WRITE)
     w.set("/mission/goal", (8.0, 2.5))
     w.set("/sensors/pose", Odometry(0, 2.0, 2.5, 0.0))
