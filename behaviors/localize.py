@@ -185,6 +185,9 @@ class Localize(RaceBehaviour):
             self.feedback_message = "no odometry yet"
             return Status.FAILURE
         here = (odom.x, odom.y, odom.yaw)
+        if not all(math.isfinite(v) for v in here):  # one bad reading must not poison the particles
+            self.feedback_message = "odometry not finite: skipped"
+            return Status.FAILURE
         if scan is not None and scan.stamp != self.scan_stamp:
             self.scan_stamp = scan.stamp
             self.worker.submit(scan.stamp, scan.ranges, scan.angle_min, scan.angle_increment, here)

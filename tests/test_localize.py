@@ -96,7 +96,7 @@ def test_localize_tracks_a_driven_pose_from_a_wrong_start_without_blocking_the_t
     assert node.worker is None
 
 
-def test_a_malformed_scan_is_dropped_by_the_worker_not_fatal(room):
+def test_bad_odometry_is_skipped_and_a_malformed_scan_dropped_by_the_worker_not_fatal(room):
     _, path = room
     py_trees.blackboard.Blackboard.clear()
     clock = SimClock()
@@ -104,6 +104,13 @@ def test_a_malformed_scan_is_dropped_by_the_worker_not_fatal(room):
     node = Localize(name="loc", map=str(path), start=[2.0, 3.0], particles=200)
     node.setup(clock=clock)
     try:
+        w = py_trees.blackboard.Client(name="writer")
+        for key in ("/sensors/scan", "/sensors/odom"):
+            w.register_key(key, access=Access.WRITE)
+        w.set("/sensors/odom", Odometry(0.0, math.nan, 0.0, 0.0))
+        w.set("/sensors/scan", Scan(0.0, ANGLE_MIN, ANGLE_INC, 0.06, 10.0, np.ones(N_BEAMS, dtype=np.float32)))
+        node.tick_once()
+        assert node.feedback_message == "odometry not finite: skipped" and node.scan_stamp is None
         node.worker.submit(0.0, np.empty(0, dtype=np.float32), 0.0, 0.01, (0.0, 0.0, 0.0))
         for _ in range(100):
             if node.worker.error:
