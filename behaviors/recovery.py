@@ -40,8 +40,11 @@ class Stuck(RaceBehaviour):
     ``moved`` m: a person walking by is waited for, not backed away from), or the car moves.
     FAILURE while counting.
 
-    Counts its successes per leg (``/mission/leg`` and ``/mission/goals_version``): after
-    ``max_tries`` it gives up: ``mission_failed`` event, ``/mission/failed`` and
+    Counts its successes per leg (``/mission/leg`` and ``/mission/goals_version``), from zero
+    again once the car is ``progress`` m (odometry) from where the last recovery began: as Nav2's
+    recovery node resets its retries when navigation succeeds, a car that got on after a
+    recovery starts with the full budget at the next place. After ``max_tries`` at one place it
+    gives up: ``mission_failed`` event, ``/mission/failed`` and
     ``/mission/state`` set to the reason, and FAILURE from then on in that leg (the safety stop
     holds the car; new goals start afresh).
     """
@@ -50,6 +53,7 @@ class Stuck(RaceBehaviour):
         "after_s": Param(float, 3.0, "s stopped before recovering", minimum=0.0),
         "max_tries": Param(int, 3, "recoveries per leg before the mission fails", minimum=0),
         "moved": Param(float, 0.2, "m the obstacle may move and still count as the same", minimum=0.0),
+        "progress": Param(float, 2.0, "m from the last recovery that reset the count", minimum=0.0),
         "still": Param(float, 0.05, "m/s below which the car counts as stopped", minimum=0.0),
     }
     KEYS = {
@@ -68,6 +72,7 @@ class Stuck(RaceBehaviour):
         self.leg = None
         self.tries = 0
         self.gave_up = False
+        self.last_at = None  # odometry position where the last recovery began
         self.write("failed", None)
 
     def update(self) -> Status:
@@ -93,6 +98,10 @@ class Stuck(RaceBehaviour):
             self.feedback_message = f"stopped {held:.1f}/{self.p.after_s:.1f} s"
             return Status.FAILURE
         self.since = None
+        if odom is not None:
+            if self.last_at is not None and math.dist((odom.x, odom.y), self.last_at) > self.p.progress:
+                self.tries = 0  # the car got on since the last recovery: a new place
+            self.last_at = (odom.x, odom.y)
         if self.tries >= self.p.max_tries:
             return self._give_up(distance)
         self.tries += 1

@@ -59,6 +59,11 @@ def test_stuck_waits_for_a_lasting_stop_then_gives_up_after_max_tries(rig):
     assert at(20.0) == Status.FAILURE  # and stays given up in that leg
     w.set("/mission/leg", 1)  # the next leg starts afresh
     assert at(21.0) == Status.FAILURE and at(23.0) == Status.SUCCESS and node.read("failed") is None
+    assert at(24.0) == Status.FAILURE and at(26.0) == Status.SUCCESS  # its second try here
+    w.set("/sensors/odom", Odometry(0, 5.0, 0, 0, 0.0))  # the car got on 5 m, and is stuck again
+    assert at(27.0) == Status.FAILURE and at(29.0) == Status.SUCCESS
+    assert at(30.0) == Status.FAILURE and at(32.0) == Status.SUCCESS  # a full budget of two at the new place
+    assert at(33.0) == Status.FAILURE and at(35.0) == Status.FAILURE and node.read("failed")
 
 
 def test_stuck_does_not_count_while_the_car_moves(rig):
