@@ -47,7 +47,7 @@ class ObstacleAhead(RaceBehaviour):
     speed limit at SAFETY priority (``Arbiter.limit``) of sqrt(2 ``slow_decel`` d), d the room left
     before the stop zone, but at least ``slow_speed``: the car brakes gently and arrives at the
     stop zone slowly, rather than braking hard at its edge. The leaf still returns FAILURE there,
-    so the mission keeps steering.
+    so the mission keeps steering. The limit is held ``clear_s`` after the last such return.
 
     Reads ``/sensors/scan``, ``/sensors/scan_received`` and ``/sensors/odom`` (speed); with
     ``arc: path`` also ``/mission/path`` and ``/sensors/pose``. Writes ``/safety/obstacle``:
@@ -101,6 +101,7 @@ class ObstacleAhead(RaceBehaviour):
         if not hasattr(self, "blocked_until"):
             self.blocked_until = -math.inf
             self.held_reach = 0.0
+            self.slow_until, self.slow_cap = -math.inf, 0.0
             self.directions = BeamDirections()  # the LiDAR's beam cos/sin, kept between scans
 
     def curvature(self, reach: float) -> float:
@@ -147,9 +148,12 @@ class ObstacleAhead(RaceBehaviour):
         if self.p.slow_zone > 0:
             slow = np.sort(s[s <= reach + self.p.slow_zone])
             if len(slow) >= self.p.min_points:
-                cap = slow_speed(float(slow[self.p.min_points - 1]), reach, self.p.slow_decel, self.p.slow_speed)
-                self.arbiter.limit(self.slow_source, cap, Priority.SAFETY, SLOW_REASON)
-                self.feedback_message = f"slowing to {cap:.2f} m/s: return {slow[0]:.2f} m along the arc"
+                self.slow_cap = slow_speed(float(slow[self.p.min_points - 1]), reach, self.p.slow_decel,
+                                           self.p.slow_speed)
+                self.slow_until = now + self.p.clear_s
+            if now < self.slow_until:  # held like the stop, so a flickering return does not flicker the limit
+                self.arbiter.limit(self.slow_source, self.slow_cap, Priority.SAFETY, SLOW_REASON)
+                self.feedback_message = f"slowing to {self.slow_cap:.2f} m/s: return on the arc ahead"
                 return Status.FAILURE
             self.arbiter.withdraw_limit(self.slow_source)
         self.feedback_message = f"clear to {reach:.2f} m"

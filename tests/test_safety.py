@@ -284,7 +284,7 @@ def test_obstacle_ahead_follows_the_path_arc(arc_leaf):
 
 def test_obstacle_in_the_slow_zone_limits_the_speed_and_lets_the_mission_steer(arc_leaf):
     from behaviors.proposals import Priority, Proposal
-    node, writer, _, arbiter = arc_leaf
+    node, writer, clock, arbiter = arc_leaf
     px, py = on_arc(1.5, 1.3)
     put_scan(writer, circles_scan([(px, py, 0.05)]))  # 1.25 m along the arc: beyond the 0.5 m stop zone
     assert tick(node) == Status.FAILURE and node.feedback_message.startswith("slowing")
@@ -294,5 +294,9 @@ def test_obstacle_in_the_slow_zone_limits_the_speed_and_lets_the_mission_steer(a
     assert d.speed == pytest.approx(math.sqrt(2 * 1.0 * (1.25 - 0.5)), abs=0.05)
     put_scan(writer, circles_scan([]))
     assert tick(node) == Status.FAILURE
+    assert arbiter.decide().speed < 2.5  # held for clear_s (a flickering return does not flicker it)
+    clock.set(100.6)
+    writer.set("/sensors/scan_received", 100.6)
+    assert tick(node) == Status.FAILURE
     arbiter.propose(Proposal(2.5, 0.2, int(Priority.MISSION), "following route", "follow"))
-    assert arbiter.decide().speed == 2.5  # clear: the limit is withdrawn at once
+    assert arbiter.decide().speed == 2.5  # clear for clear_s: the limit is withdrawn
