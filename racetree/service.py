@@ -20,6 +20,7 @@ from typing import Any
 import py_trees
 from py_trees.common import Access, Status
 
+from behaviors.proposals import Priority
 from bridges.types import Drive
 from racetree import goals as goal_msgs
 from racetree.arbiter import Arbiter, Decision
@@ -107,7 +108,9 @@ class Service:
             self.bus.subscribe_ros("clock", self.clock.receive, lambda reason: self._sensor_dropped("clock", reason))
         self.bus.json_queryable("status", self.status)
         self._attach_snapshots()
-        self.tree.setup(timeout=15.0, clock=self.clock, arbiter=self.arbiter, events=self.events, profile=profile)
+        # 60 s: the leaves load maps and compile their numba kernels here, and on a loaded 2-core host
+        # (a campaign beside other jobs) that took more than 15 s.
+        self.tree.setup(timeout=60.0, clock=self.clock, arbiter=self.arbiter, events=self.events, profile=profile)
         self.alive_key = self.bus.declare_alive(name)
 
     # --- input callbacks (Zenoh threads): decode, validate, enqueue; never touch the tree -------
@@ -132,11 +135,13 @@ class Service:
                              "first tick", hint=WAITING_HINT[self.waiting_for()])
 
     def _on_clicked_goals(self, poses) -> None:
-        points = tuple((x, y) for x, y, _ in poses.poses)
-        if not points or len(points) > self.profile.limits.max_goals:
-            self._reject_goal(f"clicked goals: {len(points)} poses (need 1 to {self.profile.limits.max_goals})")
+        try:
+            command = goal_msgs.pose_array_command(poses.frame_id, [(float(x), float(y)) for x, y, _ in poses.poses],
+                                                   self.profile.limits.max_goals)
+        except goal_msgs.GoalError as exc:
+            self._reject_goal(f"PoseArray on {self.profile.key('clicked_goals')}: {exc}")
             return
-        self._goal_queue.put(goal_msgs.GoalCommand("replace", points))
+        self._goal_queue.put(command)
 
     # --- the tick --------------------------------------------------------------------------------
     def _apply_inputs(self) -> None:
@@ -215,6 +220,16 @@ class Service:
             return "clock"
         return None
 
+    def _stopped_for(self, d: Decision) -> dict | None:
+        """Why the car is held, while a traffic or safety stop wins: what (a red light, a stop sign,
+        a pedestrian, an obstacle), where (from the leaf's ``stopped_for`` event) and who said so."""
+        if d.speed != 0.0 or d.priority < Priority.TRAFFIC:
+            return None
+        event = self.events.latest.get(("stopped_for", d.source))
+        if event is None:
+            return {"what": d.reason, "source": d.source}
+        return {k: v for k, v in event.items() if k not in ("wall", "type")}
+
     def status(self) -> dict:
         tip = self.tree.tip()
         d = self.decision
@@ -222,6 +237,7 @@ class Service:
         return {
             "name": self.name,
             "tree": self.spec.name,
+            "args": self.spec.args,
             "state": f"waiting for {waiting}" if waiting else self.state,
             **({"waiting_for": waiting, "hint": WAITING_HINT[waiting]} if waiting else {}),
             "clock": "sim" if self.clock.sim else "wall",
@@ -235,6 +251,7 @@ class Service:
             "goals_rejected": self.goals_rejected,
             "drive": {"speed": round(d.speed, 4), "steering_angle": round(d.steering_angle, 4),
                       "priority": d.priority, "source": d.source, "reason": d.reason},
+            "stopped_for": self._stopped_for(d),
             "ticks": self.runner.stats.summary(),
             "faults": self.faults,
             "sensors": self.inbox.summary(),
@@ -245,7 +262,7 @@ class Service:
     # --- life cycle -------------------------------------------------------------------------------
     def run(self, max_ticks: int | None = None, duration: float | None = None) -> None:
         self.state = "running"
-        self.events.emit("started", tree=self.spec.name, profile=self.profile.name, alive=self.alive_key,
+        self.events.emit("started", tree=self.spec.name, args=self.spec.args, profile=self.profile.name, alive=self.alive_key,
                          sensors=list(self.sensors))
         watchdog = threading.Timer(2.0, self._say_waiting)
         watchdog.daemon = True

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -31,11 +32,14 @@ DEFAULT_TREES = {"track": ROOT / "trees" / "track_racing.yaml", "city": ROOT / "
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    # "--goals -2.9,23.2;..." (every point of the course basement is negative): argparse takes a
+    # word starting with "-" for an option unless it is a plain number; no option here looks like "-2".
+    parser._negative_number_matcher = re.compile(r"^-\.?\d")
     parser.add_argument("--world", default="city", help="track, city, or a world YAML file (default: city)")
     parser.add_argument("--tree", help="mission tree YAML (default: trees/track_racing.yaml on a track "
                                        "world, trees/city_driving.yaml otherwise)")
     parser.add_argument("--goals", help='goals "x,y;x,y;..." in the map frame (default: the world\'s); '
-                                        "the start is appended as the last leg")
+                                        "the tree drives back to the start after them, scored as the last leg")
     parser.add_argument("--laps", type=int, help="laps to drive on a track world (default 1)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--realtime", action="store_true", help="pace simulated time to the wall clock")
@@ -47,7 +51,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-blur", type=float, default=0.0, help="Gaussian blur sigma in pixels (0: off)")
     parser.add_argument("--camera-latency", type=float, default=CameraParams.latency_s,
                         help=f"seconds from a frame's capture to its delivery ({CameraParams.latency_s:g})")
+    parser.add_argument("--no-pose", action="store_true",
+                        help="withhold the localized pose (pf/pose/odom): the service must localize itself")
     parser.add_argument("--trace", help="write the driven path (t, x, y every 0.1 s) to this CSV")
+    parser.add_argument("--events", help="write the service's events (racetree/events, JSON lines) to this file")
     parser.add_argument("--max-time", type=float, default=600.0, help="stop after this many simulated seconds")
     parser.add_argument("--profile", default="sim", help="car profile the service runs with (default: sim)")
     parser.add_argument("--tick-hz", type=float, help="service tick rate (default: the profile's rates.tick_hz)")
@@ -88,11 +95,26 @@ def _tick_hz(profile: str) -> float:
 
 
 def mission_goals(world, goals: list[tuple[float, float]], tolerance: float) -> list[tuple[float, float]]:
-    """The goals with the start appended (the last leg is the return to start)."""
+    """The legs the simulator scores: the goals, then the return to start (unless the last goal is it)."""
     sx, sy, _ = world.start
     if not goals or math.hypot(goals[-1][0] - sx, goals[-1][1] - sy) > tolerance:
         goals = [*goals, (sx, sy)]
     return goals
+
+
+def world_arguments(world, tree: Path) -> list[str]:
+    """``--set`` options binding the tree's world arguments to this world's files.
+
+    A tree names its map, centerline and traffic map (lights, signs) as tree arguments
+    (docs/trees.md); the simulator binds those the tree declares to the world it simulates, so one
+    tree drives any world. The service's loader checks them like any other parameter value."""
+    try:
+        declared = (yaml.safe_load(tree.read_text()) or {}).get("args") or {}
+    except (OSError, AttributeError, yaml.YAMLError):
+        return []  # the service reports the tree's own problems with their positions
+    files = {"map": world.map_file, "centerline": world.lane_file, "traffic": world.path.resolve()}
+    return [arg for name, value in files.items() if name in declared and value is not None
+            for arg in ("--set", f"{name}={value}")]
 
 
 def _bad(message: str) -> int:
@@ -151,11 +173,13 @@ def run(args: argparse.Namespace) -> int:
     camera = CameraParams(noise_std=args.camera_noise, gain_std=args.camera_exposure, blur_sigma=args.camera_blur,
                           bias_std=CameraParams.bias_std if args.camera_exposure > 0 else 0.0,
                           latency_s=args.camera_latency)
-    goals = mission_goals(world, goals, SimConfig.goal_tolerance) if not laps else []
-    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(goals), camera=camera)
+    # The service gets the goals as given and drives back to its start itself (the tree's job);
+    # the simulator still scores the return to start as the last leg.
+    scored = mission_goals(world, goals, SimConfig.goal_tolerance) if not laps else []
+    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(scored), camera=camera, pose_enabled=not args.no_pose)
     tree = None
     if not args.no_service:
-        tree = Path(args.tree) if args.tree else DEFAULT_TREES["track" if world.kind == "track" else "city"]
+        tree = Path(args.tree).resolve() if args.tree else DEFAULT_TREES["track" if world.kind == "track" else "city"]
         if not tree.is_file():
             return _bad(f"{tree}: mission tree not found (give --tree FILE)")
     tick_s = 1.0 / (args.tick_hz or _tick_hz(args.profile))
@@ -169,6 +193,9 @@ def run(args: argparse.Namespace) -> int:
     proc = None
     node = None
     recorder = None
+    events: list[bytes] = []
+    event_log = session.declare_subscriber("racetree/events", lambda sample: events.append(sample.payload.to_bytes())) \
+        if args.events else None
     try:
         if args.record:
             recorder = _start_recorder(args.record, port, args.startup_timeout)
@@ -176,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
                 return 1
         if tree is not None:
             cmd = [sys.executable, "-m", "racetree", "run", str(tree), "--profile", args.profile,
-                   "--connect", f"tcp/127.0.0.1:{port}"]
+                   "--connect", f"tcp/127.0.0.1:{port}", *world_arguments(world, tree)]
             proc = subprocess.Popen(cmd, stdout=sys.stderr, cwd=str(ROOT))
         else:
             print(f"sim: router on tcp/127.0.0.1:{port}; waiting for racetree/alive/*", file=sys.stderr)
@@ -214,6 +241,10 @@ def run(args: argparse.Namespace) -> int:
         print(text)
         if args.report:
             Path(args.report).write_text(text + "\n")
+        if event_log is not None:
+            _stop(proc)  # its last events (the stop) are in before the file is written
+            time.sleep(0.2)
+            Path(args.events).write_bytes(b"".join(e.rstrip(b"\n") + b"\n" for e in list(events)))
         if args.trace:
             lines = ["t,x,y"] + [f"{t:.3f},{x:.6f},{y:.6f}" for t, x, y in sim.scorer.path]
             Path(args.trace).write_text("\n".join(lines) + "\n")

@@ -10,11 +10,19 @@ deterministic, so regenerating gives the same files; maps are 0.05 m/px PNGs to 
 * city: a basement-like rectangular loop of 3 m corridors (about 126 m of centerline), with three
   dead-end side corridors, three traffic lights, a stop sign and a crosswalk with a pedestrian.
   Traffic drives on the right of the centerline, counter-clockwise.
+* basement: the course's own Stata basement city course, from ``../shared/data/stata_basement`` by
+  path (its map and centerline are not copied, nor shipped: the world file names them relative to
+  itself, as the checkout sees them), with the three lights at the positions the original team
+  measured (stop_lights.json), a stop sign, a crosswalk with a pedestrian and goals placed like the
+  course handout's (city_driving_handout.png): one loop, start -> the diagonal -> round the far
+  corner -> back along the first corridor -> start. Skipped when the data is absent.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -171,6 +179,75 @@ def make_city(out: Path) -> Path:
     return out / "world.yaml"
 
 
+# --- the course basement ----------------------------------------------------------------------------
+BASEMENT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "stata_basement"
+
+
+def _along(a, b, metres: float) -> tuple[np.ndarray, float]:
+    """The point ``metres`` from a towards b, and the heading a -> b."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = (b - a) / np.linalg.norm(b - a)
+    return a + metres * d, math.atan2(d[1], d[0])
+
+
+def _side(p, heading: float, lateral: float) -> tuple[float, float]:
+    """``lateral`` metres right of p for a car heading this way (negative: left)."""
+    return round(float(p[0] + lateral * math.sin(heading)), 3), round(float(p[1] - lateral * math.cos(heading)), 3)
+
+
+def make_basement(out: Path, data: Path = BASEMENT_DATA) -> Path | None:
+    """The course basement world, or None (and nothing written) when ``data`` is absent."""
+    map_file, lane_file, lights_file = (data / n for n in ("stata_basement.yaml", "full-lane.traj", "stop_lights.json"))
+    if not all(f.is_file() for f in (map_file, lane_file, lights_file)):
+        return None
+    from skills.maps import load_centerline
+
+    out.mkdir(parents=True, exist_ok=True)
+    lane = load_centerline(lane_file)
+    # The centerline runs from the start (the handout's green box) down the diagonal corridor, along
+    # the far corridor and up the last one: its points P0..P9 name the course's corners.
+    start, h0 = _along(lane[0], lane[1], 0.0)
+    sx, sy = _side(start, h0, OFFSET)
+    diag = (lane[2], lane[3])
+    g1, hd = _along(*diag, 3.0)  # goal 1: on the diagonal past its first bend (handout's star 1)
+    g2, h2 = _along(lane[8], lane[9], 2.0)  # goal 2: round the far corner (star 2), on the way on
+    cw, _ = _along(*diag, 5.0)  # the handout's first crosswalk, just past goal 1
+    walk = hd + math.pi / 2
+    w = np.array([math.cos(walk), math.sin(walk)])
+    ped = [[round(float(v), 3) for v in cw - 0.6 * w], [round(float(v), 3) for v in cw + 1.4 * w]]
+    # Lights where the original team measured them, facing the cars on the way out; a stop sign on
+    # the short corridor after the diagonal, on the car's right.
+    facing = {0: hd + math.pi, 1: 0.0, 2: math.pi / 2}  # diagonal (towards P2), far corridor (east), last (north)
+    measured = json.loads(lights_file.read_text())["traffic_lights"]
+    cycles = [(5.0, 7.0, 0.0), (6.0, 6.0, 3.0), (5.0, 8.0, 6.0)]
+    lights = [{"x": float(m["x"]), "y": float(m["y"]), "yaw": round(_wrap(facing[i]), 4), "red_s": r, "green_s": g,
+               "phase_s": ph} for i, (m, (r, g, ph)) in enumerate(zip(measured, cycles, strict=True))]
+    sign_at, hs = _along(lane[4], lane[5], 6.0)
+    sx_, sy_ = _side(sign_at, hs, 0.9)
+    rel = lambda f: os.path.relpath(f, out)  # noqa: E731  (named by path, relative to the world file)
+    world = {
+        "map": rel(map_file),
+        "lane": rel(lane_file),
+        "start": {"x": sx, "y": sy, "yaw": round(h0, 4)},
+        "traffic_lights": lights,
+        "stop_signs": [{"x": sx_, "y": sy_, "yaw": round(_wrap(hs + math.pi), 4)}],
+        "pedestrians": [{"path": ped, "speed": 0.7, "period_s": 12.0}],
+        "crosswalks": [{"x": round(float(cw[0]), 3), "y": round(float(cw[1]), 3), "yaw": round(_wrap(walk), 4),
+                        "length": 2.4, "width": 1.2}],
+        # goal 3 (star 3 is near the start): on the way back along the wide first corridor, 4 m short of
+        # the start, where the car drives east after the last corner; a U-turn in a corridor is no mission
+        "goals": [list(_side(g1, hd, OFFSET)), list(_side(g2, h2, OFFSET)), [round(float(lane[0][0]) - 4.0, 3), -1.2]],
+        "surface": {"floor_bgr": [120, 125, 128], "line_bgr": [40, 170, 235], "line_width": 0.05, "wall_height": 2.5},
+    }
+    _write_world(out / "world.yaml", world, "the course's Stata basement city course, the map by path "
+                 "(generated by sim.worldgen; needs ../shared/data)")
+    return out / "world.yaml"
+
+
+def _wrap(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
 def _write_world(path: Path, world: dict, title: str) -> None:
     path.write_text(f"# {title}\n" + yaml.safe_dump(world, sort_keys=False, default_flow_style=None))
 
@@ -180,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(argv[0]) if argv else MAPS_DIR
     for p in (make_track(out / "track"), make_city(out / "city")):
         print(p)
+    basement = make_basement(out / "basement")
+    print(basement or f"basement: skipped, no course data at {BASEMENT_DATA}")
     cv2.setNumThreads(1)
     return 0
 

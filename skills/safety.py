@@ -18,6 +18,8 @@ import math
 import numpy as np
 from numba import njit
 
+WHEELBASE = 0.325  # m, the course car
+
 
 def stopping_distance(speed: float, decel: float = 6.0, latency: float = 0.1) -> float:
     """Metres travelled from now until stopped: ``latency`` at ``speed``, then braking at ``decel``."""
@@ -64,9 +66,14 @@ def corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: float,
 
 @njit(cache=True, nogil=True)
 def _in_corridor(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, half_width: float, range_min: float,
-                 x_offset: float) -> np.ndarray:
-    """x of the finite returns at or beyond ``range_min`` with x > 0 and |y| <= half_width, in beam
-    order; x = r cos + x_offset and y = r sin, rounded as numpy rounds them (no fused multiply-add)."""
+                 x_offset: float, k: float = 0.0) -> np.ndarray:
+    """Of the finite returns at or beyond ``range_min``, in beam order, with x = r cos + x_offset
+    and y = r sin: straight (``k`` = 0), x of those with x > 0 and |y| <= half_width, rounded as
+    numpy rounds them (no fused multiply-add); along the arc of curvature ``k``, the arc length
+    of those within half_width of it (:func:`arc_corridor_returns`)."""
+    radius = 1.0 / k if k != 0.0 else 0.0  # signed: the centre is at (0, radius), left for a left turn
+    abs_r = abs(radius)
+    sign = 1.0 if k > 0 else -1.0
     out = np.empty(r.shape[0])
     n = 0
     for i in range(r.shape[0]):
@@ -74,14 +81,85 @@ def _in_corridor(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, half_width
         if not (math.isfinite(ri) and ri >= range_min):
             continue
         x = ri * cos_a[i] + x_offset
-        if x > 0.0 and abs(ri * sin_a[i]) <= half_width:
-            out[n] = x
+        if k == 0.0:
+            if x > 0.0 and abs(ri * sin_a[i]) <= half_width:
+                out[n] = x
+                n += 1
+            continue
+        dy = ri * sin_a[i] - radius
+        if abs(math.hypot(x, dy) - abs_r) > half_width:
+            continue
+        # angle swept about the centre from the car (at angle -pi/2 * sign) to the return
+        swept = (sign * (math.atan2(dy, x) + sign * 0.5 * math.pi)) % (2.0 * math.pi)
+        if 0.0 < swept <= math.pi:
+            out[n] = swept * abs_r
             n += 1
     return out[:n].copy()
-
 
 def corridor_clearance(ranges: np.ndarray, angles: np.ndarray, half_width: float,
                        range_min: float = 0.0, x_offset: float = 0.0) -> float:
     """Distance to the nearest return in the corridor; inf when it is clear."""
     x = corridor_returns(ranges, angles, half_width, range_min, x_offset)
     return float(x.min()) if len(x) else float("inf")
+
+
+def arc_curvature(steering: float, wheelbase: float = WHEELBASE) -> float:
+    """Curvature (1/m, left positive) of the arc a bicycle-model car drives at ``steering`` (rad):
+    1 / R with R = L / tan(steering)."""
+    return math.tan(float(steering)) / float(wheelbase)
+
+
+def arc_corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: float, curvature: float,
+                         range_min: float = 0.0, x_offset: float = 0.0,
+                         directions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Distances along the arc (m, from the car's origin) of the returns within ``half_width`` of
+    the arc of ``curvature`` (1/m, left positive) that leaves the car's origin along its heading.
+
+    The arc is followed for at most half a turn, so nothing behind the car counts. A curvature
+    below 1e-6 /m (a radius over 1 km) is the straight corridor, exactly :func:`corridor_returns`.
+    Otherwise a return at (x, y) in the car's frame is in the corridor when its distance from the
+    arc's centre (0, R) differs from |R| by at most ``half_width``; its distance along the arc is
+    |R| times the angle swept from the car to it about that centre.
+    """
+    k = float(curvature)
+    if abs(k) < 1e-6:
+        return corridor_returns(ranges, angles, half_width, range_min, x_offset, directions)
+    r = np.asarray(ranges, dtype=np.float64)
+    if directions is None or directions[0].dtype != np.float64 or directions[0].shape != r.shape:
+        a = np.asarray(angles, dtype=np.float64)
+        directions = (np.cos(a), np.sin(a))
+    cos_a, sin_a = directions
+    return _in_corridor(r, cos_a, sin_a, float(half_width), float(range_min), float(x_offset), k)
+
+
+def slow_speed(clearance: float, stop_reach: float, decel: float, floor: float) -> float:
+    """The speed at which braking at ``decel`` ends ``stop_reach`` short of a return ``clearance``
+    metres ahead: sqrt(2 decel (clearance - stop_reach)), and never below ``floor`` (the car still
+    creeps on until the stop zone takes over)."""
+    room = max(0.0, float(clearance) - float(stop_reach))
+    return max(float(floor), math.sqrt(2.0 * float(decel) * room))
+
+
+
+def rear_intrusions(ranges: np.ndarray, before: np.ndarray, angles: np.ndarray, half_width: float,
+                    reach: float, x_offset: float, reversed_m: float, tolerance: float = 0.15,
+                    range_min: float = 0.0) -> np.ndarray:
+    """Distances behind (m) of the returns that came into the zone behind the car while it reversed.
+
+    The zone is ``half_width`` either side of the axis and ``reach`` behind the car's back, which
+    is ``x_offset`` behind the LiDAR. A return there counts only if its beam is shorter than in
+    the scan ``before`` the back-up by more than the ``reversed_m`` driven since plus
+    ``tolerance``: reversing brings nothing closer than that, so a wall beside the car, or
+    anything that was there already, does not stop it; someone stepping in does.
+    """
+    r = np.asarray(ranges, dtype=np.float64)
+    r0 = np.asarray(before, dtype=np.float64)
+    if r0.shape != r.shape:
+        raise ValueError(f"scans of different sizes: {r.shape} and {r0.shape}")
+    a = np.asarray(angles, dtype=np.float64)
+    ok = np.isfinite(r) & (r >= range_min)
+    r = np.where(ok, r, 0.0)
+    behind = -(r * np.cos(a) + float(x_offset))  # metres behind the car's back
+    zone = ok & (behind > 0.0) & (behind <= reach) & (np.abs(r * np.sin(a)) <= half_width)
+    closer = ~np.isfinite(r0) | (r < r0 - float(reversed_m) - tolerance)
+    return behind[zone & closer]

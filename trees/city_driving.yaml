@@ -1,39 +1,94 @@
 name: city_driving
 doc: >
-  Drive the city mission: visit the goals in order on the right-hand lane (the original team's
-  three-part route: plan to the lane, follow the centerline 0.3175 m to its right, plan off it),
-  stand still 5 s at each goal, then hold the car when every goal is done. An obstacle in the
-  corridor ahead preempts everything with a safety stop; once it is clear the leg resumes. Traffic
-  rules (lights, stop signs, pedestrians) will be a Traffic branch between Safety and Mission.
+  Drive the city mission: record where it starts, visit the goals in order on the right-hand lane
+  (the original team's three-part route: plan to the lane, follow the centerline 0.3175 m to its
+  right, plan off it), stand still 5 s at each goal, drive back to the start, then hold the car.
+  Stuck for 3 s in front of something that stays, the car backs up 0.6 m, replans and goes on, and
+  gives up with mission_failed after 4 tries in one leg. An obstacle in the corridor along the arc
+  the car will drive preempts everything else with a safety stop. Traffic rules come next, at
+  traffic priority: yield to a person in or entering the lane, stop before a red light's line and
+  go on green, stop 0.5-1 m before a stop sign and hold 3 s; each slows the car smoothly while the
+  mission steers. After any preemption the leg resumes where the car is. A leg that cannot be
+  planned fails the mission with its reason.
+args:                                   # bound at run time: racetree run --set map=FILE; racetree sim
+  map: ../maps/city/city.yaml           # binds them to the world it simulates
+  centerline: ../maps/city/lane.json
+  traffic: ../maps/city/world.yaml      # where the lights and signs are (the map gate)
 root:
   type: Selector
   name: City driving
   memory: false
   children:
     - type: Sequence
+      name: Recovery
+      memory: true
+      children:
+        - type: Stuck
+          name: Stuck
+          after_s: 3.0
+          max_tries: 4
+        - type: BackUp
+          name: Back up
+          distance: 0.6
+          speed: 0.4
+        - type: RequestReplan
+          name: Replan
+          reason: recovery after backing up
+    - type: Sequence
       name: Safety
       memory: false
       children:
         - type: ObstacleAhead
           name: Obstacle ahead
-          distance: 0.5
-          half_width: 0.4
+          distance: 0.75
+          half_width: 0.3
           margin: 0.4
+          lidar_x: 0.27
+          arc: path
+          slow_zone: 1.0
         - type: Stop
           name: Safety stop
           priority: safety
           reason: obstacle ahead
-    # A Traffic branch (stop lights, stop signs, pedestrians) slots in here, at traffic priority.
+    - type: Selector
+      name: Traffic
+      memory: false
+      children:
+        - type: StopForCrosswalk
+          name: Stop for crosswalk
+          traffic: $traffic
+          map: $map
+        - type: Sequence
+          name: Pedestrians
+          memory: false
+          children:
+            - type: Inverter               # on the stripes the car clears them: stopping there gets it walked into
+              name: Not on a crosswalk
+              child:
+                type: OnCrosswalk
+                name: On a crosswalk
+                traffic: $traffic
+            - type: YieldToPedestrian
+              name: Yield to pedestrian
+        - type: StopForLight
+          name: Stop for light
+          traffic: $traffic
+        - type: StopForSign
+          name: Stop for sign
+          traffic: $traffic
+          hold_s: 3.0
     - type: Sequence
       name: Mission
       memory: false
       children:
+        - type: RecordStart
+          name: Record start
         - type: SelectGoal
           name: Next goal
         - type: PlanPath
           name: Plan route
-          map: ../maps/city/city.yaml
-          centerline: ../maps/city/lane.json
+          map: $map
+          centerline: $centerline
           lane_offset: 0.3175
           car_radius: 0.3
           corner_radius: 1.2
@@ -60,12 +115,14 @@ root:
       name: Idle
       memory: false
       children:
+        - type: MissionFailed
+          name: Mission failed
         - type: Sequence
           name: Done
           memory: false
           children:
-            - type: HaveGoals
-              name: Had goals
+            - type: MissionComplete
+              name: All legs done
             - type: Stop
               name: Mission complete
               priority: idle
