@@ -67,7 +67,8 @@ def kind_schema(kind: Kind) -> dict[str, Any]:
             props["condition"] = {"$ref": "#/$defs/node"}
             required.append("condition")
     for name, p in kind.params.items():
-        props[name] = param_schema(p)
+        # any parameter may name a tree argument instead of a value (docs/trees.md, "Tree arguments")
+        props[name] = {"anyOf": [param_schema(p), {"$ref": "#/$defs/argument"}]}
         if p.required:
             required.append(name)
     return {"type": "object", "properties": props, "required": required, "additionalProperties": False,
@@ -83,6 +84,11 @@ def tree_schema() -> dict[str, Any]:
                        "description": "another tree file's root node (path relative to this file)",
                        "properties": {"include": {"type": "string", "minLength": 1}, "name": {"type": "string"},
                                       "doc": {"type": "string"}, "remap": {"$ref": "#/$defs/remap"}}}
+    defs["argument"] = {"type": "string", "pattern": "^\\$[A-Za-z_][A-Za-z0-9_]*$",
+                        "description": "$name: the value of the tree argument name (args:, racetree run --set)"}
+    defs["args"] = {"type": "object", "propertyNames": {"pattern": "^[A-Za-z_][A-Za-z0-9_]*$"},
+                    "additionalProperties": {"type": ["string", "number", "boolean"]},
+                    "description": "tree arguments and their defaults, bound at run time (racetree run --set NAME=VALUE)"}
     defs["remap"] = {"type": "object", "additionalProperties": {"type": "string"},
                      "description": "blackboard key -> key, for every leaf below"}
     # A node is an include or one of the kinds; "type" picks the kind (if/then gives an editor
@@ -103,6 +109,7 @@ def tree_schema() -> dict[str, Any]:
         "type": "object",
         "required": ["root"],
         "additionalProperties": False,
-        "properties": {"name": {"type": "string"}, "doc": {"type": "string"}, "root": {"$ref": "#/$defs/node"}},
+        "properties": {"name": {"type": "string"}, "doc": {"type": "string"}, "args": {"$ref": "#/$defs/args"},
+                       "root": {"$ref": "#/$defs/node"}},
         "$defs": defs,
     }

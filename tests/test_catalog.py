@@ -54,12 +54,24 @@ def test_every_shipped_tree_fits_the_schema(validator, path: Path):
     assert check(path) == []  # and the loader agrees
 
 
+def _first(node: dict, kind: str) -> dict:
+    """The first node of type ``kind`` under ``node``, depth first (the tree's layout may change)."""
+    if node.get("type") == kind:
+        return node
+    for child in node.get("children", []):
+        try:
+            return _first(child, kind)
+        except LookupError:
+            pass
+    raise LookupError(kind)
+
+
 @pytest.mark.parametrize(("change", "why"), [
-    (lambda root: root["children"][0]["children"][0].update(half_widht=0.3), "half_widht"),
-    (lambda root: root["children"][0].update(type="Sequense"), "Sequense"),
-    (lambda root: root["children"][0]["children"][0].update(distance="far"), "far"),
+    (lambda root: _first(root, "ObstacleAhead").update(half_widht=0.3), "half_widht"),
+    (lambda root: _first(root, "Sequence").update(type="Sequense"), "Sequense"),
+    (lambda root: _first(root, "ObstacleAhead").update(distance="far"), "far"),
     (lambda root: root.pop("memory"), "memory"),
-    (lambda root: root["children"][1]["children"][1].pop("map"), "map"),
+    (lambda root: _first(root, "PlanPath").pop("map"), "map"),
 ])
 def test_the_schema_rejects_what_the_loader_rejects(validator, tmp_path: Path, change, why):
     tree = yaml.safe_load((REPO / "trees" / "city_driving.yaml").read_text())
