@@ -54,7 +54,8 @@ def test_snapshots_come_on_change_in_the_py_trees_js_shape():
     assert first is not None
     assert {"behaviours", "visited_path", "changed", "blackboard", "decision", "tick", "time"} <= set(first)
     root = first["behaviours"]["1"]
-    assert root["name"] == "City driving" and root["status"] == "RUNNING" and root["children"] == ["2", "5", "12"]
+    assert root["name"] == "City driving" and root["status"] == "RUNNING"
+    assert [first["behaviours"][c]["name"] for c in root["children"]] == [c.name for c in tree.root.children]
     assert set(root) >= {"id", "name", "status", "colour", "children", "data"}
     plan = next(b for b in first["behaviours"].values() if b["name"] == "Plan route")
     assert plan["data"]["Type"] == "behaviors.navigation.PlanPath"
