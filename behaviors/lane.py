@@ -23,11 +23,15 @@ from skills.lane_follow import FollowParams, LaneFollower, LineObservation
 
 @register
 class FollowLane(RaceBehaviour):
-    """Follow the left line of the own lane at ``offset`` and ``speed``; RUNNING.
+    """Follow the left (or ``side: right``) line of the own lane at ``offset`` and ``speed``; RUNNING.
 
     Reads ``/sensors/image`` and ``/sensors/odom``; writes ``/lane/estimate`` (the latest
     LaneEstimate) and ``/lane/state``. Proposes the follower's command at ``priority``: it slows
     and then stops by itself when the line is lost, and resumes when it is seen again.
+
+    With ``compensate`` each frame is taken at its capture stamp and the command is aimed at when
+    it acts, the car profile's ``car.actuation_latency_s`` later (skills.lane_follow). The right
+    line is followed as the left one in a mirrored world: lines, yaw rate and steering change sign.
     """
 
     PARAMS = {
@@ -36,6 +40,9 @@ class FollowLane(RaceBehaviour):
         "hold": Param(float, 0.3, "seconds a lost line is held at full speed", minimum=0.0),
         "stop_after": Param(float, 1.0, "seconds after which a lost line stops the car", minimum=0.0),
         "curve_slowdown": Param(float, 0.0, "speed reduction per radian of steering (fraction)", minimum=0.0, maximum=2.9),
+        "side": Param(str, "left", "which line of the own lane to follow: the inner one of the "
+                      "direction of travel (left counter-clockwise)", choices=("left", "right")),
+        "compensate": Param(bool, True, "predict each frame from its capture stamp to when the command acts"),
         "horizon": Param(str, "camera", "vanishing-point horizon: the real camera's measured row, or "
                          "the homography's line (a camera rendered through it)", choices=("camera", "homography")),
         "priority": PRIORITY_PARAM,
@@ -53,8 +60,10 @@ class FollowLane(RaceBehaviour):
         self.follow_params = FollowParams(
             target_offset_m=self.p.offset, speed=self.p.speed, hold_s=self.p.hold,
             stop_after_s=max(self.p.stop_after, self.p.hold), curve_slowdown=self.p.curve_slowdown,
-            lookahead_m=self.lane_params.check_x_m,
+            lookahead_m=self.lane_params.check_x_m, compensate=self.p.compensate,
+            actuation_latency_s=getattr(self.profile, "actuation_latency_s", 0.0),
         )
+        self.mirror = -1.0 if self.p.side == "right" else 1.0
         self.follower = LaneFollower(self.follow_params)
         self.last_frame = None
         self.frames = 0
@@ -74,21 +83,33 @@ class FollowLane(RaceBehaviour):
             else:
                 self.frames += 1
                 self.bb.estimate = est
-                obs = LineObservation.from_estimate(est, self.lane_params.check_x_m)
+                obs = self._observation(est)
         odom = self.read("odom")
         speed = None if odom is None else odom.speed
-        yaw_rate = None if odom is None else odom.yaw_rate
+        yaw_rate = None if odom is None else self.mirror * odom.yaw_rate
+        stamp = None if obs is None else image.stamp
         now = self.now()
         try:
-            cmd = self.follower.update(now, obs, speed, yaw_rate)
+            cmd = self.follower.update(now, obs, speed, yaw_rate, stamp)
         except ValueError:  # the clock went backwards (a restarted simulation): start afresh
             self.follower.reset()
-            cmd = self.follower.update(now, obs, speed, yaw_rate)
+            cmd = self.follower.update(now, obs, speed, yaw_rate, stamp)
         self.bb.state = cmd.state
+        steering = self.mirror * cmd.steering
         err = "-" if cmd.offset_error is None else f"{cmd.offset_error:+.2f} m"
-        self.feedback_message = f"{cmd.state} {cmd.speed:.1f} m/s steer {cmd.steering:+.2f} err {err}{dropped}"
-        self.propose(cmd.speed, cmd.steering, priority_value(self.p.priority), f"lane {cmd.state}")
+        self.feedback_message = f"{cmd.state} {cmd.speed:.1f} m/s steer {steering:+.2f} err {err}{dropped}"
+        self.propose(cmd.speed, steering, priority_value(self.p.priority), f"lane {cmd.state}")
         return Status.RUNNING
+
+    def _observation(self, est) -> LineObservation:
+        obs = LineObservation.from_estimate(est, self.lane_params.check_x_m)
+        if self.mirror > 0:
+            return obs
+
+        def flip(line):
+            return None if line is None else (-line[0], -line[1])
+
+        return LineObservation(flip(obs.right), flip(obs.left), obs.x_m, obs.confidence)
 
 
 @register

@@ -64,6 +64,8 @@ class Profile:
     clock: str = "wall"
     tick_hz: float = 50.0
     limits: Limits = field(default_factory=Limits)
+    #: Command to wheels (bridge, mux, VESC), s: controllers that predict ahead use it (0: unknown).
+    actuation_latency_s: float = 0.0
     source: str = "<defaults>"
 
     def key(self, channel: str) -> str:
@@ -80,9 +82,10 @@ _SECTIONS: dict[str, dict[str, type | tuple]] = {
     "limits": {"max_speed": float, "max_steering": float, "proposal_timeout_s": float,
                "sensor_timeout_s": float, "max_goals": int},
     "rates": {"tick_hz": float},
+    "car": {"actuation_latency_s": float},
 }
 _TOP: dict[str, type | tuple] = {"name": str, "key_style": str, "ros_domain": int, "ros_distro": str, "clock": str,
-                                 "zenoh": dict, "limits": dict, "rates": dict, "keys": dict}
+                                 "zenoh": dict, "limits": dict, "rates": dict, "car": dict, "keys": dict}
 _CHOICES = {"key_style": ("ros2dds", "rmw_zenoh"), "ros_distro": ("humble", "iron", "jazzy", "kilted", "rolling"), "clock": ("wall", "sim"), "mode": ("peer", "client", "router")}
 
 
@@ -154,7 +157,7 @@ def _section(file: str, section: str, node: yaml.Node, profile: Profile, problem
         problems.append(Diagnostic.at(file, node, f"'{section}' must be a mapping"))
         return
     fields = _SECTIONS[section]
-    target = {"zenoh": profile.zenoh, "limits": profile.limits, "rates": profile}[section]
+    target = {"zenoh": profile.zenoh, "limits": profile.limits, "rates": profile, "car": profile}[section]
     for key, key_node, value_node in mapping_items(file, node, problems):
         if key not in fields:
             problems.append(Diagnostic.at(file, key_node, f"unknown field '{section}.{key}' (known: {', '.join(fields)})"))

@@ -44,6 +44,16 @@ class CameraParams:
     # Zenoh node delivers it before the first clock at or after stamp + latency; one tick or more
     # also lets the frame render beside the service's tick instead of ahead of its own clock.
     latency_s: float = 0.02
+    # Imperfections (off by default; sim.imperfections has a realistic set).
+    exposure_time_s: float = 0.0  # motion blur: a yaw rate w smears each frame by focal * w * this (px)
+    drop_rate: float = 0.0  # fraction of frames lost (USB, a busy driver): drawn per frame
+    # Hall lights on a square grid (``light_spacing`` m): within ``light_radius`` of one the scene is
+    # up to 1 + ``light_gain`` brighter, and the auto exposure follows with ``auto_exposure_s``
+    # (first order), so a frame is over-exposed coming under a light and dark leaving it.
+    light_gain: float = 0.0
+    light_spacing: float = 8.0
+    light_radius: float = 2.5
+    auto_exposure_s: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -65,6 +75,7 @@ class Exposure:
     gain: float = 1.0
     bias: float = 0.0
     noise: int = -1
+    smear: float = 0.0  # horizontal motion blur, px
 
 
 class Camera:
@@ -78,6 +89,7 @@ class Camera:
         self._build_texture(world)
         self._build_mask()
         self._build_wall_rays()
+        self._auto_exposure = None  # (time, gain) of the last frame's auto exposure
         rng = np.random.default_rng(seed)
         # A small bank of noise frames, each split into its positive and negative part so that
         # adding it is two saturating uint8 operations (mixed-type cv2.add is 4x slower).
@@ -320,6 +332,31 @@ class Camera:
         noise = int(rng.integers(len(self._noise))) if self._noise else -1
         return Exposure(gain, bias, noise)
 
+    def conditions(self, exposure: Exposure, t: float, x: float, y: float, yaw: float, yaw_rate: float) -> Exposure:
+        """``exposure`` with this frame's light and motion: the hall lights' brightness through the
+        auto exposure, and the yaw smear. Call once per frame, in time order (the auto exposure
+        is a state). Unchanged when those imperfections are off."""
+        p = self.p
+        gain, smear = exposure.gain, 0.0
+        if p.light_gain > 0:
+            s = p.light_spacing
+            vx, vy = x + 1.5 * math.cos(yaw), y + 1.5 * math.sin(yaw)  # the floor the camera sees
+            dx, dy = (vx + s / 2) % s - s / 2, (vy + s / 2) % s - s / 2
+            d = math.hypot(dx, dy)
+            scene = 1.0 + p.light_gain * (0.5 + 0.5 * math.cos(math.pi * d / p.light_radius) if d < p.light_radius else 0.0)
+            if self._auto_exposure is None:
+                ae = 1.0 / scene
+            else:
+                t0, ae = self._auto_exposure
+                ae += (1.0 / scene - ae) * min(1.0, (t - t0) / p.auto_exposure_s)
+            self._auto_exposure = (t, ae)
+            gain *= scene * ae
+        if p.exposure_time_s > 0:
+            smear = self.focal * abs(yaw_rate) * p.exposure_time_s
+        if gain == exposure.gain and smear == 0.0:
+            return exposure
+        return Exposure(gain, exposure.bias, exposure.noise, smear)
+
     def _degrade(self, img: np.ndarray, exposure: Exposure, owned: bool = True) -> np.ndarray:
         """The frame as the sensor delivers it: exposure, blur, noise. Writes ``img`` in place if
         ``owned``, else leaves it alone; always returns an array the caller may keep."""
@@ -327,10 +364,14 @@ class Camera:
         gain, bias = exposure.gain, exposure.bias
         scaled = gain != 1.0 or bias != 0.0
         noisy = exposure.noise >= 0
-        if p.blur_sigma > 0:  # the blur sits between exposure and noise: three passes
+        smear = exposure.smear >= 0.25
+        if p.blur_sigma > 0 or smear:  # the blur sits between exposure and noise: three passes
             if scaled:
                 img = cv2.convertScaleAbs(img, alpha=gain, beta=bias)
-            img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma)
+            if p.blur_sigma > 0:
+                img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma)
+            if smear:
+                img = cv2.filter2D(img, -1, _smear_kernel(exposure.smear), borderType=cv2.BORDER_REPLICATE)
             if noisy:
                 plus, minus = self._noise[exposure.noise]
                 img = cv2.subtract(cv2.add(img, plus), minus)
@@ -350,6 +391,14 @@ class Camera:
             cv2.add(img, plus, dst=out)
             cv2.subtract(out, minus, dst=out)
         return out
+
+
+def _smear_kernel(length: float) -> np.ndarray:
+    """A horizontal box of ``length`` px (the last tap fractional), normalised: a pan's blur."""
+    n = int(math.ceil(length))
+    k = np.ones((1, n), np.float32)
+    k[0, -1] = length - (n - 1)
+    return k / k.sum()
 
 
 def _pt(u, v):

@@ -35,6 +35,13 @@ class CarParams:
     rear_overhang: float = 0.0875  # body behind the rear axle
     odom_speed_noise: float = 0.02  # relative std of the wheel speed
     odom_yaw_rate_noise: float = 0.02  # rad/s std of the odometry's yaw rate
+    # Imperfections of a real car (off by default; sim.imperfections has a realistic set). The
+    # servo gives steer_gain x the commanded angle plus steer_trim (rad, positive left); the wheels
+    # turn at speed_gain x the commanded speed (a sagging battery), still capped at max_speed.
+    # The odometry measures what the wheels do.
+    steer_trim: float = 0.0
+    steer_gain: float = 1.0
+    speed_gain: float = 1.0
 
     @property
     def front(self) -> float:
@@ -85,8 +92,8 @@ class Car:
 
     def command(self, t: float, speed: float, steer: float) -> None:
         """A drive command received at time t; it reaches the wheels ``latency_s`` later."""
-        speed = _clip(float(speed), -self.p.max_speed / 2, self.p.max_speed)
-        steer = _clip(float(steer), -self.p.max_steer, self.p.max_steer)
+        speed = _clip(float(speed) * self.p.speed_gain, -self.p.max_speed / 2, self.p.max_speed)
+        steer = _clip(float(steer) * self.p.steer_gain + self.p.steer_trim, -self.p.max_steer, self.p.max_steer)
         if not (math.isfinite(speed) and math.isfinite(steer)):
             return
         self._pending.append((t + self.p.latency_s, speed, steer))

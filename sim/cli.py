@@ -14,6 +14,7 @@ import math
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -21,7 +22,9 @@ import cv2
 import yaml
 import zenoh
 
+from sim import imperfections, track_lanes
 from sim.camera import CameraParams
+from sim.car import CarParams
 from sim.engine import SimConfig, Simulation
 from sim.node import SimNode, free_port, router_config
 from sim.world import WorldError, load_world, resolve_world
@@ -47,6 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-blur", type=float, default=0.0, help="Gaussian blur sigma in pixels (0: off)")
     parser.add_argument("--camera-latency", type=float, default=CameraParams.latency_s,
                         help=f"seconds from a frame's capture to its delivery ({CameraParams.latency_s:g})")
+    imperfections.add_arguments(parser)
+    parser.add_argument("--lane", type=int, help="track: start in this lane (1 = innermost; default the world's start)")
+    parser.add_argument("--clockwise", action="store_true",
+                        help="track: race clockwise (the tree then follows the right line of the lane)")
     parser.add_argument("--trace", help="write the driven path (t, x, y every 0.1 s) to this CSV")
     parser.add_argument("--max-time", type=float, default=600.0, help="stop after this many simulated seconds")
     parser.add_argument("--profile", default="sim", help="car profile the service runs with (default: sim)")
@@ -146,16 +153,23 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if not (math.isfinite(value) and value >= 0):
             return _bad(f"--{name.replace('_', '-')} must be a number >= 0, got {value}")
+    try:
+        car_imperfect, camera_imperfect = imperfections.chosen(args)
+        world, floor = _track_start(world, args)
+    except ValueError as exc:
+        return _bad(str(exc))
     camera = CameraParams(noise_std=args.camera_noise, gain_std=args.camera_exposure, blur_sigma=args.camera_blur,
                           bias_std=CameraParams.bias_std if args.camera_exposure > 0 else 0.0,
-                          latency_s=args.camera_latency)
+                          latency_s=args.camera_latency, **camera_imperfect)
     goals = mission_goals(world, goals, SimConfig.goal_tolerance) if not laps else []
-    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(goals), camera=camera)
+    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(goals), camera=camera, car=CarParams(**car_imperfect))
     tree = None
     if not args.no_service:
         tree = Path(args.tree) if args.tree else DEFAULT_TREES["track" if world.kind == "track" else "city"]
         if not tree.is_file():
             return _bad(f"{tree}: mission tree not found (give --tree FILE)")
+    if floor is not None and not args.quiet:
+        print(floor, file=sys.stderr)
     tick_s = 1.0 / (args.tick_hz or _tick_hz(args.profile))
 
     # The camera renders on one worker beside the physics (sim.node): OpenCV's own thread pool
@@ -166,8 +180,12 @@ def run(args: argparse.Namespace) -> int:
     session = zenoh.open(router_config(port))
     proc = None
     node = None
+    scratch = None
     try:
         if tree is not None:
+            if args.clockwise:
+                scratch = tempfile.TemporaryDirectory(prefix="racetree-sim-")
+                tree = _clockwise_tree(tree, Path(scratch.name))
             cmd = [sys.executable, "-m", "racetree", "run", str(tree), "--profile", args.profile,
                    "--connect", f"tcp/127.0.0.1:{port}"]
             proc = subprocess.Popen(cmd, stdout=sys.stderr, cwd=str(ROOT))
@@ -223,6 +241,43 @@ def run(args: argparse.Namespace) -> int:
         if node is not None:
             node.close()
         session.close()
+        if scratch is not None:
+            scratch.cleanup()
+
+
+def _track_start(world, args: argparse.Namespace):
+    """The world with ``--lane`` / ``--clockwise`` applied, and a line on its lap floor (track)."""
+    if world.kind != "track":
+        if args.lane is not None or args.clockwise:
+            raise ValueError("--lane and --clockwise need a track world")
+        return world, None
+    if args.lane is not None or args.clockwise:
+        world = track_lanes.start_in_lane(world, args.lane or track_lanes.lane_of_start(world), args.clockwise)
+    lane = track_lanes.lane_of_start(world)
+    length = track_lanes.running_line_m(world, lane)
+    return world, (f"sim: lane {lane}, {'clockwise' if args.clockwise else 'counter-clockwise'}: running line "
+                   f"{length:.2f} m ({track_lanes.RUNNING_OFFSET_M:g} m outside the inner line), lap floor "
+                   f"{track_lanes.lap_floor_s(world, lane):.3f} s at 4 m/s")
+
+
+def _clockwise_tree(tree: Path, out_dir: Path) -> Path:
+    """The tree with every FollowLane on the right line: clockwise, the inner line is on the right."""
+    doc = yaml.safe_load(tree.read_text())
+
+    def walk(node):
+        if isinstance(node, dict):
+            if node.get("type") == "FollowLane":
+                node["side"] = "right"
+            for value in node.values():
+                walk(value)
+        elif isinstance(node, list):
+            for value in node:
+                walk(value)
+
+    walk(doc)
+    path = out_dir / tree.name
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
 
 
 def _progress(node: SimNode) -> None:

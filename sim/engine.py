@@ -191,9 +191,12 @@ class Simulation:
                             "base_link")
             return [Sample("scan", t, scan), Sample("pose", t, pose)]
         if channel == "image":
+            cam = self.camera
+            if cam.p.drop_rate > 0 and self.rng.random() < cam.p.drop_rate:
+                return []  # lost on the way; the slot passes
+            exposure = cam.conditions(cam.draw_exposure(self.rng), t, s.x, s.y, s.yaw, self.car.yaw_rate())
             if self._executor is None:
-                return [Sample("image", t, self._frame(t, s.x, s.y, s.yaw, self.billboards(), self.rng))]
-            exposure = self.camera.draw_exposure(self.rng)
+                return [Sample("image", t, self._frame(t, s.x, s.y, s.yaw, self.billboards(), None, exposure))]
             return [Sample("image", t, self._executor.submit(self._frame, t, s.x, s.y, s.yaw, self.billboards(), None,
                                                           exposure))]
         raise ValueError(channel)

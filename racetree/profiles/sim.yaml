@@ -7,8 +7,11 @@ key_style: ros2dds
 clock: sim                        # tick on the simulator's `clock` key, in lockstep
 rates:
   tick_hz: 50
+car:
+  actuation_latency_s: 0.04       # the simulated car's (sim.car.CarParams.latency_s)
 limits:
-  max_speed: 4.0
+  max_speed: 4.4                  # commands; 10 % over the 4 m/s set speed lets the lane follower
+                                  # make up for wheels that turn slower than commanded
   max_steering: 0.34
   proposal_timeout_s: 0.25
   sensor_timeout_s: 0.5
