@@ -1,15 +1,16 @@
 """Track laps at a real camera's latency, with and without the lane follower's latency compensation.
 
     .venv/bin/python bench/track_latency.py laps  [--seeds 0-4] [--latency 0.06] [--imperfections realistic]
-    .venv/bin/python bench/track_latency.py sweep [--latencies 0.02,0.04,0.06,0.08,0.1] [--plot F.png]
-    .venv/bin/python bench/track_latency.py lanes [--lanes 3,6]
+    .venv/bin/python bench/track_latency.py sweep [--latencies 0.02,0.04,0.06,0.08,0.1] [--peers 0.06,0.1] [--plot F.png]
+    .venv/bin/python bench/track_latency.py lanes [--lanes 3,6] [--clockwise 3]
 
 Each run is ``python -m sim --world track --laps 3 ...`` with the real service as a subprocess;
 "uncompensated" is the same tree with ``FollowLane.compensate: false``. A lockstep run is a function
 of its seed, so the laps do not depend on the host's load; two runs go at a time (``--jobs``).
 Reports are kept in ``--out`` (default /tmp/track_latency) and reused when present (``--fresh``
 reruns them), so a campaign can be resumed. Peers, side by side: the compensated and the
-uncompensated follower on the same seeds and delays. The lap floor is the lane's running line
+uncompensated follower on the same seeds and delays (the sweep runs the uncompensated one only at
+``--peers``: a 3-lap run takes minutes of wall time on a shared host). The lap floor is the lane's running line
 (0.3 m outside its inner line) at 4 m/s (sim.track_lanes).
 """
 
@@ -73,6 +74,10 @@ def campaign(out: Path, jobs: dict[str, list[str]], parallel: int, fresh: bool) 
         return {name: f.result() for name, f in futures.items()}
 
 
+def _name(imp: str, lat: float, seed: int, kind: str) -> str:
+    return f"laps_{imp}_{lat:g}_s{seed}_{kind}"
+
+
 def _laps(r: dict) -> str:
     return " / ".join(f"{t:.3f}" for t in r["lap_times_s"]) or "-"
 
@@ -89,6 +94,8 @@ def main() -> int:
     ap.add_argument("--latency", type=float, default=0.06)
     ap.add_argument("--latencies", default="0.02,0.04,0.06,0.08,0.1")
     ap.add_argument("--lanes", default="3,6")
+    ap.add_argument("--clockwise", default="3", help="lanes also raced clockwise")
+    ap.add_argument("--peers", default="0.06,0.1", help="sweep: delays at which the uncompensated one runs too")
     ap.add_argument("--seed", type=int, default=0, help="seed of the sweep and lane runs")
     ap.add_argument("--imperfections", default="realistic", choices=("none", "realistic"))
     ap.add_argument("--laps", type=int, default=3)
@@ -108,26 +115,29 @@ def main() -> int:
         jobs = {}
         for s in seeds:
             common = [*base, "--seed", str(s), "--camera-latency", str(a.latency)]
-            jobs[f"laps_{imp}_{a.latency:g}_s{s}_comp"] = common
-            jobs[f"laps_{imp}_{a.latency:g}_s{s}_nocomp"] = [*common, "--tree", str(nocomp)]
+            jobs[_name(imp, a.latency, s, "comp")] = common
+            jobs[_name(imp, a.latency, s, "nocomp")] = [*common, "--tree", str(nocomp)]
         res = campaign(out, jobs, a.jobs, a.fresh)
         print(f"camera delay {a.latency * 1000:g} ms, imperfections {imp}; laps (s), breaches / collisions\n")
         print("| seed | compensated: laps | breaches / collisions | uncompensated: laps | breaches / collisions |")
         print("|---|---|---:|---|---:|")
         ok = True
         for s in seeds:
-            c, n = res[f"laps_{imp}_{a.latency:g}_s{s}_comp"], res[f"laps_{imp}_{a.latency:g}_s{s}_nocomp"]
+            c, n = res[_name(imp, a.latency, s, "comp")], res[_name(imp, a.latency, s, "nocomp")]
             ok &= c["completed"] and max(c["lap_times_s"]) <= LIMIT_S and _inf(c) == "0 / 0"
             print(f"| {s} | {_laps(c)} | {_inf(c)} | {_laps(n)} | {_inf(n)} |")
         print(f"\ncompensated: every lap <= {LIMIT_S} s with 0 breaches and 0 collisions: {ok}")
     elif a.what == "sweep":
         lats = [float(v) for v in a.latencies.split(",")]
+        peers = {float(v) for v in a.peers.split(",") if v}
         jobs = {}
         for lat in lats:
             common = [*base, "--seed", str(a.seed), "--camera-latency", str(lat)]
-            jobs[f"sweep_{imp}_{lat:g}_s{a.seed}_comp"] = common
-            jobs[f"sweep_{imp}_{lat:g}_s{a.seed}_nocomp"] = [*common, "--tree", str(nocomp)]
+            jobs[_name(imp, lat, a.seed, "comp")] = common
+            if lat in peers:
+                jobs[_name(imp, lat, a.seed, "nocomp")] = [*common, "--tree", str(nocomp)]
         res = campaign(out, jobs, a.jobs, a.fresh)
+        none = {"lap_times_s": [], "completed": False, "infractions": {"lane_breaches": "-", "collisions": "-"}}
         print(f"seed {a.seed}, imperfections {imp}; slowest lap (s) and all laps, breaches / collisions\n")
         print("| camera delay | compensated: slowest | laps | b / c | uncompensated: slowest | laps | b / c |")
         print("|---:|---:|---|---:|---:|---|---:|")
@@ -136,12 +146,12 @@ def main() -> int:
         for lat in lats:
             row = []
             for kind in ("comp", "nocomp"):
-                r = res[f"sweep_{imp}_{lat:g}_s{a.seed}_{kind}"]
-                slow = max(r["lap_times_s"]) if r["completed"] else float("inf")
+                r = res.get(_name(imp, lat, a.seed, kind), none)
+                slow = max(r["lap_times_s"]) if r["completed"] else float("nan")
                 row.append(slow)
                 if slow <= LIMIT_S and _inf(r) == "0 / 0" and (best[kind] is None or lat > best[kind]):
                     best[kind] = lat
-            c, n = (res[f"sweep_{imp}_{lat:g}_s{a.seed}_{k}"] for k in ("comp", "nocomp"))
+            c, n = (res.get(_name(imp, lat, a.seed, k), none) for k in ("comp", "nocomp"))
             print(f"| {lat * 1000:g} ms | {row[0]:.3f} | {_laps(c)} | {_inf(c)} | {row[1]:.3f} | {_laps(n)} | {_inf(n)} |")
             rows.append((lat, *row))
         for kind, lat in best.items():
@@ -153,23 +163,23 @@ def main() -> int:
     else:
         world = load_world(resolve_world("track"))
         lanes = [int(v) for v in a.lanes.split(",")]
+        cws = {int(v) for v in a.clockwise.split(",") if v}
+        runs = [(lane, False) for lane in lanes] + [(lane, True) for lane in sorted(cws)]
         jobs = {}
-        for lane in lanes:
-            for cw in (False, True):
-                args = [*base, "--seed", str(a.seed), "--camera-latency", str(a.latency), "--lane", str(lane)]
-                jobs[f"lane{lane}{'_cw' if cw else ''}_{imp}_{a.latency:g}_s{a.seed}"] = args + (["--clockwise"] if cw else [])
+        for lane, cw in runs:
+            args = [*base, "--seed", str(a.seed), "--camera-latency", str(a.latency), "--lane", str(lane)]
+            jobs[f"lane{lane}{'_cw' if cw else ''}_{imp}_{a.latency:g}_s{a.seed}"] = args + (["--clockwise"] if cw else [])
         res = campaign(out, jobs, a.jobs, a.fresh)
         print(f"seed {a.seed}, camera delay {a.latency * 1000:g} ms, imperfections {imp}\n")
         print("| lane | direction | running line | floor | laps | slowest / floor | breaches / collisions |")
         print("|---:|---|---:|---:|---|---:|---:|")
-        for lane in lanes:
+        for lane, cw in runs:
             floor = track_lanes.lap_floor_s(world, lane)
-            for cw in (False, True):
-                r = res[f"lane{lane}{'_cw' if cw else ''}_{imp}_{a.latency:g}_s{a.seed}"]
-                slow = max(r["lap_times_s"]) if r["lap_times_s"] else float("nan")
-                print(f"| {lane} | {'clockwise' if cw else 'counter-clockwise'} | "
-                      f"{track_lanes.running_line_m(world, lane):.2f} m | {floor:.3f} | {_laps(r)} | "
-                      f"{100 * (slow / floor - 1):+.2f} % | {_inf(r)} |")
+            r = res[f"lane{lane}{'_cw' if cw else ''}_{imp}_{a.latency:g}_s{a.seed}"]
+            slow = max(r["lap_times_s"]) if r["lap_times_s"] else float("nan")
+            print(f"| {lane} | {'clockwise' if cw else 'counter-clockwise'} | "
+                  f"{track_lanes.running_line_m(world, lane):.2f} m | {floor:.3f} | {_laps(r)} | "
+                  f"{100 * (slow / floor - 1):+.2f} % | {_inf(r)} |")
     return 0
 
 

@@ -176,3 +176,37 @@ def test_one_lap_in_the_simulator_without_a_breach(tmp_path):
     assert r["infractions"] == dict.fromkeys(r["infractions"], 0), r
     # The lane is 214.5 m: 53.6 s at 4 m/s is the floor; a standing start costs about 1 s.
     assert len(r["lap_times_s"]) == 1 and r["lap_times_s"][0] < 55.5, r
+
+
+def test_the_right_line_is_followed_as_the_left_in_a_mirror():
+    """``side: right`` (clockwise laps): a frame's lines swap sides and signs, and so does the
+    steering, so the same follower keeps the right line at the offset."""
+    from skills.lane import LaneEstimate
+
+    def leaf(side):
+        from types import SimpleNamespace
+
+        from behaviors.lane import FollowLane
+
+        py_trees.blackboard.Blackboard.clear()
+        clock = SimClock()
+        clock.set(0.0)
+        arbiter = Arbiter(clock)
+        f = FollowLane(name="f", side=side, offset=0.3)
+        f.setup(clock=clock, arbiter=arbiter, events=Events(None, clock), profile=SimpleNamespace(actuation_latency_s=0.04))
+        return f, clock, arbiter
+
+    # The same scene seen by two cars, one the mirror of the other: left line 0.4 m away and
+    # turning in (0.05 rad) for the one, right line 0.4 m away and turning in for the other.
+    left, _, arb_l = leaf("left")
+    right, _, arb_r = leaf("right")
+    est_l = LaneEstimate(None, None, 1.0, None, (0.4, 0.05), (-0.65, 0.05))
+    est_r = LaneEstimate(None, None, 1.0, None, (0.65, -0.05), (-0.4, -0.05))
+    obs_l, obs_r = left._observation(est_l), right._observation(est_r)
+    assert obs_r.left == pytest.approx(obs_l.left) and obs_r.right == pytest.approx(obs_l.right)
+    for f, est in ((left, est_l), (right, est_r)):
+        f.follower.update(0.0, f._observation(est), 2.0, 0.0)
+        cmd = f.follower.update(0.02, f._observation(est), 2.0, 0.0)
+        f.propose(cmd.speed, f.mirror * cmd.steering, 100, "test")
+    assert arb_l.decide().steering_angle > 0.0  # the line is too far left: steer left
+    assert arb_r.decide().steering_angle == pytest.approx(-arb_l.decide().steering_angle)

@@ -172,3 +172,80 @@ def test_from_lane_estimate():
     est = LaneEstimate(((0, 300), (200, 180)), None, 0.8, (300, 144), (0.55, 0.05), None)
     obs = LineObservation.from_estimate(est)
     assert obs.left == (0.55, 0.05) and obs.right is None and obs.confidence == 0.8
+
+
+# --- latency compensation, curvature, trim and speed (issue 16) -------------------------------
+
+
+def _delayed_run(delay, actuation, compensate, seconds=4.0, y0=-0.8, speed_gain=1.0, steer_trim=0.0):
+    """StraightLane with a camera (30 Hz) whose frames arrive ``delay`` s after capture, carrying
+    their capture stamp, and commands that act ``actuation`` s after they are sent; physics in
+    5 ms steps, ticks every 20 ms. Returns (lateral errors per tick, the follower, commands)."""
+    car = StraightLane(y0=y0)
+    f = LaneFollower(FollowParams(compensate=compensate, actuation_latency_s=actuation))
+    queue, frames, acting = [], [], (0.0, 0.0)
+    next_frame, v, errs, cmds = 0.0, 0.0, [], []
+    for k in range(int(seconds / 0.02)):
+        t = 0.02 * k
+        for j in range(4 if k else 0):
+            tt = t - 0.02 + 0.005 * j
+            while queue and queue[0][0] <= tt + 1e-9:
+                acting = queue.pop(0)[1]
+            if tt + 1e-9 >= next_frame:
+                frames.append((next_frame + delay, next_frame, car.observe()))
+                next_frame += 1 / 30
+            v = speed_gain * acting[0]
+            car.step(v, acting[1] + steer_trim, 0.005)
+        obs = stamp = None
+        while frames and frames[0][0] <= t + 1e-9:
+            _, stamp, obs = frames.pop(0)
+        cmd = f.update(t, obs, v, v * math.tan(acting[1] + steer_trim) / car.L, stamp)
+        queue.append((t + actuation, (cmd.speed, cmd.steering)))
+        errs.append(car.y + 0.5)
+        cmds.append(cmd)
+    return np.array(errs), f, cmds
+
+
+def test_a_delayed_frame_moved_to_now_matches_a_fresh_one():
+    # Driving at 4 m/s, heading 0.1 rad towards the line: a frame 80 ms old, with its stamp, is
+    # the line where the car was; moved along the motion since, it is the line of now.
+    fresh, late = LaneFollower(FollowParams(compensate=True)), LaneFollower(FollowParams(compensate=True))
+    car = StraightLane(y0=-0.6, heading=0.1)
+    history = []
+    for k in range(10):
+        t = 0.02 * k
+        history.append((t, car.observe()))
+        a = fresh.update(t, history[-1][1], 4.0, 0.0)
+        old = [obs for ts, obs in history if ts <= t - 0.08 + 1e-9]
+        b = late.update(t, old[-1] if old else None, 4.0, 0.0, t - 0.08 if old else None)
+        car.step(4.0, 0.0, 0.02)
+    assert b.offset_error == pytest.approx(a.offset_error, abs=0.002)
+    assert b.heading == pytest.approx(a.heading, abs=1e-6)
+    uncompensated = LaneFollower(FollowParams(compensate=False))
+    for k in range(10):
+        c = uncompensated.update(0.02 * k, history[max(0, k - 4)][1], 4.0, 0.0, 0.02 * max(0, k - 4))
+    assert abs(c.offset_error - a.offset_error) > 0.02  # 32 cm driven at 0.1 rad: 3 cm off
+
+
+def test_compensation_keeps_the_step_response_at_120_ms():
+    # The gains are those of a loop without delay: compensated, 120 ms of camera delay and 40 ms
+    # of actuation leave the step response as it was; uncompensated, it overshoots by 10 cm.
+    ideal, _, _ = _delayed_run(0.0, 0.0, True)
+    comp, _, _ = _delayed_run(0.12, 0.04, True)
+    nocomp, _, _ = _delayed_run(0.12, 0.04, False)
+    assert ideal.max() < 0.015 and comp.max() < 0.015
+    assert nocomp.max() > 0.08
+
+
+def test_a_steering_trim_is_integrated_out_on_a_straight():
+    errs, f, _ = _delayed_run(0.06, 0.04, True, seconds=12.0, y0=-0.5, steer_trim=-0.01)
+    assert abs(errs[-50:]).max() < 0.01
+    assert f._integral == pytest.approx(0.01, abs=0.003)
+
+
+def test_the_speed_loop_makes_up_for_slow_wheels():
+    errs, f, cmds = _delayed_run(0.06, 0.04, True, seconds=6.0, y0=-0.5, speed_gain=0.95)
+    assert cmds[-1].speed * 0.95 == pytest.approx(4.0 * 1.005, rel=0.003)  # aims 0.5 % over
+    assert cmds[-1].speed <= 4.0 * 1.1
+    # No measured speed (nothing to learn from): the set speed.
+    assert LaneFollower().update(0.0, LineObservation((0.5, 0.0), None)).speed == 4.0

@@ -61,3 +61,16 @@ def test_zenoh_config_file_is_applied_under_the_profile(tmp_path):
             client.close()
     finally:
         bus.close()
+
+
+def test_actuation_latency_is_the_car_section(tmp_path):
+    assert load_profile("sim").actuation_latency_s == 0.04  # what sim.car.CarParams models
+    assert load_profile("local").actuation_latency_s == 0.0  # unknown: nothing is predicted
+    path = tmp_path / "p.yaml"
+    path.write_text("car:\n  actuation_latency_s: -0.1\n  latency: 1\n")
+    with pytest.raises(InputError) as exc:
+        load_profile(str(path))
+    assert [f"{d.line}:{d.col}: {d.message}" for d in exc.value.diagnostics] == [
+        "2:24: 'actuation_latency_s' must be positive, got -0.1",
+        "3:3: unknown field 'car.latency' (known: actuation_latency_s)",
+    ]
