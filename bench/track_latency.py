@@ -138,7 +138,8 @@ def main() -> int:
                 jobs[_name(imp, lat, a.seed, "nocomp")] = [*common, "--tree", str(nocomp)]
         res = campaign(out, jobs, a.jobs, a.fresh)
         none = {"lap_times_s": [], "completed": False, "infractions": {"lane_breaches": "-", "collisions": "-"}}
-        print(f"seed {a.seed}, imperfections {imp}; slowest lap (s) and all laps, breaches / collisions\n")
+        print(f"seed {a.seed}, imperfections {imp}; slowest lap (s) and all laps, breaches / collisions "
+              "(DNF: no lap completed)\n")
         print("| camera delay | compensated: slowest | laps | b / c | uncompensated: slowest | laps | b / c |")
         print("|---:|---:|---|---:|---:|---|---:|")
         best = {"comp": None, "nocomp": None}
@@ -152,7 +153,8 @@ def main() -> int:
                 if slow <= LIMIT_S and _inf(r) == "0 / 0" and (best[kind] is None or lat > best[kind]):
                     best[kind] = lat
             c, n = (res.get(_name(imp, lat, a.seed, k), none) for k in ("comp", "nocomp"))
-            print(f"| {lat * 1000:g} ms | {row[0]:.3f} | {_laps(c)} | {_inf(c)} | {row[1]:.3f} | {_laps(n)} | {_inf(n)} |")
+            cells = [f"{v:.3f}" if v == v else ("DNF" if r is not none else "not run") for v, r in zip(row, (c, n), strict=True)]
+            print(f"| {lat * 1000:g} ms | {cells[0]} | {_laps(c)} | {_inf(c)} | {cells[1]} | {_laps(n)} | {_inf(n)} |")
             rows.append((lat, *row))
         for kind, lat in best.items():
             text = "none" if lat is None else f"{lat * 1000:g} ms"

@@ -6,7 +6,7 @@ deterministic, so regenerating gives the same files; maps are 0.05 m/px PNGs to 
 * track: a 200 m indoor running track. Two 40 m straights and two semicircles; lane 1's running line
   (0.2 m outside the inner line) is 200 m long. Six 1 m lanes, white lines on red, lane numbers at
   the start, a kerb inside and a wall outside. The car starts in lane 1, whose lap is the 200 m the
-  course races (lane 3's is 214.5 m), running counter-clockwise.
+  course races (lane 3's running line is 212.6 m), running counter-clockwise.
 * city: a basement-like rectangular loop of 3 m corridors (about 126 m of centerline), with three
   dead-end side corridors, three traffic lights, a stop sign and a crosswalk with a pedestrian.
   Traffic drives on the right of the centerline, counter-clockwise.
@@ -32,7 +32,7 @@ STRAIGHT = 40.0
 INNER_R = 200.0 / (2 * math.pi) - STRAIGHT / math.pi - 0.2  # lane 1 running line is 200 m
 LANES = 6
 LANE_W = 1.0
-START_LANE = 1  # the 200 m lane: at the 4 m/s cap a lap takes 50 s here, 53.6 s in lane 3
+START_LANE = 1  # the 200 m lane: at the 4 m/s cap a lap takes 50 s here, 53.3 s in lane 3
 
 
 def stadium(r: float, step: float = 0.25) -> np.ndarray:

@@ -28,10 +28,14 @@ yaw rate plus the change those commands make, so a steering trim the car has is 
 Steering. In distance travelled, the lateral dynamics of a kinematic car are
 ``e'' = (1/L) * delta``; with ``delta = kp * e + kh * psi + kd * de/ds`` the closed loop is a
 second-order system whose natural frequency and damping do not depend on speed. The defaults are
-critically damped (no overshoot across the lane) with a 1.5 m spatial time constant. The
-derivative is taken on the *measurement* (the filtered offset), not on the error, so a change of
-the set distance does not kick the steering; it is low-pass filtered. Output is limited in angle
-and rate like the servo.
+critically damped (no overshoot across the lane) with a 1.0 m spatial time constant: the loop
+without delay, which the latency compensation gives back. The derivative is taken on the
+*measurement* (the filtered offset), not on the error, so a change of the set distance does not
+kick the steering; it is low-pass filtered. Output is limited in angle and rate like the servo.
+
+What a PD leaves, two slow terms take out: a curvature feed-forward, learned in curves, for the
+offset a long curve leaves, and an integral on straights for a steering trim. A speed loop on the
+measured speed makes up for wheels that turn slower than commanded (see FollowParams).
 """
 
 from __future__ import annotations
@@ -175,7 +179,8 @@ class LaneFollower:
         self._integral = 0.0  # steering from the integral term (rad)
         self.ff_gain = self.p.ff_gain0  # learned curvature feed-forward (steering per 1/m)
         self.speed_trim = 0.0  # m/s added to the set speed for the wheels' shortfall
-        self._set = (None, 0.0, 0.0)  # (set speed, since when, last update), to tell a steady one
+        self._set: tuple[float, float] | None = None  # (set speed, since when): is it steady?
+        self._speed_t: float | None = None
 
     # --- tracker ------------------------------------------------------------------------------
 
@@ -185,8 +190,9 @@ class LaneFollower:
         c0 = y - x_m * math.tan(psi)
         return np.array([c0 * math.cos(psi), psi])
 
-    def _lateral_at(self, x_m: float) -> float:
-        d, psi = self._x[:2]
+    @staticmethod
+    def _lateral_at(x: np.ndarray, x_m: float) -> float:
+        d, psi = x
         return d / math.cos(psi) + x_m * math.tan(psi)
 
     @staticmethod
@@ -289,10 +295,9 @@ class LaneFollower:
             return self._command(0.0, self._rate_limit(0.0, dt), "waiting", None, None)
 
         age = t - self._last_seen
-        x_now = self._x
-        if p.compensate and p.actuation_latency_s > 0:
-            self._x = self._ahead(x_now, t, v, w)
-        y = self._lateral_at(p.lookahead_m)
+        # The state the command will meet at the wheels (now, without compensation).
+        x_ctl = self._ahead(self._x, t, v, w) if p.compensate and p.actuation_latency_s > 0 else self._x
+        y = self._lateral_at(x_ctl, p.lookahead_m)
         if self._prev_y is None or dt <= 0:
             self._dy = 0.0
         else:
@@ -301,8 +306,7 @@ class LaneFollower:
             self._dy += a * (raw - self._dy)
         self._prev_y = y
         err = y - p.target_offset_m
-        psi, curvature = float(self._x[1]), self._kappa
-        self._x = x_now
+        psi, curvature = float(x_ctl[1]), self._kappa
         v_ref = max(abs(v), p.min_speed)
         if abs(err) < p.integral_band_m and age <= p.hold_s:
             ds = abs(v) * dt
@@ -327,12 +331,12 @@ class LaneFollower:
         return self._command(speed_cmd, steer, state, err, psi)
 
     def _adapt_speed(self, t: float, set_speed: float, measured: float) -> float:
-        """The command that gives ``set_speed`` at the wheels, by the estimated speed gain."""
+        """The command that gives ``set_speed`` at the wheels: it plus the learned shortfall."""
         p = self.p
-        dt = 0.0 if self._set[0] is None else t - self._set[2]
-        if self._set[0] is None or abs(set_speed - self._set[0]) > 0.02:
-            self._set = (set_speed, t, t)
-        self._set = (*self._set[:2], t)
+        dt = 0.0 if self._speed_t is None else t - self._speed_t
+        self._speed_t = t
+        if self._set is None or abs(set_speed - self._set[0]) > 0.02:
+            self._set = (set_speed, t)
         if set_speed < 1.0:
             return set_speed
         if t - self._set[1] >= p.speed_settle_s and measured >= (1.0 - p.speed_band) * set_speed:
@@ -362,6 +366,7 @@ class LaneFollower:
         return self._kappa
 
     def _line_curvature(self) -> None:
+        """Update the line's curvature with the heading just measured (every 0.25 m or more)."""
         heading = float(self._x[1]) + self._yaw
         if self._heading_at is None:
             self._heading_at = (heading, self._dist)
