@@ -23,12 +23,11 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import yaml
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sim import track_lanes  # noqa: E402
+from sim.cli import tree_with  # noqa: E402
 from sim.world import load_world, resolve_world  # noqa: E402
 
 TREE = ROOT / "trees" / "track_racing.yaml"
@@ -37,22 +36,7 @@ LIMIT_S = 51.0
 
 def uncompensated_tree(out: Path) -> Path:
     """trees/track_racing.yaml with the lane follower's latency compensation off."""
-    doc = yaml.safe_load(TREE.read_text())
-
-    def walk(node):
-        if isinstance(node, dict):
-            if node.get("type") == "FollowLane":
-                node["compensate"] = False
-            for v in node.values():
-                walk(v)
-        elif isinstance(node, list):
-            for v in node:
-                walk(v)
-
-    walk(doc)
-    path = out / "track_racing_uncompensated.yaml"
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
+    return tree_with(TREE, out / "track_racing_uncompensated.yaml", "FollowLane", compensate=False)
 
 
 def run(out: Path, name: str, args: list[str], fresh: bool) -> dict:

@@ -260,14 +260,14 @@ def _track_start(world, args: argparse.Namespace):
                    f"{track_lanes.lap_floor_s(world, lane):.3f} s at 4 m/s")
 
 
-def _clockwise_tree(tree: Path, out_dir: Path) -> Path:
-    """The tree with every FollowLane on the right line: clockwise, the inner line is on the right."""
+def tree_with(tree: Path, out: Path, kind: str, **params) -> Path:
+    """A copy of the tree file, written to ``out``, with ``params`` set on every ``kind`` leaf."""
     doc = yaml.safe_load(tree.read_text())
 
     def walk(node):
         if isinstance(node, dict):
-            if node.get("type") == "FollowLane":
-                node["side"] = "right"
+            if node.get("type") == kind:
+                node.update(params)
             for value in node.values():
                 walk(value)
         elif isinstance(node, list):
@@ -275,9 +275,13 @@ def _clockwise_tree(tree: Path, out_dir: Path) -> Path:
                 walk(value)
 
     walk(doc)
-    path = out_dir / tree.name
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
+    out.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
+
+
+def _clockwise_tree(tree: Path, out_dir: Path) -> Path:
+    """The tree with every FollowLane on the right line: clockwise, the inner line is on the right."""
+    return tree_with(tree, out_dir / tree.name, "FollowLane", side="right")
 
 
 def _progress(node: SimNode) -> None:

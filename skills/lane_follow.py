@@ -85,7 +85,6 @@ class FollowParams:
     #: does not feed back.)
     curvature_m: float = 2.0
     gate_m: float = 0.35  # reject a measurement this far (m) from the prediction ...
-    gate_rad: float = 0.1  # ... or this far in heading (a glint's segment, a lane number's stroke) ...
     max_rejects: int = 5  # ... unless this many came in a row: then restart on it
     #: Latency compensation: measurements move from their capture stamp to now, and the control law
     #: looks ``actuation_latency_s`` ahead (0: it acts on the state of now). Off: the old loop.
@@ -231,7 +230,7 @@ class LaneFollower:
             self._restart(z)
             return True
         innovation = z - self._x
-        if abs(innovation[0]) > self.p.gate_m or abs(innovation[1]) > self.p.gate_rad:
+        if abs(innovation[0]) > self.p.gate_m:
             self._rejects += 1
             self.rejected += 1
             if self._rejects < self.p.max_rejects:

@@ -127,17 +127,7 @@ def test_clockwise_tree_follows_the_right_line(tmp_path):
     import yaml
 
     path = cli._clockwise_tree(cli.DEFAULT_TREES["track"], tmp_path)
-    sides = []
-
-    def walk(node):
-        if isinstance(node, dict):
-            if node.get("type") == "FollowLane":
-                sides.append(node.get("side"))
-            for v in node.values():
-                walk(v)
-        elif isinstance(node, list):
-            for v in node:
-                walk(v)
-
-    walk(yaml.safe_load(path.read_text()))
-    assert sides == ["right"]
+    race = yaml.safe_load(path.read_text())["root"]["children"][1]["children"]
+    assert race[1]["type"] == "FollowLane" and race[1]["side"] == "right"
+    assert "side" not in race[0]["children"][0]  # CountLaps untouched
+    assert path.read_text().count("side:") == 1

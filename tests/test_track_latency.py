@@ -10,20 +10,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
+
+from sim.cli import tree_with
 
 ROOT = Path(__file__).resolve().parents[1]
 TREE = ROOT / "trees" / "track_racing.yaml"
 
 
 def _tree(tmp_path: Path, compensate: bool) -> Path:
-    doc = yaml.safe_load(TREE.read_text())
-    follow = doc["root"]["children"][1]["children"][1]
-    assert follow["type"] == "FollowLane"
-    follow["compensate"] = compensate
-    path = tmp_path / f"tree_{compensate}.yaml"
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
+    return tree_with(TREE, tmp_path / f"tree_{compensate}.yaml", "FollowLane", compensate=compensate)
 
 
 @pytest.mark.slow
