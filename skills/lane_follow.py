@@ -85,7 +85,8 @@ class FollowParams:
     #: does not feed back.)
     curvature_m: float = 2.0
     gate_m: float = 0.35  # reject a measurement this far (m) from the prediction ...
-    max_rejects: int = 5  # ... unless this many came in a row: then restart on it
+    gate_rad: float = 0.1  # ... or this far in heading (a glint's segment, a lane number's stroke) ...
+    max_rejects: int = 5  # ... unless this many in a row agree with each other: then restart on it
     #: Latency compensation: measurements move from their capture stamp to now, and the control law
     #: looks ``actuation_latency_s`` ahead (0: it acts on the state of now). Off: the old loop.
     compensate: bool = True
@@ -168,6 +169,7 @@ class LaneFollower:
         self._steer = 0.0
         self._speed = 0.0
         self._rejects = 0
+        self._rejected_z: np.ndarray | None = None  # the last rejected measurement
         self._prev_y: float | None = None
         self._dy = 0.0
         self.rejected = 0  # measurements dropped by the gate or as malformed (diagnostics)
@@ -230,17 +232,23 @@ class LaneFollower:
             self._restart(z)
             return True
         innovation = z - self._x
-        if abs(innovation[0]) > self.p.gate_m:
-            self._rejects += 1
+        if abs(innovation[0]) > self.p.gate_m or abs(innovation[1]) > self.p.gate_rad:
+            # A new line (a lane change, a wrong track) persists; glare and paint do not: only a
+            # run of rejected measurements that agree with each other restarts the track.
+            last = self._rejected_z
+            agree = last is not None and abs(z[0] - last[0]) <= self.p.gate_m and abs(z[1] - last[1]) <= self.p.gate_rad
+            self._rejects = self._rejects + 1 if agree else 1
+            self._rejected_z = z
             self.rejected += 1
             if self._rejects < self.p.max_rejects:
                 return False
             self._restart(z)  # the track was wrong (or the car changed lanes): restart on the line
             self._prev_y = None
             self._integral = 0.0
-            self._rejects = 0
+            self._rejects, self._rejected_z = 0, None
             return True
         self._rejects = 0
+        self._rejected_z = None
         r = np.diag(np.square(self.p.meas_std)) / max(confidence, 0.05)
         k = self._cov @ np.linalg.inv(self._cov + r)
         self._x = self._x + k @ innovation
