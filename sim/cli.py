@@ -15,6 +15,7 @@ import re
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -22,7 +23,9 @@ import cv2
 import yaml
 import zenoh
 
+from sim import imperfections, track_lanes
 from sim.camera import CameraParams
+from sim.car import CarParams
 from sim.engine import SimConfig, Simulation
 from sim.node import SimNode, client_config, free_port, router_config
 from sim.world import WorldError, load_world, resolve_world
@@ -53,6 +56,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"seconds from a frame's capture to its delivery ({CameraParams.latency_s:g})")
     parser.add_argument("--no-pose", action="store_true",
                         help="withhold the localized pose (pf/pose/odom): the service must localize itself")
+    imperfections.add_arguments(parser)
+    parser.add_argument("--lane", type=int, help="track: start in this lane (1 = innermost; default the world's start)")
+    parser.add_argument("--clockwise", action="store_true",
+                        help="track: race clockwise (the tree then follows the right line of the lane)")
     parser.add_argument("--trace", help="write the driven path (t, x, y every 0.1 s) to this CSV")
     parser.add_argument("--events", help="write the service's events (racetree/events, JSON lines) to this file")
     parser.add_argument("--max-time", type=float, default=600.0, help="stop after this many simulated seconds")
@@ -170,18 +177,26 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if not (math.isfinite(value) and value >= 0):
             return _bad(f"--{name.replace('_', '-')} must be a number >= 0, got {value}")
+    try:
+        car_imperfect, camera_imperfect = imperfections.chosen(args)
+        world, floor = _track_start(world, args)
+    except ValueError as exc:
+        return _bad(str(exc))
     camera = CameraParams(noise_std=args.camera_noise, gain_std=args.camera_exposure, blur_sigma=args.camera_blur,
                           bias_std=CameraParams.bias_std if args.camera_exposure > 0 else 0.0,
-                          latency_s=args.camera_latency)
+                          latency_s=args.camera_latency, **camera_imperfect)
     # The service gets the goals as given and drives back to its start itself (the tree's job);
     # the simulator still scores the return to start as the last leg.
     scored = mission_goals(world, goals, SimConfig.goal_tolerance) if not laps else []
-    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(scored), camera=camera, pose_enabled=not args.no_pose)
+    config = SimConfig(seed=args.seed, laps=laps, goals=tuple(scored), camera=camera, pose_enabled=not args.no_pose,
+                       car=CarParams(**car_imperfect))
     tree = None
     if not args.no_service:
         tree = Path(args.tree).resolve() if args.tree else DEFAULT_TREES["track" if world.kind == "track" else "city"]
         if not tree.is_file():
             return _bad(f"{tree}: mission tree not found (give --tree FILE)")
+    if floor is not None and not args.quiet:
+        print(floor, file=sys.stderr)
     tick_s = 1.0 / (args.tick_hz or _tick_hz(args.profile))
 
     # The camera renders on one worker beside the physics (sim.node): OpenCV's own thread pool
@@ -196,12 +211,16 @@ def run(args: argparse.Namespace) -> int:
     events: list[bytes] = []
     event_log = session.declare_subscriber("racetree/events", lambda sample: events.append(sample.payload.to_bytes())) \
         if args.events else None
+    scratch = None
     try:
         if args.record:
             recorder = _start_recorder(args.record, port, args.startup_timeout)
             if recorder is None:
                 return 1
         if tree is not None:
+            if args.clockwise:
+                scratch = tempfile.TemporaryDirectory(prefix="racetree-sim-")
+                tree = _clockwise_tree(tree, Path(scratch.name))
             cmd = [sys.executable, "-m", "racetree", "run", str(tree), "--profile", args.profile,
                    "--connect", f"tcp/127.0.0.1:{port}", *world_arguments(world, tree)]
             proc = subprocess.Popen(cmd, stdout=sys.stderr, cwd=str(ROOT))
@@ -263,6 +282,47 @@ def run(args: argparse.Namespace) -> int:
         if node is not None:
             node.close()
         session.close()
+        if scratch is not None:
+            scratch.cleanup()
+
+
+def _track_start(world, args: argparse.Namespace):
+    """The world with ``--lane`` / ``--clockwise`` applied, and a line on its lap floor (track)."""
+    if world.kind != "track":
+        if args.lane is not None or args.clockwise:
+            raise ValueError("--lane and --clockwise need a track world")
+        return world, None
+    if args.lane is not None or args.clockwise:
+        world = track_lanes.start_in_lane(world, args.lane or track_lanes.lane_of_start(world), args.clockwise)
+    lane = track_lanes.lane_of_start(world)
+    length = track_lanes.running_line_m(world, lane)
+    return world, (f"sim: lane {lane}, {'clockwise' if args.clockwise else 'counter-clockwise'}: running line "
+                   f"{length:.2f} m ({track_lanes.RUNNING_OFFSET_M:g} m outside the inner line), lap floor "
+                   f"{track_lanes.lap_floor_s(world, lane):.3f} s at 4 m/s")
+
+
+def tree_with(tree: Path, out: Path, kind: str, **params) -> Path:
+    """A copy of the tree file, written to ``out``, with ``params`` set on every ``kind`` leaf."""
+    doc = yaml.safe_load(tree.read_text())
+
+    def walk(node):
+        if isinstance(node, dict):
+            if node.get("type") == kind:
+                node.update(params)
+            for value in node.values():
+                walk(value)
+        elif isinstance(node, list):
+            for value in node:
+                walk(value)
+
+    walk(doc)
+    out.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
+
+
+def _clockwise_tree(tree: Path, out_dir: Path) -> Path:
+    """The tree with every FollowLane on the right line: clockwise, the inner line is on the right."""
+    return tree_with(tree, out_dir / tree.name, "FollowLane", side="right")
 
 
 def _start_recorder(path: str, port: int, timeout: float) -> subprocess.Popen | None:
