@@ -57,11 +57,12 @@ def test_a_recorded_mission_replays_through_a_second_service_with_the_same_tree_
     service = subprocess.Popen([sys.executable, "-m", "racetree", "run", "trees/city_driving.yaml", "--profile", "sim",
                                 "--connect", endpoint, "--quiet"], cwd=REPO, stderr=subprocess.PIPE, text=True)
     try:
-        # Through the CLI, as a user would: only what a service reads, twice as fast as recorded. (The
-        # service must keep up: a SimClock holds 256 clocks, and one that falls further behind skips
-        # clocks. At four times, on a host at load 14, it did once.)
+        # Through the CLI, as a user would: only what a service reads, at the pace it was recorded.
+        # (The service must keep up: a SimClock holds 256 clocks, and one that falls further behind
+        # skips clocks. The recorded run was lockstep as fast as the host allowed; since the city
+        # tree's traffic leaves read the camera, twice that pace skipped clocks even at load 7.)
         out = subprocess.run([sys.executable, "-m", "racetree", "replay", str(recorded_run), "--connect", endpoint,
-                              "--keys", "inputs", "--rate", "2", "--wait-for", "racetree/alive/*"],
+                              "--keys", "inputs", "--rate", "1", "--wait-for", "racetree/alive/*"],
                              cwd=REPO, capture_output=True, text=True, timeout=120)
         assert out.returncode == 0, out.stderr
         assert "waiting for a liveliness token on racetree/alive/*" in out.stderr
