@@ -143,6 +143,8 @@ def cmd_run(args) -> int:
         profile.zenoh.namespace = args.namespace or None
     if args.tick_hz:
         profile.tick_hz = args.tick_hz
+    # Setting up can take seconds (maps, compiled kernels, the Zenoh session): say so, or it looks hung.
+    print(f"racetree: setting up '{spec.name}' (loading maps, compiling kernels, opening Zenoh)...", file=sys.stderr)
     try:
         service = Service(spec, profile, name=args.name, connect=args.connect or None, listen=args.listen or None,
                           mode=args.mode)
