@@ -10,6 +10,7 @@ from py_trees.common import Access, Status
 from behaviors.base import Key, Param, RaceBehaviour
 from behaviors.proposals import Priority
 from behaviors.registry import register
+from skills.maps import MapError, load_map
 from skills.pedestrians import Tracker, clusters, in_the_way, scan_points, to_map
 from skills.trajectory import arc_lengths, is_degenerate, nearest_point, slice_by_arc
 
@@ -27,6 +28,12 @@ class YieldToPedestrian(RaceBehaviour):
     ``/mission/path`` from the car's nearest point for ``look_ahead`` m (straight ahead when
     there is no route), ``half_width`` either side. A person standing in it, or moving and
     predicted to enter it within ``horizon`` s, blocks the way at distance d along it.
+
+    With a ``map``, returns within ``wall_clearance`` of its walls are dropped before clustering:
+    they are the walls and pillars the map already holds. Their LiDAR outline slides along them as
+    the car drives (the part of a pillar in view changes), which a tracker in the map frame takes
+    for motion; in the basement's corridors that made 10-26 "people" a run. A person beside a wall
+    keeps the returns on the open floor, and is split off the wall by the same cut.
 
     While blocked, and for ``clear_s`` after the way is clear, the car stops ``standoff`` m short
     of d: first a speed limit at TRAFFIC priority of sqrt(2 ``decel`` (d - standoff)) (FAILURE, so
@@ -51,6 +58,9 @@ class YieldToPedestrian(RaceBehaviour):
         "gap": Param(float, 0.2, "m between returns that splits clusters", minimum=0.01),
         "max_width": Param(float, 0.9, "m; wider clusters are walls", minimum=0.1),
         "lidar_x": Param(float, 0.27, "LiDAR position ahead of the car's origin, m"),
+        "map": Param("path", None, "ROS map_server YAML: returns next to its walls are not people"),
+        "wall_clearance": Param(float, 0.15, "m from a mapped wall within which a return is the wall",
+                                minimum=0.0),
         "max_age": Param(float, 0.5, "s after which the scan or pose is stale", minimum=0.0),
     }
     KEYS = {
@@ -66,6 +76,13 @@ class YieldToPedestrian(RaceBehaviour):
     def setup(self, **kwargs) -> None:
         super().setup(**kwargs)
         self.tracker = Tracker(min_travel=self.p.min_travel)
+        self.floor = self.open_floor = None
+        if self.p.map is not None:
+            try:
+                self.floor = load_map(self.p.map)
+            except MapError as exc:
+                raise MapError(f"{self.name}: {exc}") from exc
+            self.open_floor = self.floor.inflated_free(self.p.wall_clearance)
         self.scan_stamp = None
         self.blocked_until = -math.inf
         self.waiting_for = None  # skills.pedestrians.InTheWay, while yielding
@@ -93,9 +110,11 @@ class YieldToPedestrian(RaceBehaviour):
             return  # one tracker step per scan, not per tick
         self.scan_stamp = scan.stamp
         pts = scan_points(scan.ranges, scan.angles, scan.range_min, self.p.look_ahead + 3.0, self.p.lidar_x)
+        pts = to_map(pts, pose.x, pose.y, pose.yaw)
+        if self.floor is not None:
+            pts = pts[self.floor.lookup(self.open_floor, pts[:, 0], pts[:, 1])]
         found = clusters(pts, self.p.gap, 3, self.p.max_width)
-        centres = to_map(np.array([(c.x, c.y) for c in found]), pose.x, pose.y, pose.yaw)
-        self.tracker.update(scan.stamp, centres)
+        self.tracker.update(scan.stamp, np.array([(c.x, c.y) for c in found]))
 
     def update(self) -> Status:
         now = self.now()

@@ -461,10 +461,7 @@ class StopForCrosswalk(_TrafficStop):
         hit = (np.abs(v) <= cw.width / 2.0 + self.p.margin) & (np.abs(u) <= cw.length / 2.0) & \
               (np.abs(u - offset) <= self.p.block_lateral)
         mx, my = mx[hit], my[hit]
-        r, c = self.floor.world_to_cell(mx, my)
-        inside = self.floor.in_bounds(r, c)
-        person = np.zeros(len(mx), dtype=bool)
-        person[inside] = self.open_floor[r[inside], c[inside]]
+        person = self.floor.lookup(self.open_floor, mx, my)
         return np.column_stack([mx[person], my[person]])
 
     def update(self) -> Status:

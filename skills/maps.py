@@ -111,6 +111,15 @@ class OccupancyMap:
         rows, cols = self.grid.shape
         return (np.asarray(row) >= 0) & (np.asarray(row) < rows) & (np.asarray(col) >= 0) & (np.asarray(col) < cols)
 
+    def lookup(self, cells: np.ndarray, x, y) -> np.ndarray:
+        """``cells[row, col]`` (a boolean grid of this map's shape) at map-frame points; False
+        outside the grid."""
+        row, col = self.world_to_cell(np.atleast_1d(np.asarray(x, dtype=float)), np.atleast_1d(np.asarray(y, dtype=float)))
+        inside = self.in_bounds(row, col)
+        out = np.zeros(row.shape, dtype=bool)
+        out[inside] = cells[row[inside], col[inside]]
+        return out
+
     def is_free_world(self, x: float, y: float) -> bool:
         row, col = self.world_to_cell(x, y)
         return bool(self.in_bounds(row, col)) and bool(self.grid[row, col] == FREE)

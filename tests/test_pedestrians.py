@@ -79,11 +79,15 @@ def test_in_the_way_standing_entering_and_passing_by():
 
 @pytest.fixture
 def rig():
+    return make_rig()
+
+
+def make_rig(**params):
     py_trees.blackboard.Blackboard.clear()
     clock = SimClock()
     clock.set(0.0)
     arbiter = Arbiter(clock)
-    node = YieldToPedestrian(name="yield", lidar_x=0.0, clear_s=0.5)
+    node = YieldToPedestrian(name="yield", lidar_x=0.0, clear_s=0.5, **params)
     node.setup(clock=clock, arbiter=arbiter)
     w = py_trees.blackboard.Client(name="writer")
     for key in ("/sensors/scan", "/sensors/scan_received", "/sensors/pose", "/sensors/pose_received",
@@ -152,3 +156,47 @@ def test_yield_slows_the_car_towards_a_person_far_ahead_and_keeps_the_mission_st
     # the car got to the standoff: now it is a stop
     status = step(node, w, clock, t + 0.025, [(4.5, 0.0)], car_x=3.0, speed=0.3)
     assert status == Status.RUNNING and arbiter.decide().speed == 0.0
+
+
+def pillar_map(tmp_path, cx, cy, radius):
+    """A map_server map, 20 m square from (-5, -5), free but for a round pillar."""
+    from skills.maps import OccupancyMap, save_map
+    res = 0.05
+    yy, xx = np.mgrid[0:400, 0:400]
+    occupied = np.hypot(-5.0 + (xx + 0.5) * res - cx, -5.0 + (yy + 0.5) * res - cy) <= radius
+    return str(save_map(OccupancyMap.from_grid(occupied, res, (-5.0, -5.0, 0.0)), tmp_path / "pillar.yaml"))
+
+
+def drive_past_a_big_pillar(node, w, clock):
+    """The car drives by a 0.8 m pillar at 1.2 m/s: the side of it in view, and so the centre of
+    its returns, slides along it by more than ``min_travel``."""
+    statuses = []
+    for k in range(100):
+        t = 0.05 * k
+        clock.set(t)
+        car_x = 1.2 * t
+        w.set("/sensors/scan", Scan(t, float(ANGLES[0]), STEP, 0.02, 30.0, scene([(4.0 - car_x, -0.9, 0.4)])))
+        w.set("/sensors/scan_received", t)
+        w.set("/sensors/pose", Odometry(t, car_x, 0.0, 0.0, 1.2))
+        w.set("/sensors/pose_received", t)
+        w.set("/sensors/odom", Odometry(t, car_x, 0.0, 0.0, 1.2))
+        node.tick_once()
+        statuses.append(node.status)
+    return statuses
+
+
+def test_a_mapped_pillar_whose_outline_slides_is_not_a_person_but_a_walker_beside_it_is(tmp_path):
+    assert Status.RUNNING in drive_past_a_big_pillar(*make_rig()[:3])  # without the map: a false person
+    mapped = str(pillar_map(tmp_path, 4.0, -0.9, 0.4))
+    node, w, clock, arbiter = make_rig(map=mapped)
+    assert Status.RUNNING not in drive_past_a_big_pillar(node, w, clock)
+    # with the map, someone walking into the lane right beside the pillar is still waited for
+    node, w, clock, arbiter = make_rig(map=mapped)
+    node.events = Events(None, clock)
+    for k in range(80):
+        t = 0.025 * k
+        step(node, w, clock, t, [(4.0, -0.9 + 0.02), (3.2, -1.4 + 0.7 * t)])
+        if node.events.recent:
+            break
+    assert node.events.recent[0]["what"] == "pedestrian" and node.feedback_message.startswith("slowing")
+    assert node.events.recent[0]["position"][0] == pytest.approx(3.2 - 0.2, abs=0.15)

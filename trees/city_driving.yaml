@@ -70,6 +70,7 @@ root:
                 traffic: $traffic
             - type: YieldToPedestrian
               name: Yield to pedestrian
+              map: $map
         - type: StopForLight
           name: Stop for light
           traffic: $traffic
