@@ -11,7 +11,7 @@ from behaviors.base import Key, Param, RaceBehaviour
 from behaviors.proposals import Priority
 from behaviors.registry import register
 from skills.maps import MapError, load_map
-from skills.pedestrians import Tracker, clusters, in_the_way, scan_points, to_map
+from skills.pedestrians import Tracker, clusters, in_the_way, pose_at, scan_points, to_map
 from skills.trajectory import arc_lengths, is_degenerate, nearest_point, slice_by_arc
 
 REASON = "yielding to pedestrian"
@@ -33,7 +33,8 @@ class YieldToPedestrian(RaceBehaviour):
     they are the walls and pillars the map already holds. Their LiDAR outline slides along them as
     the car drives (the part of a pillar in view changes), which a tracker in the map frame takes
     for motion; in the basement's corridors that made 10-26 "people" a run. A person beside a wall
-    keeps the returns on the open floor, and is split off the wall by the same cut.
+    keeps the returns on the open floor, and is split off the wall by the same cut. The scan is
+    put in the map from the pose moved on (or back) to the scan's stamp with the odometry's twist.
 
     While blocked, and for ``clear_s`` after the way is clear, the car stops ``standoff`` m short
     of d: first a speed limit at TRAFFIC priority of sqrt(2 ``decel`` (d - standoff)) (FAILURE, so
@@ -110,7 +111,9 @@ class YieldToPedestrian(RaceBehaviour):
             return  # one tracker step per scan, not per tick
         self.scan_stamp = scan.stamp
         pts = scan_points(scan.ranges, scan.angles, scan.range_min, self.p.look_ahead + 3.0, self.p.lidar_x)
-        pts = to_map(pts, pose.x, pose.y, pose.yaw)
+        odom = self.read("odom") or pose
+        skew = min(max(scan.stamp - pose.stamp, -self.p.max_age), self.p.max_age)
+        pts = to_map(pts, *pose_at(pose.x, pose.y, pose.yaw, odom.speed, odom.yaw_rate, skew))
         if self.floor is not None:
             pts = pts[self.floor.lookup(self.open_floor, pts[:, 0], pts[:, 1])]
         found = clusters(pts, self.p.gap, 3, self.p.max_width)

@@ -72,6 +72,18 @@ def to_map(points: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
     return np.column_stack([x + c * p[:, 0] - s * p[:, 1], y + s * p[:, 0] + c * p[:, 1]])
 
 
+def pose_at(x: float, y: float, yaw: float, speed: float, yaw_rate: float, dt: float) -> tuple[float, float, float]:
+    """The pose ``dt`` seconds on (negative: back) at constant speed and yaw rate, e.g. the
+    localized pose taken back to a scan's stamp: at 3 m/s a 30 ms skew puts the map's walls 9 cm
+    off their cells, and the part of a wall left outside the wall margin looks like something
+    walking along it."""
+    if abs(yaw_rate) < 1e-6:
+        return x + speed * dt * math.cos(yaw), y + speed * dt * math.sin(yaw), yaw
+    r = speed / yaw_rate
+    yaw2 = yaw + yaw_rate * dt
+    return x + r * (math.sin(yaw2) - math.sin(yaw)), y - r * (math.cos(yaw2) - math.cos(yaw)), yaw2
+
+
 @dataclass
 class Track:
     id: int

@@ -200,3 +200,11 @@ def test_a_mapped_pillar_whose_outline_slides_is_not_a_person_but_a_walker_besid
             break
     assert node.events.recent[0]["what"] == "pedestrian" and node.feedback_message.startswith("slowing")
     assert node.events.recent[0]["position"][0] == pytest.approx(3.2 - 0.2, abs=0.15)
+
+
+def test_pose_at_moves_along_a_straight_line_and_an_arc():
+    from skills.pedestrians import pose_at
+    np.testing.assert_allclose(pose_at(1.0, 2.0, math.pi / 2, 3.0, 0.0, -0.03), (1.0, 2.0 - 0.09, math.pi / 2),
+                               atol=1e-12)
+    # a quarter circle of radius 2 to the left, from heading +x
+    np.testing.assert_allclose(pose_at(0.0, 0.0, 0.0, 1.0, 0.5, math.pi), (2.0, 2.0, math.pi / 2), atol=1e-9)
