@@ -406,6 +406,13 @@ class StopForCrosswalk(_TrafficStop):
     the car's front is on the stripes it drives on (the safety branch guards what is in front).
     Returns within ``wall_clearance`` of the map's walls are the walls at the crosswalk's ends.
 
+    In a narrow corridor the person waiting at the near kerb is within ``block_lateral`` of the
+    car's line (the basement's crosswalk spans a 2.6 m corridor: both ends are), and would hold
+    the car for ever. So once the car is standing at the line, a person who has stood still
+    (their returns' centre moving less than ``still_speed`` over ``still_s``) with no return
+    within ``body_lateral`` of the car's line lets it go, and on across while they stand there:
+    waiting at the kerb, not crossing.
+
     Reads ``/sensors/scan``, ``/sensors/scan_received``, ``/sensors/pose``,
     ``/sensors/pose_received`` and ``/sensors/odom``. Emits ``stopped_for`` (what: pedestrian on
     crosswalk, position of the nearest return) and ``crosswalk_clear``.
@@ -424,6 +431,12 @@ class StopForCrosswalk(_TrafficStop):
         "block_lateral": Param(float, 1.0, "m across the road from the car's line within which a person "
                                "is in its way", minimum=0.1),
         "min_points": Param(int, 3, "returns that make a person", minimum=1),
+        "body_lateral": Param(float, 0.5, "m across the road from the car's line within which a person "
+                              "always holds the car", minimum=0.0),
+        "still_s": Param(float, 0.5, "s a person aside must have stood still to let a stopped car go",
+                         minimum=0.0),
+        "still_speed": Param(float, 0.15, "m/s of the returns' centre below which a person stands still",
+                             minimum=0.0),
         "clear_s": Param(float, 0.8, "s the crosswalk must be clear before the car goes", minimum=0.0),
         "lidar_x": Param(float, 0.27, "LiDAR position ahead of the car's origin, m"),
     }
@@ -445,13 +458,16 @@ class StopForCrosswalk(_TrafficStop):
         self.blocked_until = -math.inf
         self.scan_stamp = None
         self.people = None  # the returns on the crosswalk ahead, last scan
+        self.seen = []  # (t, mean offset across the road from the car's line) of those returns, last still_s
+        self.waved = False  # the car stood at the line and the person aside stands still: it may go
 
     def _ahead(self, pose):
         """(crosswalk, metres from base_link to its near stripes, the car's offset along it) or None."""
         return crosswalk_ahead(pose, self.crosswalks, self.p.reach)
 
     def _on_it(self, scan, pose, cw: MappedCrosswalk, offset: float):
-        """The returns on ``cw`` in the car's way (map frame, N x 2)."""
+        """The returns on ``cw`` in the car's way (map frame, N x 2) and their offsets across the
+        road from the car's line (N)."""
         pts = scan_points(scan.ranges, scan.angles, scan.range_min, self.p.reach + 4.0, self.p.lidar_x)
         c, s = math.cos(pose.yaw), math.sin(pose.yaw)
         mx, my = pose.x + c * pts[:, 0] - s * pts[:, 1], pose.y + s * pts[:, 0] + c * pts[:, 1]
@@ -462,7 +478,7 @@ class StopForCrosswalk(_TrafficStop):
               (np.abs(u - offset) <= self.p.block_lateral)
         mx, my = mx[hit], my[hit]
         person = self.floor.lookup(self.open_floor, mx, my)
-        return np.column_stack([mx[person], my[person]])
+        return np.column_stack([mx[person], my[person]]), u[hit][person] - offset
 
     def update(self) -> Status:
         pose, speed = self.fresh()
@@ -478,15 +494,30 @@ class StopForCrosswalk(_TrafficStop):
             return self._clear("on the crosswalk: driving on")
         if scan.stamp != self.scan_stamp:
             self.scan_stamp = scan.stamp
-            on = self._on_it(scan, pose, cw, offset)
+            on, across = self._on_it(scan, pose, cw, offset)
             if len(on) >= self.p.min_points:
                 self.people = on
-                self.blocked_until = self.now() + self.p.clear_s
+                if not self._standing_aside(across, speed):
+                    self.blocked_until = self.now() + self.p.clear_s
+            else:
+                self.seen = []
         if self.now() >= self.blocked_until or self.people is None:
             return self._clear(f"crosswalk at {_fmt(cw)} clear, {along:.1f} m")
         near = self.people[np.argmin(np.hypot(self.people[:, 0] - pose.x, self.people[:, 1] - pose.y))]
         return self.approach(room, speed, "pedestrian on crosswalk", cw, person=[round(float(near[0]), 2),
                                                                                round(float(near[1]), 2)])
+
+    def _standing_aside(self, across: np.ndarray, speed: float) -> bool:
+        """Whether the person on the crosswalk stands still out of the car's way while it waits."""
+        now = self.now()
+        self.seen = [(t, a) for t, a in self.seen if now - t <= self.p.still_s] + [(now, float(across.mean()))]
+        if (abs(speed) > 0.05 and not self.waved) or np.abs(across).min() <= self.p.body_lateral:
+            self.waved = False
+            return False
+        (t0, a0), (t1, a1) = self.seen[0], self.seen[-1]
+        long_enough = t1 - t0 >= 0.8 * self.p.still_s
+        self.waved = long_enough and abs(a1 - a0) <= self.p.still_speed * (t1 - t0)
+        return self.waved
 
     def _clear(self, message: str) -> Status:
         if self.stopped_for is not None:

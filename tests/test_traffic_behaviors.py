@@ -118,7 +118,7 @@ def test_a_person_on_the_crosswalk_in_the_cars_way_stops_it_before_the_stripes(t
     cw = wide.crosswalks[0]
     for person, seen in (((10.0, 3.52), 0), ((10.0, 3.1), 5)):
         rig.tick(1.2, 8.0, speed=0.0, person=person)
-        assert len(wide._on_it(rig.bb.get("/sensors/scan"), car, cw, -0.3)) == seen
+        assert len(wide._on_it(rig.bb.get("/sensors/scan"), car, cw, -0.3)[0]) == seen
     # someone standing at the far end, out of the car's way, does not hold it (after clear_s)
     status, _ = rig.tick(1.5, 8.6, speed=0.0, person=(10.0, 3.4))
     assert status == Status.FAILURE and "crosswalk_clear" in [e["type"] for e in rig.events.recent]
@@ -132,3 +132,41 @@ def test_on_a_crosswalk_is_the_body_on_the_stripes(tmp_path):
     assert rig.tick(0.1, 9.3)[0] == Status.SUCCESS  # front over them
     assert rig.tick(0.2, 10.5)[0] == Status.SUCCESS  # body astride them
     assert rig.tick(0.3, 11.2)[0] == Status.FAILURE  # rear past them (and the margin)
+
+
+def test_a_person_standing_aside_lets_a_waiting_car_go_and_one_walking_towards_it_does_not(tmp_path):
+    world = tmp_path / "world.yaml"
+    world.write_text(WORLD)
+    from sim.testing import box_world
+
+    room = box_world(tmp_path / "room", size=(20.0, 3.0))
+    rig = Rig(StopForCrosswalk("Stop for crosswalk", traffic=str(world), map=str(room.parent / "room.yaml")),
+              tmp_path)
+    at_line = 10.0 - 0.6 - 0.4125 - 0.4
+    # walking towards the car's line, from 1.3 to 0.7 m across: held, though already stopped
+    t = 0.0
+    for k in range(30):
+        t = 0.05 * k
+        status, d = rig.tick(t, at_line, speed=0.0, person=(10.0, 1.7 + 1.3 - 0.4 * t))
+    assert status == Status.RUNNING and d.speed == 0.0
+    # they stop 0.72 m from the car's line (the car's side 0.57 m off): after standing still, the car goes
+    released = None
+    for k in range(1, 60):
+        status, _ = rig.tick(t + 0.05 * k, at_line, speed=0.0, person=(10.0, 1.7 + 1.3 - 0.4 * t))
+        if status == Status.FAILURE:
+            released = 0.05 * k
+            break
+    assert released is not None and 0.8 <= released <= 1.5  # clear_s after the last blocking scan
+    for k in range(1, 40):  # and it stays free to go, and drives off, while they stand there
+        assert rig.tick(t + released + 0.05 * k, at_line + 0.01 * k * k, speed=0.1 * k,
+                        person=(10.0, 1.7 + 1.3 - 0.4 * t))[0] == Status.FAILURE
+    # the same person standing aside holds a car that is still rolling towards the line
+    rig2 = Rig(StopForCrosswalk("moving", traffic=str(world), map=str(room.parent / "room.yaml")), tmp_path)
+    for k in range(40):
+        status, _ = rig2.tick(0.05 * k, 6.0, speed=1.0, person=(10.0, 2.42))
+    assert status == Status.FAILURE and "slowing for pedestrian on crosswalk" in rig2.arbiter._limits[
+        "moving (approach)"].reason
+    # and one standing within body_lateral of the car's line holds a waiting car for good
+    for k in range(40):
+        status, _ = rig2.tick(2.0 + 0.05 * k, at_line, speed=0.0, person=(10.0, 2.1))
+    assert status == Status.RUNNING
