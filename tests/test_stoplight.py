@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -28,8 +27,9 @@ from skills.stoplight import (
     parse_traffic_map,
     read_light,
 )
+from tests.conftest import SHARED_DATA
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = SHARED_DATA
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is not here")
 
 #: The lit lamp in lights/light_on_car_frame.png, read off the image by eye (x0, y0, x1, y1).

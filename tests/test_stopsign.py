@@ -27,8 +27,9 @@ from skills.stopsign import (
     nms,
     sign_ground_point,
 )
+from tests.conftest import SHARED_DATA
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = SHARED_DATA
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is not here")
 #: The octagon in signs/stop_sign_course.jpg, read off the image by eye.
 OCTAGON = Box(75, 30, 218, 185)
