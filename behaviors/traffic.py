@@ -59,7 +59,7 @@ class MappedCrosswalk:
     width: float
 
 
-def load_traffic_map(path: str | Path) -> tuple[list[MappedLight], list[MappedLight], list[MappedCrosswalk]]:
+def load_world_traffic(path: str | Path) -> tuple[list[MappedLight], list[MappedLight], list[MappedCrosswalk]]:
     """(lights, signs, crosswalks) of a world YAML or a ``stop_lights.json``; MapError names the file
     and entry."""
     path = Path(path)
@@ -72,12 +72,7 @@ def load_traffic_map(path: str | Path) -> tuple[list[MappedLight], list[MappedLi
     if not isinstance(doc, dict):
         raise MapError(f"{path}: a traffic map is a mapping with 'traffic_lights' and/or 'stop_signs'")
     lights = parse_traffic_map(doc, str(path)) if "traffic_lights" in doc else []
-    signs = []
-    if "stop_signs" in doc:
-        try:  # the same entries (x, y, optional yaw) as the lights'
-            signs = parse_traffic_map({"traffic_lights": doc["stop_signs"]}, str(path))
-        except MapError as exc:
-            raise MapError(str(exc).replace("traffic_lights", "stop_signs")) from None
+    signs = parse_traffic_map(doc, str(path), key="stop_signs") if "stop_signs" in doc else []
     crosswalks = []
     for i, c in enumerate(doc.get("crosswalks") or []):
         try:
@@ -143,7 +138,7 @@ class _TrafficStop(RaceBehaviour):
     def setup(self, **kwargs) -> None:
         super().setup(**kwargs)
         try:
-            self.lights, self.signs, self.crosswalks = load_traffic_map(self.p.traffic)
+            self.lights, self.signs, self.crosswalks = load_world_traffic(self.p.traffic)
         except MapError as exc:
             raise MapError(f"{self.name}: {exc}") from exc
         self.fov = math.radians(self.p.fov_deg) if "fov_deg" in self.PARAMS else None  # the camera leaves

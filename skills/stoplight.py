@@ -295,28 +295,29 @@ def light_ahead(pose: Sequence[float], speed: float, lights: Iterable[MappedLigh
     return best
 
 
-def parse_traffic_map(doc: Mapping, source: str = "<memory>") -> list[MappedLight]:
+def parse_traffic_map(doc: Mapping, source: str = "<memory>", key: str = "traffic_lights") -> list[MappedLight]:
     """Lights from a decoded traffic map (the original team's ``stop_lights.json``:
     ``{"traffic_lights": [{"x": .., "y": ..}, ...]}``, an optional ``yaw`` per light).
 
+    ``key`` names the list: a world's ``stop_signs`` have the same entries.
     Raises :class:`skills.maps.MapError` naming ``source`` and the bad entry."""
-    if not isinstance(doc, Mapping) or "traffic_lights" not in doc:
-        raise MapError(f"{source}: expected an object with a 'traffic_lights' list")
-    entries = doc["traffic_lights"]
+    if not isinstance(doc, Mapping) or key not in doc:
+        raise MapError(f"{source}: expected an object with a '{key}' list")
+    entries = doc[key]
     if not isinstance(entries, list):
-        raise MapError(f"{source}: 'traffic_lights' must be a list, got {type(entries).__name__}")
+        raise MapError(f"{source}: '{key}' must be a list, got {type(entries).__name__}")
     out = []
     for i, e in enumerate(entries):
         if not isinstance(e, Mapping) or "x" not in e or "y" not in e:
-            raise MapError(f"{source}: traffic_lights[{i}] needs numbers 'x' and 'y', got {e!r}")
+            raise MapError(f"{source}: {key}[{i}] needs numbers 'x' and 'y', got {e!r}")
         vals = []
-        for key in ("x", "y", "yaw"):
-            v = e.get(key)
-            if v is None and key == "yaw":
+        for field in ("x", "y", "yaw"):
+            v = e.get(field)
+            if v is None and field == "yaw":
                 vals.append(None)
                 continue
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise MapError(f"{source}: traffic_lights[{i}].{key} must be a finite number, got {v!r}")
+                raise MapError(f"{source}: {key}[{i}].{field} must be a finite number, got {v!r}")
             vals.append(float(v))
         out.append(MappedLight(*vals))
     return out

@@ -14,7 +14,7 @@ import pytest
 from py_trees.common import Access, Status
 
 from behaviors.proposals import Priority
-from behaviors.traffic import OnCrosswalk, StopForCrosswalk, line_distance, load_traffic_map
+from behaviors.traffic import OnCrosswalk, StopForCrosswalk, line_distance, load_world_traffic
 from bridges.types import Odometry, Scan
 from racetree.arbiter import Arbiter
 from racetree.bus import Events
@@ -40,17 +40,17 @@ def clean_blackboard():
 def test_the_traffic_map_reads_a_world_file_or_stop_lights_json(tmp_path):
     world = tmp_path / "world.yaml"
     world.write_text(WORLD)
-    lights, signs, crosswalks = load_traffic_map(world)
+    lights, signs, crosswalks = load_world_traffic(world)
     assert [(lt.x, lt.y) for lt in lights] == [(8.0, 0.8)] and signs[0].x == 15.0
     assert crosswalks[0].length == 3.0 and crosswalks[0].width == 1.2
     lights_json = tmp_path / "stop_lights.json"
     lights_json.write_text('{"traffic_lights": [{"x": -10.8, "y": 16.7}]}')
-    lights, signs, crosswalks = load_traffic_map(lights_json)
+    lights, signs, crosswalks = load_world_traffic(lights_json)
     assert lights[0].yaw is None and signs == [] and crosswalks == []
     bad = tmp_path / "bad.yaml"
     bad.write_text("stop_signs: [{x: 1}]\n")
     with pytest.raises(MapError, match=r"stop_signs\[0\]"):
-        load_traffic_map(bad)
+        load_world_traffic(bad)
 
 
 def test_the_line_is_across_the_objects_facing_or_the_cars_heading():
