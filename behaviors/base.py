@@ -153,6 +153,12 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         some (the service subscribes to the sensors whose keys some leaf reads)."""
         return self.KEYS
 
+    def tolerates_stale(self) -> tuple[str, ...]:
+        """Sensor channels this leaf reads in order to cope with them going stale (a freshness
+        guard): the service's input watchdog (racetree.watchdog) does not stop the car for those
+        on its account. Every other sensor a ticked leaf reads must be fresh for the car to move."""
+        return ()
+
     @classmethod
     def resolve_params(cls, params: dict[str, Any]) -> dict[str, Any]:
         unknown = set(params) - set(cls.PARAMS)

@@ -111,6 +111,9 @@ class SensorFresh(RaceBehaviour):
         name = f"{self.p.sensor}_received"
         return {name: self.KEYS[name]}
 
+    def tolerates_stale(self) -> tuple[str, ...]:
+        return (self.p.sensor,)  # it is the guard: its branch decides what a stale sensor means
+
     def update(self) -> Status:
         received = self.read(f"{self.p.sensor}_received")
         if received is None:

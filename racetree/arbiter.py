@@ -9,6 +9,10 @@ A behaviour may also put a *speed limit* (:meth:`Arbiter.limit`): not a command 
 cap on the forward speed of any winner at or below the limit's priority, e.g. the safety corridor
 slowing the car towards an obstacle still beyond its stop zone while the mission keeps steering.
 Limits go stale like proposals; the decision then names the limit in its reason.
+
+A proposal stamped after now (the clock went back and nobody said so) is stale too: it would
+otherwise stay fresh for as long as the clock took to catch up. A jump the service detects is
+moved out of the stamps instead (:meth:`Arbiter.shift`), so freshness is what it was.
 """
 
 from __future__ import annotations
@@ -61,7 +65,7 @@ class Arbiter:
         now = self.clock.now()
         best: Proposal | None = None
         for source, p in list(self._latest.items()):
-            if now - p.stamp > self.timeout:
+            if not 0.0 <= now - p.stamp <= self.timeout:
                 del self._latest[source]
                 continue
             if best is None or (p.priority, p.stamp) >= (best.priority, best.stamp):
@@ -80,11 +84,16 @@ class Arbiter:
         """The lowest fresh limit that applies to a winner of ``priority``."""
         low = None
         for source, lim in list(self._limits.items()):
-            if now - lim.stamp > self.timeout:
+            if not 0.0 <= now - lim.stamp <= self.timeout:
                 del self._limits[source]
             elif lim.priority >= priority and (low is None or lim.speed < low.speed):
                 low = lim
         return low
+
+    def shift(self, step: float) -> None:
+        """Move every stamp by a clock jump of ``step`` seconds (ages stay what they were)."""
+        self._latest = {s: replace(p, stamp=p.stamp + step) for s, p in self._latest.items()}
+        self._limits = {s: replace(p, stamp=p.stamp + step) for s, p in self._limits.items()}
 
     def clear(self) -> None:
         self._latest.clear()

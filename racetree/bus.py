@@ -40,7 +40,12 @@ def client_config(connect: list[str], namespace: str | None = None) -> zenoh.Con
 class ChannelStats:
     received: int = 0
     dropped: int = 0
+    superseded: int = 0  # samples replaced by a newer one before any tick saw them
     last_error: str = ""
+
+
+#: samples held per channel on the sim clock: one per clock sample not yet ticked (SimClock's backlog)
+HOLD_MAX = 256
 
 
 class SensorInbox:
@@ -52,13 +57,20 @@ class SensorInbox:
     here, in arrival order, until the tick they precede. Each counts as received at that tick's
     time. The simulator decides by where it puts a sample in the stream which tick first sees it,
     so a run stays a function of the seed. On the wall clock nothing waits.
+
+    Nothing queues (back-pressure by dropping the old): a tick uses only the newest sample of a
+    channel, so a sample that arrives while an older one waits for the same tick replaces it
+    (:attr:`ChannelStats.superseded`) and a channel holds at most one sample per clock sample the
+    ticks have not reached, at most :data:`HOLD_MAX`. A flood of scans costs a dictionary store
+    each, not memory or a longer tick. On the wall clock a sample's age is measured on the
+    monotonic clock, so a wall clock step between its arrival and its tick does not change it.
     """
 
     def __init__(self, clock):
         self._clock = clock
         self._hold = bool(getattr(clock, "sim", False))
         self._lock = threading.Lock()
-        self._latest: dict[str, tuple[Any, float]] = {}
+        self._latest: dict[str, tuple[Any, float]] = {}  # value, monotonic arrival (wall) / tick time (sim)
         self._held: dict[str, deque[tuple[int, Any]]] = {}
         self.stats: dict[str, ChannelStats] = {}
 
@@ -71,10 +83,17 @@ class SensorInbox:
             if self._hold:  # tagged with the number of clock samples before it
                 held = self._held.get(channel)
                 if held is None:
-                    held = self._held[channel] = deque()
-                held.append((self._clock.received, value))
+                    held = self._held[channel] = deque(maxlen=HOLD_MAX)
+                tag = self._clock.received
+                if held and held[-1][0] == tag:  # the same tick would see only this one
+                    held[-1] = (tag, value)
+                    st.superseded += 1
+                else:
+                    held.append((tag, value))
             else:
-                self._latest[channel] = (value, self._clock.now())
+                if channel in self._latest:
+                    st.superseded += 1
+                self._latest[channel] = (value, time.monotonic())
 
     def drop(self, channel: str, reason: str) -> int:
         with self._lock:
@@ -87,17 +106,24 @@ class SensorInbox:
         """Everything received since the last take (one value per channel: the newest); on a
         simulated clock, what arrived before the current tick's clock sample."""
         with self._lock:
+            now = self._clock.now()
             if self._hold:
-                index, now = self._clock.index, self._clock.now()
+                index = self._clock.index
                 for channel, held in self._held.items():
                     while held and held[0][0] < index:
                         self._latest[channel] = (held.popleft()[1], now)
-            latest, self._latest = self._latest, {}
+                latest = self._latest
+            else:
+                mono = time.monotonic()
+                latest = {ch: (value, now - (mono - arrived)) for ch, (value, arrived) in self._latest.items()}
+            self._latest = {}
             return latest
 
     def summary(self) -> dict[str, dict[str, Any]]:
         with self._lock:
-            return {c: {"received": s.received, "dropped": s.dropped, **({"last_error": s.last_error} if s.last_error else {})}
+            return {c: {"received": s.received, "dropped": s.dropped,
+                        **({"superseded": s.superseded} if s.superseded else {}),
+                        **({"last_error": s.last_error} if s.last_error else {})}
                     for c, s in self.stats.items()}
 
 

@@ -45,6 +45,13 @@ class ZenohSettings:
     multicast_scouting: bool = False
 
 
+#: Input watchdog deadlines, s (racetree.watchdog): 6-10 periods of each input's usual rate (LiDAR
+#: 40 Hz, odometry 50 Hz, camera 15-30 Hz, particle filter 20-40 Hz), so a late or lost sample or
+#: two is no stop; the LiDAR's short enough that the car stops within 0.3 s of its last scan (1.2 m
+#: at 4 m/s). ``clock`` is wall seconds without a sample of the simulator's clock (sim clock only).
+MAX_AGE_DEFAULTS: dict[str, float] = {"scan": 0.15, "image": 0.3, "odom": 0.2, "pose": 0.3, "clock": 0.5}
+
+
 @dataclass
 class Limits:
     max_speed: float = 4.0
@@ -52,6 +59,9 @@ class Limits:
     proposal_timeout_s: float = 0.25
     sensor_timeout_s: float = 0.5
     max_goals: int = 100
+    max_age: dict[str, float] = field(default_factory=lambda: dict(MAX_AGE_DEFAULTS))
+    #: A leaf's update() longer than this (wall s) is reported and counted; None: half the tick period.
+    leaf_budget_s: float | None = None
 
 
 @dataclass
@@ -81,7 +91,7 @@ _SECTIONS: dict[str, dict[str, type | tuple]] = {
     "zenoh": {"mode": str, "connect": list, "listen": list, "namespace": (str, type(None)),
               "config_file": (str, type(None)), "multicast_scouting": bool},
     "limits": {"max_speed": float, "max_steering": float, "proposal_timeout_s": float,
-               "sensor_timeout_s": float, "max_goals": int},
+               "sensor_timeout_s": float, "max_goals": int, "max_age": dict, "leaf_budget_s": float},
     "rates": {"tick_hz": float},
     "car": {"actuation_latency_s": float},
 }
@@ -163,9 +173,28 @@ def _section(file: str, section: str, node: yaml.Node, profile: Profile, problem
         if key not in fields:
             problems.append(Diagnostic.at(file, key_node, f"unknown field '{section}.{key}' (known: {', '.join(fields)})"))
             continue
+        if key == "max_age":
+            _max_age(file, value_node, profile, problems)
+            continue
         value = _typed(file, key, value_node, fields[key], problems)
         if value is not None or fields[key] == (str, type(None)):
             setattr(target, key, value)
+
+
+def _max_age(file: str, node: yaml.Node, profile: Profile, problems: list[Diagnostic]) -> None:
+    """``limits.max_age: {scan: 0.15, ...}``: only the inputs named change from their defaults."""
+    if not isinstance(node, yaml.MappingNode):
+        problems.append(Diagnostic.at(file, node, "'limits.max_age' must map inputs to seconds, "
+                                      f"e.g. {{scan: 0.15}} (inputs: {', '.join(MAX_AGE_DEFAULTS)})"))
+        return
+    for channel, key_node, value_node in mapping_items(file, node, problems):
+        if channel not in MAX_AGE_DEFAULTS:
+            problems.append(Diagnostic.at(file, key_node, f"unknown input 'limits.max_age.{channel}' "
+                                          f"(inputs: {', '.join(MAX_AGE_DEFAULTS)})"))
+            continue
+        value = _typed(file, f"max_age.{channel}", value_node, float, problems)
+        if value is not None:
+            profile.limits.max_age[channel] = value
 
 
 def _keys(file: str, node: yaml.Node, profile: Profile, problems: list[Diagnostic]) -> None:

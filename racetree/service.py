@@ -20,9 +20,10 @@ from typing import Any
 import py_trees
 from py_trees.common import Access, Status
 
-from behaviors.proposals import Priority
+from behaviors.proposals import Priority, Proposal
 from bridges.types import Drive
 from racetree import goals as goal_msgs
+from racetree import watchdog as wd
 from racetree.arbiter import Arbiter, Decision
 from racetree.bus import Bus, Events, SensorInbox
 from racetree.clock import SimClock, WallClock
@@ -98,6 +99,12 @@ class Service:
         self._publish_safety = self.bus.ros_publisher("safety")
         self._publish_status = self.bus.json_publisher("status")
         self.sensors = channels_read()
+        self.watchdog = wd.InputWatchdog(profile.limits.max_age)
+        self.ticked_reads = wd.TickedReads(self.sensors)
+        self.tree.visitors.append(self.ticked_reads)
+        self.clock_watch = (wd.ClockWatch(lambda: self.clock.last_sample, profile.limits.max_age["clock"],
+                                       self._clock_stale, self._clock_fresh)
+                            if isinstance(self.clock, SimClock) else None)
         for ch in self.sensors:
             self.bus.subscribe_ros(ch, lambda v, ch=ch: self.inbox.put(ch, v),
                                    lambda reason, ch=ch: self._sensor_dropped(ch, reason))
@@ -167,6 +174,9 @@ class Service:
                              version=self.goals_version)
 
     def _tick(self) -> None:
+        step = self.clock.check_jump()
+        if step:
+            self._clock_jumped(step)
         self._apply_inputs()
         try:
             self.tree.tick()
@@ -176,6 +186,7 @@ class Service:
                 self.events.emit("fault", error=f"{type(exc).__name__}: {exc}", count=self.faults,
                                  where=traceback.format_exc(limit=-1).strip().splitlines()[-2:])
             self.arbiter.clear()
+        self._guard_inputs()
         decision = self.arbiter.decide()
         self._send(decision)
         self._note_change(decision)
@@ -187,6 +198,39 @@ class Service:
         snapshot = self.snapshots.after_tick(self.runner.stats.count + 1, self.clock.now(), decision)
         if snapshot is not None:
             self._publish_tree(snapshot)
+
+    # --- watchdogs (racetree.watchdog, docs/reliability.md) -----------------------------------------
+    def _guard_inputs(self) -> None:
+        """A stop above every tree priority while an input the ticked leaves read is stale."""
+        now = self.clock.now()
+        began, ended = self.watchdog.check(now, wd.received_times(self.sensors), self.ticked_reads.readers)
+        for st in began:
+            self.events.emit("input_stale", channel=st.channel, reason=st.reason, max_age_s=st.max_age,
+                             age_s=None if st.age is None else round(st.age, 4), readers=st.readers)
+        for st, lasted in ended:
+            self.events.emit("input_fresh", channel=st.channel, stale_s=round(lasted, 4))
+        reason = self.watchdog.reason
+        if reason:
+            self.arbiter.propose(Proposal(0.0, 0.0, wd.WATCHDOG_PRIORITY, reason, wd.SOURCE))
+        else:
+            self.arbiter.withdraw(wd.SOURCE)
+
+    def _clock_jumped(self, step: float) -> None:
+        """Move the jump out of every time the service keeps: ages and timeouts go on as before."""
+        wd.shift_received(SENSOR_CHANNELS, step)
+        self.arbiter.shift(step)
+        self.events.emit("clock_jump", step_s=round(step, 4), clock="sim" if self.clock.sim else "wall",
+                         count=self.clock.jumps)
+
+    def _clock_stale(self, age: float) -> None:
+        limit = self.clock_watch.max_age
+        self.events.emit("input_stale", channel="clock", age_s=round(age, 4), max_age_s=limit,
+                         reason=f"stale clock: {age:.2f} s without a sample (max {limit:.2f} s); no tick runs "
+                                "until it comes back", readers=[])
+        self._publish_status(self.status())
+
+    def _clock_fresh(self, silent: float) -> None:
+        self.events.emit("input_fresh", channel="clock", stale_s=round(silent, 4))
 
     def _send(self, decision: Decision) -> None:
         drive = Drive(self.clock.now(), decision.speed, decision.steering_angle)
@@ -254,23 +298,36 @@ class Service:
             "stopped_for": self._stopped_for(d),
             "ticks": self.runner.stats.summary(),
             "faults": self.faults,
+            "watchdog": self._watchdog_status(),
             "sensors": self.inbox.summary(),
             "sensors_unused": [ch for ch in SENSOR_CHANNELS if ch not in self.sensors],
             "recent_events": self.events.recent[-10:],
         }
+
+    def _watchdog_status(self) -> dict:
+        out = {**self.watchdog.summary(), "clock_jumps": self.clock.jumps}
+        if self.clock_watch is not None:
+            age = self.clock_watch.age()
+            out["clock"] = {"age_s": None if age is None else round(age, 4), "stale": self.clock_watch.stale_since is not None,
+                            "stops": self.clock_watch.stops}
+        return out
 
     # --- life cycle -------------------------------------------------------------------------------
     def run(self, max_ticks: int | None = None, duration: float | None = None) -> None:
         self.state = "running"
         self.events.emit("started", tree=self.spec.name, args=self.spec.args, profile=self.profile.name, alive=self.alive_key,
                          sensors=list(self.sensors))
-        watchdog = threading.Timer(2.0, self._say_waiting)
-        watchdog.daemon = True
-        watchdog.start()
+        waiting = threading.Timer(2.0, self._say_waiting)
+        waiting.daemon = True
+        waiting.start()
+        if self.clock_watch is not None:
+            self.clock_watch.start()
         try:
             self.runner.run(self._stop, max_ticks=max_ticks, duration=duration)
         finally:
-            watchdog.cancel()
+            waiting.cancel()
+            if self.clock_watch is not None:
+                self.clock_watch.stop()
             self.shutdown()
 
     def _say_waiting(self) -> None:

@@ -238,6 +238,12 @@ class StandinCar:
     drives: list[Drive] = field(default_factory=list)
     safety: list[Drive] = field(default_factory=list)
     published: dict[str, int] = field(default_factory=lambda: {"scan": 0, "odom": 0, "image": 0})
+    #: monotonic arrival time of each of ``drives`` / ``safety``, and of the last sample published per sensor
+    drive_arrivals: list[float] = field(default_factory=list)
+    safety_arrivals: list[float] = field(default_factory=list)
+    last_published: dict[str, float] = field(default_factory=dict)
+    #: sensors whose periodic publishing is paused (a driver that fell silent): ``muted.add("scan")``
+    muted: set[str] = field(default_factory=set)
 
     def __post_init__(self):
         self._lock = threading.Lock()
@@ -267,16 +273,16 @@ class StandinCar:
         self._scan_w = DataWriter(dp, topic(self.scan_topic, LaserScan), qos=sensor)
         self._odom_w = DataWriter(dp, topic(self.odom_topic, Odometry), qos=reliable)
         self._image_w = DataWriter(dp, topic(self.image_topic, Image), qos=sensor)
-        self._drive_r = DataReader(dp, topic(self.drive_topic, AckermannDriveStamped), qos=reliable,
-                                   listener=Listener(on_data_available=lambda r: self._take(r, self.drives)))
-        self._safety_r = DataReader(dp, topic(self.safety_topic, AckermannDriveStamped), qos=reliable,
-                                    listener=Listener(on_data_available=lambda r: self._take(r, self.safety)))
+        drives = Listener(on_data_available=lambda r: self._take(r, self.drives, self.drive_arrivals))
+        safety = Listener(on_data_available=lambda r: self._take(r, self.safety, self.safety_arrivals))
+        self._drive_r = DataReader(dp, topic(self.drive_topic, AckermannDriveStamped), qos=reliable, listener=drives)
+        self._safety_r = DataReader(dp, topic(self.safety_topic, AckermannDriveStamped), qos=reliable, listener=safety)
         if self.announce:
             self._announce()
         for name, hz, fn in (("scan", self.scan_hz, self.publish_scan), ("odom", self.odom_hz, self.publish_odom),
                              ("image", self.image_hz, self.publish_image)):
             if hz > 0:
-                t = threading.Thread(target=self._loop, args=(hz, fn), name=f"standin-{name}", daemon=True)
+                t = threading.Thread(target=self._loop, args=(hz, fn, name), name=f"standin-{name}", daemon=True)
                 t.start()
                 self._threads.append(t)
 
@@ -309,20 +315,23 @@ class StandinCar:
                       [gid(self._scan_w), gid(self._odom_w), gid(self._image_w)])
         self._info_w.write(info_t(gid(self._dp), [node]))
 
-    def _loop(self, hz: float, fn) -> None:
+    def _loop(self, hz: float, fn, name: str) -> None:
         period = 1.0 / hz
         next_t = time.monotonic()
         while not self._stop.is_set():
-            fn()
+            if name not in self.muted:
+                fn()
+                self.last_published[name] = time.monotonic()
             next_t += period
             self._stop.wait(max(0.0, next_t - time.monotonic()))
 
-    def _take(self, reader, into: list[Drive]) -> None:
+    def _take(self, reader, into: list[Drive], arrivals: list[float]) -> None:
         for s in reader.take(N=100):
             if not isinstance(s, AckermannDriveStamped):
                 continue  # a sample info without data (e.g. disposed)
             d = s.drive
             with self._lock:
+                arrivals.append(time.monotonic())
                 into.append(Drive(s.header.stamp.sec + s.header.stamp.nanosec * 1e-9, d.speed, d.steering_angle,
                                   d.steering_angle_velocity, d.acceleration, d.jerk, s.header.frame_id))
 

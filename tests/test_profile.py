@@ -8,7 +8,7 @@ import pytest
 
 from racetree.bus import Bus
 from racetree.diagnostics import InputError
-from racetree.profile import CHANNELS, available, load_profile
+from racetree.profile import CHANNELS, MAX_AGE_DEFAULTS, available, load_profile
 from tests.conftest import free_port, zenoh_session
 
 
@@ -30,10 +30,25 @@ def test_profile_errors_are_all_reported(tmp_path):
     assert [f"{d.line}:{d.col}: {d.message}" for d in exc.value.diagnostics] == [
         "1:12: 'key_style' must be one of ros2dds, rmw_zenoh, got 'dds'",
         "4:3: unknown field 'limits.max_sped' (known: max_speed, max_steering, proposal_timeout_s, "
-        "sensor_timeout_s, max_goals)",
+        "sensor_timeout_s, max_goals, max_age, leaf_budget_s)",
         "5:14: 'max_speed' must be float, got 'fast'",
         "7:10: key for 'drive' must be a plain Zenoh key, got '/a/*'",
     ]
+
+
+def test_watchdog_deadlines_default_per_input_and_a_profile_changes_only_those_it_names(tmp_path):
+    assert load_profile("course_car").limits.max_age == MAX_AGE_DEFAULTS
+    assert MAX_AGE_DEFAULTS["scan"] + 0.1 + 1 / 40 <= 0.3  # deadline + reaction + a tick: the 0.3 s goal
+    path = tmp_path / "p.yaml"
+    path.write_text("limits:\n  max_age: {scan: 0.1, clock: 2}\n  leaf_budget_s: 0.004\n")
+    limits = load_profile(str(path)).limits
+    assert limits.max_age == {**MAX_AGE_DEFAULTS, "scan": 0.1, "clock": 2.0} and limits.leaf_budget_s == 0.004
+    path.write_text("limits:\n  max_age: {lidar: 0.1, odom: -1}\n")
+    with pytest.raises(InputError) as exc:
+        load_profile(str(path))
+    assert [f"{d.line}:{d.col}: {d.message}" for d in exc.value.diagnostics] == [
+        "2:13: unknown input 'limits.max_age.lidar' (inputs: scan, image, odom, pose, clock)",
+        "2:31: 'max_age.odom' must be positive, got -1.0"]
 
 
 def test_missing_profile_names_the_builtins(tmp_path):

@@ -1,0 +1,201 @@
+"""Input watchdogs: an input that a leaf ticked this tick depends on and that is older than its
+``limits.max_age`` stops the car, with the reason, until it is fresh again.
+
+Why here and not in the tree: a tree guards what its author thought of (``ObstacleAhead`` fails
+safe after its own 0.5 s), and the service cannot tell a guarded leaf from an unguarded one. At
+4 m/s half a second is 2 m driven blind. The watchdog does not replace the tree's guards; it puts
+a floor under them: per input one deadline (docs/reliability.md), applied to whatever the running
+branch reads, so a branch that is not ticked (a fallback for a dead camera, the mission while a
+safety stop holds) does not stop the car for inputs only it would use.
+
+The watchdog only proposes: a stop at :data:`WATCHDOG_PRIORITY` (above every tree priority) for
+each tick with a stale input, withdrawn at the first tick without one. The tree keeps ticking and
+keeps its state, so the mission resumes where it was when the input comes back.
+
+Ages come from the blackboard's ``/sensors/<ch>_received`` (whoever wrote it: the service, or a
+leaf such as ``Localize`` that makes the pose itself), against the service clock. A clock jump is
+moved out of those stamps (:func:`shift_received`) before they are compared, and an age below zero
+(a stamp from the future, which no jump handling should leave behind) counts as stale.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+
+import py_trees
+from py_trees.blackboard import Blackboard
+
+from behaviors.proposals import Priority
+
+#: above SAFETY: a stale input overrules every branch of the tree, including its own safety stops
+WATCHDOG_PRIORITY = int(Priority.SAFETY) + 50
+SOURCE = "watchdog"
+#: how far in the future a receive stamp may be before it counts as stale (float noise only)
+FUTURE_TOLERANCE_S = 1e-3
+
+
+def sensor_reads(node: py_trees.behaviour.Behaviour, channels: Iterable[str]) -> tuple[str, ...]:
+    """The sensor channels a node reads (``/sensors/<ch>`` or ``/sensors/<ch>_received``, after
+    its remappings), less those it declares it copes with when stale (``tolerates_stale``)."""
+    keys: set[str] = set()
+    for client in node.blackboards:
+        keys.update(client.remappings.get(k, k) for k in client.read)
+    tolerated = set(getattr(node, "tolerates_stale", lambda: ())())
+    return tuple(ch for ch in channels if ch not in tolerated
+                 and (f"/sensors/{ch}" in keys or f"/sensors/{ch}_received" in keys))
+
+
+class TickedReads(py_trees.visitors.VisitorBase):
+    """A visitor of the nodes ticked in one tick: which sensor each channel's readers are.
+
+    What a node reads is worked out once per node (its registrations do not change)."""
+
+    def __init__(self, channels: Iterable[str]):
+        super().__init__(full=False)
+        self.channels = tuple(channels)
+        self._reads: dict[object, tuple[str, ...]] = {}
+        self.readers: dict[str, list[str]] = {}
+
+    def initialise(self) -> None:
+        self.readers = {}
+
+    def run(self, behaviour: py_trees.behaviour.Behaviour) -> None:
+        reads = self._reads.get(behaviour.id)
+        if reads is None:
+            reads = self._reads[behaviour.id] = sensor_reads(behaviour, self.channels)
+        for ch in reads:
+            self.readers.setdefault(ch, []).append(behaviour.name)
+
+
+@dataclass
+class Stale:
+    """One stale episode of an input: from the tick that found it to the first fresh one."""
+
+    channel: str
+    age: float | None  # clock seconds at detection; None: never received
+    max_age: float
+    since: float  # clock time of detection
+    readers: list[str] = field(default_factory=list)
+
+    @property
+    def reason(self) -> str:
+        if self.age is None:
+            return f"stale {self.channel}: none received yet (max {self.max_age:.2f} s)"
+        if self.age < 0:
+            return f"stale {self.channel}: stamped {-self.age:.2f} s in the future"
+        return f"stale {self.channel}: {self.age:.2f} s old (max {self.max_age:.2f} s)"
+
+
+class InputWatchdog:
+    """Per-tick check of the inputs the running branch reads against their deadlines."""
+
+    def __init__(self, max_age: Mapping[str, float]):
+        self.max_age = dict(max_age)
+        self.stale: dict[str, Stale] = {}
+        self.ages: dict[str, float | None] = {}  # at the last check, of the channels read then
+        self.stops = 0  # stale episodes so far
+
+    def check(self, now: float, received: Mapping[str, float | None],
+              readers: Mapping[str, list[str]]) -> tuple[list[Stale], list[tuple[Stale, float]]]:
+        """Compare; returns the episodes that began this tick and those that ended (with how long
+        they lasted). An input no ticked leaf reads any more ends its episode too."""
+        began: list[Stale] = []
+        ages: dict[str, float | None] = {}
+        for ch, names in readers.items():
+            limit = self.max_age.get(ch)
+            if limit is None:
+                continue
+            t = received.get(ch)
+            age = None if t is None else now - t
+            ages[ch] = age
+            if age is not None and -FUTURE_TOLERANCE_S <= age <= limit:
+                continue
+            if ch not in self.stale:
+                self.stale[ch] = Stale(ch, age, limit, now, list(names))
+                self.stops += 1
+                began.append(self.stale[ch])
+        ended = [(s, now - s.since) for ch, s in list(self.stale.items())
+                 if ch not in ages or (ages[ch] is not None and -FUTURE_TOLERANCE_S <= ages[ch] <= self.max_age[ch])]
+        for s, _ in ended:
+            del self.stale[s.channel]
+        self.ages = ages
+        return began, ended
+
+    @property
+    def reason(self) -> str | None:
+        """Why the car is held (every stale input, in the order they went stale), or None."""
+        return "; ".join(s.reason for s in self.stale.values()) or None
+
+    def summary(self) -> dict:
+        return {"max_age": self.max_age, "stops": self.stops,
+                "stale": {ch: {"age_s": None if self.ages.get(ch) is None else round(self.ages[ch], 4),
+                               "max_age_s": s.max_age, "since": round(s.since, 4), "readers": s.readers,
+                               "reason": s.reason} for ch, s in self.stale.items()}}
+
+
+def received_times(channels: Iterable[str]) -> dict[str, float | None]:
+    """``/sensors/<ch>_received`` of each channel, straight from the blackboard's storage."""
+    storage = Blackboard.storage
+    return {ch: storage.get(f"/sensors/{ch}_received") for ch in channels}
+
+
+def shift_received(channels: Iterable[str], step: float) -> None:
+    """Move every sensor's receive stamp by a clock jump of ``step`` seconds, so that its age after
+    the jump is the age it had before (a jump is not time passing)."""
+    storage = Blackboard.storage
+    for ch in channels:
+        key = f"/sensors/{ch}_received"
+        if storage.get(key) is not None:
+            storage[key] = storage[key] + step
+
+
+class ClockWatch:
+    """On the sim clock a silent ``clock`` key means no tick: nothing the tree could react with.
+
+    This thread watches the wall time since the last clock sample and says so once per silence
+    (``on_stale(age)``) and once when samples come again (``on_fresh(silent_s)``). The service does
+    not publish a command meanwhile: a stopped simulator steps no physics, so its car does not move;
+    a real car driven on sim time (a replay) is stopped by the deadman, which sees the drive
+    commands stop (docs/deploy.md)."""
+
+    def __init__(self, last_sample: Callable[[], float | None], max_age: float,
+                 on_stale: Callable[[float], None], on_fresh: Callable[[float], None]):
+        self._last = last_sample  # monotonic time of the last clock sample, None before the first
+        self.max_age = max_age
+        self._on_stale, self._on_fresh = on_stale, on_fresh
+        self.stale_since: float | None = None  # monotonic
+        self.stops = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="racetree-clock-watch", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
+
+    def age(self) -> float | None:
+        last = self._last()
+        return None if last is None else time.monotonic() - last
+
+    def _run(self) -> None:
+        while not self._stop.wait(min(0.05, self.max_age / 4)):
+            self.poll()
+
+    def poll(self) -> None:
+        age = self.age()
+        if age is None:
+            return  # before the first sample the service says it waits for the clock (WAITING_HINT)
+        if self.stale_since is None and age > self.max_age:
+            self.stale_since = time.monotonic() - age
+            self.stops += 1
+            self._on_stale(age)
+        elif self.stale_since is not None and age <= self.max_age:
+            silent = time.monotonic() - age - self.stale_since
+            self.stale_since = None
+            self._on_fresh(silent)
