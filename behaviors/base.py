@@ -10,11 +10,18 @@ builds a single node (unknown or mistyped parameters, keys to remap) and the doc
 
 Infrastructure (clock, arbiter, event sink, car profile) arrives through py_trees' own
 ``setup(**kwargs)``, so a behaviour has no globals and a test can set it up with fakes of its own.
+
+Every leaf is isolated (:meth:`RaceBehaviour.tick`): an exception in its ``initialise`` or
+``update`` (or a skill they call) fails that node alone, with the error as its feedback message,
+and holds the car (a stop above every tree priority) while it keeps failing; the tree and the
+service go on ticking. An update longer than the leaf's time budget is counted and reported.
 """
 
 from __future__ import annotations
 
 import math
+import time
+import traceback
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any, ClassVar
@@ -23,9 +30,16 @@ import py_trees
 from py_trees.blackboard import Blackboard
 from py_trees.common import Access
 
-from behaviors.proposals import Proposal
+from behaviors.proposals import Priority, Proposal
 
 REQUIRED = object()
+#: a leaf's fault holds the car above every tree priority (with the service's input watchdog)
+FAULT_PRIORITY = int(Priority.SAFETY) + 50
+#: a leaf's budget when the profile names none: this share of the tick period
+BUDGET_SHARE = 0.5
+#: reported faults: the first, then every this many; overruns: at most one report per this many wall s
+FAULT_REPORT_EVERY = 100
+OVERRUN_REPORT_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -147,6 +161,13 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         self.arbiter = None
         self.events = None
         self.profile = None
+        self.faults = 0  # exceptions caught in this leaf
+        self.last_fault = ""
+        self.overruns = 0  # updates longer than self.budget
+        self.worst_s = 0.0
+        self.budget: float | None = None  # wall seconds; None: not checked (no profile)
+        self._overrun_said = -math.inf
+        self._fault_source = f"{name} (fault)"
 
     def keys_used(self) -> dict[str, Key]:
         """The declared keys this instance registers: all of ``KEYS``, unless its parameters pick
@@ -182,6 +203,66 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         self.arbiter = kwargs.get("arbiter")
         self.events = kwargs.get("events")
         self.profile = kwargs.get("profile")
+        if self.profile is not None:
+            self.budget = self.profile.limits.leaf_budget_s or BUDGET_SHARE / self.profile.tick_hz
+
+    # --- isolation ---------------------------------------------------------------------------------
+    def tick(self):
+        """py_trees' ``Behaviour.tick`` with ``initialise`` and ``update`` guarded and timed.
+
+        The same steps as py_trees 2.x (initialise unless RUNNING, update, stop unless RUNNING,
+        yield); an exception becomes FAILURE through :meth:`fault` instead of leaving the tree's
+        tick half done. Without this one leaf's bug aborted the whole tick and the car stopped
+        for every branch at once, with nothing in the tree saying which node it was."""
+        t0 = time.perf_counter()
+        try:
+            if self.status != py_trees.common.Status.RUNNING:
+                self.initialise()
+            new_status = self.update()
+        except Exception as exc:  # noqa: BLE001 - any bug in a leaf or a skill it calls
+            new_status = self.fault(exc)
+        else:
+            if self.faults and self.arbiter is not None:
+                self.arbiter.withdraw(self._fault_source)  # it works again: its stop is lifted
+        took = time.perf_counter() - t0
+        if self.budget is not None and took > self.budget:
+            self._overrun(took)
+        if new_status not in list(py_trees.common.Status):
+            self.logger.error(f"A behaviour returned an invalid status, setting to INVALID [{new_status}][{self.name}]")
+            new_status = py_trees.common.Status.INVALID
+        if new_status != py_trees.common.Status.RUNNING:
+            self.stop(new_status)
+        self.status = new_status
+        yield self
+
+    def fault(self, exc: Exception) -> py_trees.common.Status:
+        """FAILURE, with the error as the feedback message; the leaf's proposals and speed limit
+        are withdrawn and a stop at :data:`FAULT_PRIORITY` holds the car (until the leaf updates
+        cleanly, is halted, or is not ticked for the arbiter's timeout). Counted; reported on the
+        events (``leaf_fault``), the first and every :data:`FAULT_REPORT_EVERY`-th time."""
+        self.faults += 1
+        self.last_fault = f"{type(exc).__name__}: {exc}"
+        self.feedback_message = self.last_fault
+        if self.arbiter is not None:
+            self.arbiter.withdraw(self.name)
+            limit = getattr(self, "limit_source", None)
+            if limit is not None:
+                self.arbiter.withdraw_limit(limit)
+            self.arbiter.propose(Proposal(0.0, 0.0, FAULT_PRIORITY, f"fault in {self.name}: {self.last_fault}",
+                                          self._fault_source))
+        if self.faults == 1 or self.faults % FAULT_REPORT_EVERY == 0:
+            where = [f"{f.filename}:{f.lineno} in {f.name}" for f in traceback.extract_tb(exc.__traceback__)[-2:]]
+            self.emit("leaf_fault", error=self.last_fault, count=self.faults, where=where)
+        return py_trees.common.Status.FAILURE
+
+    def _overrun(self, took: float) -> None:
+        self.overruns += 1
+        self.worst_s = max(self.worst_s, took)
+        wall = time.monotonic()
+        if wall - self._overrun_said >= OVERRUN_REPORT_S:
+            self._overrun_said = wall
+            self.emit("leaf_overrun", took_ms=round(took * 1000, 2), budget_ms=round(self.budget * 1000, 2),
+                      count=self.overruns, worst_ms=round(self.worst_s * 1000, 2))
 
     def terminate(self, new_status: py_trees.common.Status) -> None:
         """A halted leaf (its branch preempted or stopped: ``INVALID``) loses its say at once.
@@ -191,6 +272,7 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         Subclasses that override this call ``super().terminate(new_status)``."""
         if new_status == py_trees.common.Status.INVALID and self.arbiter is not None:
             self.arbiter.withdraw(self.name)
+            self.arbiter.withdraw(self._fault_source)
             limit = getattr(self, "limit_source", None)  # a leaf that slows the car names its speed limit so
             if limit is not None:
                 self.arbiter.withdraw_limit(limit)

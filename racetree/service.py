@@ -297,12 +297,22 @@ class Service:
                       "priority": d.priority, "source": d.source, "reason": d.reason},
             "stopped_for": self._stopped_for(d),
             "ticks": self.runner.stats.summary(),
-            "faults": self.faults,
+            **self._fault_status(),
             "watchdog": self._watchdog_status(),
             "sensors": self.inbox.summary(),
             "sensors_unused": [ch for ch in SENSOR_CHANNELS if ch not in self.sensors],
             "recent_events": self.events.recent[-10:],
         }
+
+    def _fault_status(self) -> dict:
+        """``faults`` (every exception caught: in a leaf, or around the tick), and per node the
+        leaves' faults (behaviors.base.RaceBehaviour.fault) and time budget overruns."""
+        leaves = [n for n in self.tree.root.iterate() if getattr(n, "faults", 0) or getattr(n, "overruns", 0)]
+        faults = {n.name: {"count": n.faults, "error": n.last_fault} for n in leaves if n.faults}
+        overruns = {n.name: {"count": n.overruns, "worst_ms": round(n.worst_s * 1000, 2),
+                             "budget_ms": round(n.budget * 1000, 2)} for n in leaves if n.overruns}
+        return {"faults": self.faults + sum(f["count"] for f in faults.values()), "node_faults": faults,
+                "node_overruns": overruns}
 
     def _watchdog_status(self) -> dict:
         out = {**self.watchdog.summary(), "clock_jumps": self.clock.jumps}

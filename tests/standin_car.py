@@ -244,6 +244,10 @@ class StandinCar:
     last_published: dict[str, float] = field(default_factory=dict)
     #: sensors whose periodic publishing is paused (a driver that fell silent): ``muted.add("scan")``
     muted: set[str] = field(default_factory=set)
+    #: rate multiplier per sensor, read at each period (a flood: ``speedup["scan"] = 10``)
+    speedup: dict[str, float] = field(default_factory=dict)
+    #: scans show a wall 0.1 m ahead (every beam) while set
+    obstacle: bool = False
 
     def __post_init__(self):
         self._lock = threading.Lock()
@@ -316,13 +320,12 @@ class StandinCar:
         self._info_w.write(info_t(gid(self._dp), [node]))
 
     def _loop(self, hz: float, fn, name: str) -> None:
-        period = 1.0 / hz
         next_t = time.monotonic()
         while not self._stop.is_set():
             if name not in self.muted:
                 fn()
                 self.last_published[name] = time.monotonic()
-            next_t += period
+            next_t = max(next_t + 1.0 / (hz * self.speedup.get(name, 1.0)), time.monotonic() - 0.1)
             self._stop.wait(max(0.0, next_t - time.monotonic()))
 
     def _take(self, reader, into: list[Drive], arrivals: list[float]) -> None:
@@ -338,8 +341,9 @@ class StandinCar:
     # publishing
     def publish_scan(self) -> None:
         seq = self.published["scan"]
+        ranges = np.full(SCAN_BEAMS, 0.1, np.float32) if self.obstacle else scan_ranges(seq)
         msg = LaserScan(_stamp(time.time()), SCAN_ANGLE_MIN, -SCAN_ANGLE_MIN, SCAN_INCREMENT, 0.0, 0.025, 0.06, 30.0,
-                        scan_ranges(seq).tolist(), [])
+                        ranges.tolist(), [])
         msg.header.frame_id = "laser"
         self._scan_w.write(msg)
         self.published["scan"] = seq + 1

@@ -1,0 +1,186 @@
+"""End to end over the ros2dds bridge with the stand-in car (tests/standin_car.py): the service's
+protections against faults (docs/reliability.md).
+
+* input watchdog: the LiDAR falls silent -> a stop within the deadline + 100 ms, and the car resumes;
+* isolation: a leaf that raises fails alone, the car stops, the service ticks on;
+* back-pressure: scans at 10x their rate and camera frames at 10x add no sensor-to-command latency.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import statistics
+import threading
+import time
+
+import pytest
+import zenoh
+from py_trees.common import Status
+
+from behaviors import registry
+from behaviors.base import RaceBehaviour
+from behaviors.proposals import Priority
+from racetree.loader import load
+from racetree.profile import MAX_AGE_DEFAULTS, load_profile
+from racetree.service import Service
+from tests.conftest import ros2dds_bridge, standin_car  # noqa: F401 - fixtures
+from tests.watchdog_rig import SPEED, Rig, flood_images, profile_text
+
+DEADLINE = MAX_AGE_DEFAULTS["scan"]
+
+
+class Flaky(RaceBehaviour):
+    """Drives at a constant speed; raises ZeroDivisionError in update while ``FAIL`` is set."""
+
+    FAIL = threading.Event()
+    instances: list[Flaky] = []
+
+    def setup(self, **kwargs) -> None:
+        super().setup(**kwargs)
+        Flaky.instances.append(self)
+
+    def update(self) -> Status:
+        self.propose(SPEED, 0.0, Priority.MISSION, "flaky drive")
+        if Flaky.FAIL.is_set():
+            return Status.SUCCESS if 1 / 0 else Status.FAILURE
+        return Status.RUNNING
+
+
+FLAKY_TREE = """name: flaky
+root:
+  type: Selector
+  name: Root
+  memory: false
+  children:
+    - type: Sequence
+      name: Safety
+      memory: false
+      children:
+        - {type: ObstacleAhead, name: Obstacle ahead, distance: 0.1, margin: 0.0}
+        - {type: Stop, name: Safety stop, priority: safety, reason: obstacle}
+    - {type: Flaky, name: Flaky drive}
+    - {type: Stop, name: Idle, priority: idle, reason: idle}
+"""
+
+
+@pytest.fixture
+def flaky_service(ros2dds_bridge, tmp_path):  # noqa: F811
+    """The service in this process (the test leaf is registered here only), on the car's keys;
+    before the module's ``racetree run`` starts (one service drives the car at a time)."""
+    registry.register(Flaky)
+    try:
+        (tmp_path / "tree.yaml").write_text(FLAKY_TREE)
+        (tmp_path / "profile.yaml").write_text(profile_text())
+        service = Service(load(tmp_path / "tree.yaml"), load_profile(str(tmp_path / "profile.yaml")),
+                          connect=[ros2dds_bridge.endpoint], mode="client")
+    finally:
+        registry._LEAVES.pop("Flaky", None)  # the catalogue (docs/trees.md) lists the shipped leaves only
+    thread = threading.Thread(target=service.run, daemon=True)
+    thread.start()
+    yield service
+    Flaky.FAIL.clear()
+    service.stop()
+    thread.join(timeout=5)
+
+
+def _status(session: zenoh.Session) -> dict:
+    replies = [r for r in session.get("racetree/status", timeout=2.0) if r.ok is not None]
+    assert replies, "no status reply"
+    return json.loads(replies[0].ok.payload.to_bytes())
+
+
+@pytest.mark.slow
+def test_a_leaf_that_raises_fails_alone_the_car_stops_and_the_ticks_go_on(flaky_service, standin_car,  # noqa: F811
+                                                                          ros2dds_bridge, tmp_path):  # noqa: F811
+    car = standin_car
+    rig = Rig(car, ros2dds_bridge.endpoint, tmp_path / "observer").connect()
+    try:
+        _raise_and_recover(rig)
+    finally:
+        rig.__exit__()
+
+
+def _raise_and_recover(rig: Rig) -> None:
+    car = rig.car
+    rig.wait_steady()
+    Flaky.FAIL.set()
+    failed = time.monotonic()
+    stopped = rig.first(failed, False, 2.0)
+    time.sleep(0.3)
+    before = _status(rig.session)
+    time.sleep(0.3)
+    after = _status(rig.session)
+    assert after["ticks"]["count"] >= before["ticks"]["count"] + 5  # 40 Hz: the service ticks on
+    node = next(n for n in Flaky.instances if n.name == "Flaky drive")
+    assert node.status == Status.FAILURE and node.feedback_message == "ZeroDivisionError: division by zero"
+    assert after["node_faults"]["Flaky drive"]["error"] == "ZeroDivisionError: division by zero"
+    assert after["node_faults"]["Flaky drive"]["count"] >= 10 and after["faults"] >= 10  # one a tick
+    assert after["drive"]["speed"] == 0.0 and after["drive"]["source"] == "Flaky drive (fault)"
+    assert after["drive"]["reason"] == "fault in Flaky drive: ZeroDivisionError: division by zero"
+    with car._lock:
+        later = [d for t, d in zip(car.drive_arrivals, car.drives, strict=True) if t > stopped]
+    assert later and all(d.speed == 0.0 for d in later)
+    reported = [e for e in rig.events if e["type"] == "leaf_fault" and e["source"] == "Flaky drive"]
+    assert len(reported) == 1 and reported[0]["count"] == 1, reported  # once, not once a tick
+    assert stopped - failed < 0.5
+    Flaky.FAIL.clear()
+    rig.wait_driving(time.monotonic(), 2.0)  # it works again: its stop is lifted
+
+
+@pytest.fixture(scope="module")
+def rig(ros2dds_bridge, standin_car, tmp_path_factory):  # noqa: F811 - fixtures
+    with Rig(standin_car, ros2dds_bridge.endpoint, tmp_path_factory.mktemp("rig")) as rig:
+        yield rig
+
+
+@pytest.mark.slow
+def test_a_silent_lidar_stops_the_car_within_the_deadline_and_it_resumes(rig):
+    """Without the watchdog the tree's own check (ObstacleAhead, max_age 0.5 s) would hold the
+    car only after half a second, 0.6 m at this speed: the stop must come within the LiDAR's
+    deadline + 100 ms of the last scan the car published. Medians of 5 silences: a loaded host
+    stalls a process (the car's, the bridge's, the service's) for 100 ms now and then."""
+    start = len(rig.events)
+    trials = [rig.trial() for _ in range(5)]
+    events = rig.events[start:]
+    assert statistics.median(t.reaction_s for t in trials) <= DEADLINE + 0.1, trials
+    assert statistics.median(t.resume_s for t in trials) <= 0.1, trials  # the first tick after the first scan
+    stale = [e for e in events if e["type"] == "input_stale" and e["channel"] == "scan"]
+    fresh = [e for e in events if e["type"] == "input_fresh" and e["channel"] == "scan"]
+    assert len(stale) >= 5 and len(fresh) >= 5, events
+    assert all(e["readers"] == ["Obstacle ahead"] for e in stale), stale
+    assert re.fullmatch(r"stale scan: 0\.\d\d s old \(max 0\.15 s\)", stale[0]["reason"]), stale[0]
+    preempted = [e for e in events if e["type"] == "preempted" and e["source"] == "watchdog"]
+    assert len(preempted) >= 5 and preempted[0]["reason"].startswith(stale[0]["reason"]), preempted
+    assert len(rig.car.safety) > 0  # the stop also went to the mux's safety input
+
+
+@pytest.mark.slow
+def test_a_flood_of_scans_and_frames_adds_no_latency_to_the_drive_command(rig, ros2dds_bridge):  # noqa: F811
+    """Scan content to command at the car, quiet and flooded, alternated: the car's LiDAR at 10x
+    (400 Hz, through the bridge) and a camera at 10x (150 Hz of 758 kB frames, on Zenoh). A tick
+    uses only the newest sample of each input: a queue, even a short one, would hand the tree a
+    scan older than the newest, and under a flood its wait grows by 9 samples a tick."""
+    quiet: list[float] = []
+    flooded: list[float] = []
+    for _ in range(2):
+        rig.car.speedup["scan"] = 1.0
+        time.sleep(0.1)
+        for _ in range(5):
+            quiet.extend(rig.latency_trial())
+        rig.car.speedup["scan"] = 10.0
+        flood = flood_images(ros2dds_bridge.endpoint, 150.0, 30.0)
+        try:
+            time.sleep(0.2)  # the queue (if there were one) fills
+            sent = rig.car.published["scan"]
+            t0 = time.monotonic()
+            for _ in range(5):
+                flooded.extend(rig.latency_trial())
+            rate = (rig.car.published["scan"] - sent) / (time.monotonic() - t0)
+        finally:
+            flood.kill()
+            flood.communicate()
+            rig.car.speedup["scan"] = 1.0
+        assert rate > 150, rate  # a flood indeed (a loaded host keeps the car's Python below 400 Hz)
+    q, f = statistics.median(quiet), statistics.median(flooded)
+    assert f <= 1.5 * q + 0.015, (sorted(quiet), sorted(flooded))
