@@ -9,9 +9,9 @@ drives behind ObstacleAhead. A trial mutes the car's LiDAR and times, at the car
 published to the first stop command received; then unmutes and times the first scan to the first
 driving command. "watchdog off" is the same with ``limits.max_age.scan: 10`` (what the service did
 before the watchdog: the tree's ObstacleAhead fails safe after its own 0.5 s). Latency trials put
-a wall into the scans and time its first scan to the first stop at the car (and back), quiet and
-with the car's LiDAR at 10x plus 150 frames/s on the camera key, alternated. Prints p50/p99/max
-and the load.
+a wall into the scans and time its first scan to the first stop at the car (and back), from a
+sensor process on the Zenoh side publishing the LiDAR and the camera (672x376 bgr8) at their
+rates (40 Hz, 15 Hz) or at 10x, alternated. Prints p50/p99/max and the load.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tests.conftest_bridge import launch_ros2dds_bridge  # noqa: E402
 from tests.standin_car import StandinCar  # noqa: E402
-from tests.watchdog_rig import Rig, flood_images  # noqa: E402
+from tests.watchdog_rig import Rig, Sensors  # noqa: E402
 
 
 def pct(values: list[float], q: float) -> float:
@@ -58,20 +58,17 @@ def main() -> int:
                 if max_age is None:
                     quiet, flooded = [], []
                     per = max(1, args.flood_trials // 4)
+                    sensors = Sensors(rig.session, bridge.endpoint)
+                    car.muted.add("scan")
                     for _ in range(4):  # alternated, so a change in load hits both alike
-                        car.speedup["scan"] = 1.0
+                        sensors.set(scan_hz=40.0, image_hz=15.0)
                         time.sleep(0.1)
-                        quiet += [x for _ in range(per) for x in rig.latency_trial()]
-                        car.speedup["scan"] = 10.0
-                        flood = flood_images(bridge.endpoint, 150.0, 600.0)
+                        quiet += [x for _ in range(per) for x in rig.latency_trial(sensors)]
+                        sensors.set(scan_hz=400.0, image_hz=150.0)
                         time.sleep(0.2)
-                        sent, t0 = car.published["scan"], time.monotonic()
-                        flooded += [x for _ in range(per) for x in rig.latency_trial()]
-                        rate = (car.published["scan"] - sent) / (time.monotonic() - t0)
-                        flood.kill()
-                        flood.communicate()
-                        car.speedup["scan"] = 1.0
-                        print(f"  flood: scans at {rate:.0f} Hz, frames at 150 Hz")
+                        flooded += [x for _ in range(per) for x in rig.latency_trial(sensors)]
+                    car.muted.discard("scan")
+                    sensors.close()
         print(f"load after: {os.getloadavg()[0]:.2f}")
         for name, trials in results.items():
             print(line(f"{name}: last scan -> stop", [t.reaction_s for t in trials]))

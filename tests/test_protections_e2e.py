@@ -25,7 +25,7 @@ from racetree.loader import load
 from racetree.profile import MAX_AGE_DEFAULTS, load_profile
 from racetree.service import Service
 from tests.conftest import ros2dds_bridge, standin_car  # noqa: F401 - fixtures
-from tests.watchdog_rig import SPEED, Rig, flood_images, profile_text
+from tests.watchdog_rig import SPEED, Rig, Sensors, profile_text
 
 DEADLINE = MAX_AGE_DEFAULTS["scan"]
 
@@ -157,30 +157,30 @@ def test_a_silent_lidar_stops_the_car_within_the_deadline_and_it_resumes(rig):
 
 @pytest.mark.slow
 def test_a_flood_of_scans_and_frames_adds_no_latency_to_the_drive_command(rig, ros2dds_bridge):  # noqa: F811
-    """Scan content to command at the car, quiet and flooded, alternated: the car's LiDAR at 10x
-    (400 Hz, through the bridge) and a camera at 10x (150 Hz of 758 kB frames, on Zenoh). A tick
-    uses only the newest sample of each input: a queue, even a short one, would hand the tree a
-    scan older than the newest, and under a flood its wait grows by 9 samples a tick."""
+    """Scan content to command at the car, quiet and flooded, alternated: the LiDAR at 10x its
+    rate (400 Hz) and the camera at 10x (150 Hz of 758 kB frames), from a sensor process on the
+    Zenoh side. A tick uses only the newest sample of each input: a queue, even a short one,
+    would hand the tree a scan older than the newest, and under a flood its wait would grow by 9
+    samples a tick."""
+    sensors = Sensors(rig.session, ros2dds_bridge.endpoint)
+    rig.car.muted.add("scan")  # the sensor process is the LiDAR now
     quiet: list[float] = []
     flooded: list[float] = []
-    for _ in range(2):
-        rig.car.speedup["scan"] = 1.0
-        time.sleep(0.1)
-        for _ in range(5):
-            quiet.extend(rig.latency_trial())
-        rig.car.speedup["scan"] = 10.0
-        flood = flood_images(ros2dds_bridge.endpoint, 150.0, 30.0)
-        try:
-            time.sleep(0.2)  # the queue (if there were one) fills
-            sent = rig.car.published["scan"]
-            t0 = time.monotonic()
-            for _ in range(5):
-                flooded.extend(rig.latency_trial())
-            rate = (rig.car.published["scan"] - sent) / (time.monotonic() - t0)
-        finally:
-            flood.kill()
-            flood.communicate()
-            rig.car.speedup["scan"] = 1.0
-        assert rate > 150, rate  # a flood indeed (a loaded host keeps the car's Python below 400 Hz)
+    try:
+        for _ in range(2):
+            sensors.set(scan_hz=40.0, image_hz=15.0)
+            time.sleep(0.1)
+            quiet.extend(x for _ in range(5) for x in rig.latency_trial(sensors))
+            sensors.set(scan_hz=400.0, image_hz=150.0)
+            time.sleep(0.2)  # a queue (if there were one) fills
+            received = _status(rig.session)["sensors"]
+            flooded.extend(x for _ in range(5) for x in rig.latency_trial(sensors))
+        after = _status(rig.session)["sensors"]
+    finally:
+        rig.car.muted.discard("scan")
+        sensors.close()
+    # a flood indeed, and the service took it in: most scans superseded before a tick used them
+    assert after["scan"]["received"] - received["scan"]["received"] > 300, (received, after)
+    assert after["scan"]["superseded"] > 0.5 * after["scan"]["received"] - 2000, after
     q, f = statistics.median(quiet), statistics.median(flooded)
-    assert f <= 1.5 * q + 0.015, (sorted(quiet), sorted(flooded))
+    assert f <= 1.5 * q + 0.01, (sorted(quiet), sorted(flooded))

@@ -10,8 +10,9 @@ on the car's side, from the last scan it published to the first stop command tha
 (both ``time.monotonic`` in this process), then unmutes it and measures the resumption.
 
 The obstacle check lets go at once (``clear_s: 0``), so a scan's content shows in the very next
-command: a latency trial puts a wall in front of the car and measures from the first scan that
-shows it to the first stop at the car, then takes it away and measures to the first driving one.
+command: a latency trial (the car's LiDAR muted, :class:`Sensors` publishing instead) puts a wall
+in front of the car and measures from the first scan that shows it to the first stop at the car,
+then takes it away and measures to the first driving one.
 """
 
 from __future__ import annotations
@@ -52,38 +53,85 @@ root:
 """
 
 
-FLOOD_SCRIPT = """
-import json, sys, time
+SENSORS_SCRIPT = """
+import json, sys, threading, time
 import numpy as np, zenoh
 from bridges import cdr
-from bridges.types import Image
-endpoint, key, hz, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
+from bridges.types import Image, Scan
+endpoint = sys.argv[1]
 conf = zenoh.Config()
 conf.insert_json5("mode", '"client"')
 conf.insert_json5("scouting/multicast/enabled", "false")
 conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
 session = zenoh.open(conf)
-pub = session.declare_publisher(key)
+state = {"scan_hz": 40.0, "image_hz": 15.0, "obstacle": False, "flip": None}
+lock = threading.Lock()
+def control(sample):
+    with lock:
+        new = json.loads(sample.payload.to_bytes())
+        if new.get("obstacle", state["obstacle"]) != state["obstacle"]:
+            state["flip"] = new["obstacle"]
+        state.update(new)
+session.declare_subscriber("rig/sensors", control)
+flipped = session.declare_publisher("rig/flipped")
 pixels = np.broadcast_to(np.arange(376, dtype=np.uint8)[:, None, None], (376, 672, 3)).copy()
-payload = cdr.IMAGE.encode(Image(time.time(), pixels, "zed_left_camera_optical_frame"))
+image = cdr.IMAGE.encode(Image(time.time(), pixels, "zed_left_camera_optical_frame"))
+ranges = {False: (1.0 + (np.arange(1081) % 50) / 10.0).astype(np.float32), True: np.full(1081, 0.1, np.float32)}
+scans = {k: cdr.SCAN.encode(Scan(0.0, -2.356, 0.004363, 0.06, 30.0, r)) for k, r in ranges.items()}
+def loop(key, rate, payload):
+    pub = session.declare_publisher(key)
+    due = time.monotonic()
+    while True:
+        with lock:
+            hz, data, flip = state[rate], payload(), state["flip"] if key == "scan" else None
+            if flip is not None:
+                state["flip"] = None
+        pub.put(data)
+        if flip is not None:
+            flipped.put(json.dumps({"obstacle": flip, "t": time.monotonic()}))
+        due = max(due + 1.0 / hz, time.monotonic() - 0.1)
+        time.sleep(max(0.0, due - time.monotonic()))
+threading.Thread(target=loop, args=("zed/zed_node/rgb/image_rect_color", "image_hz", lambda: image), daemon=True).start()
+threading.Thread(target=loop, args=("scan", "scan_hz", lambda: scans[state["obstacle"]]), daemon=True).start()
 print("ready", flush=True)
-sent, start = 0, time.monotonic()
-while time.monotonic() - start < seconds:
-    pub.put(payload)
-    sent += 1
-    time.sleep(max(0.0, start + sent / hz - time.monotonic()))
-print(sent / (time.monotonic() - start), flush=True)
-session.close()
+sys.stdin.read()
 """
 
 
-def flood_images(endpoint: str, hz: float, seconds: float, key: str = "zed/zed_node/rgb/image_rect_color"):
-    """A process that puts one 672x376 bgr8 frame (CDR, 758 kB) on ``key`` at ``hz`` for ``seconds``:
-    a camera driver gone wild, on the Zenoh side of the bridge. Returns the Popen once it publishes."""
-    proc = subprocess.Popen([sys.executable, "-c", FLOOD_SCRIPT, endpoint, key, str(hz), str(seconds)], cwd=REPO,
-                            stdout=subprocess.PIPE, text=True)
-    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
-    return proc
+class Sensors:
+    """A process that publishes the LiDAR (40 Hz) and the camera (15 Hz, 672x376 bgr8: 758 kB of
+    CDR) on the Zenoh side of the bridge, at rates and with a wall ahead or not as told (over
+    Zenoh, key ``rig/sensors``). Its own process, so that a flood loads it and the router, not
+    the car whose arrival times measure the commands. It says when the first scan showing a new
+    state left it (``rig/flipped``, ``time.monotonic``, the same clock in every process)."""
+
+    def __init__(self, session: zenoh.Session, endpoint: str):
+        self.session = session
+        self._flips: list[dict] = []
+        self._sub = session.declare_subscriber("rig/flipped", lambda s: self._flips.append(json.loads(s.payload.to_bytes())))
+        self.proc = subprocess.Popen([sys.executable, "-c", SENSORS_SCRIPT, endpoint], cwd=REPO, stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None and self.proc.stdout.readline().strip() == "ready"
+
+    def set(self, **state) -> None:
+        self.session.put("rig/sensors", json.dumps(state))
+
+    def flip(self, obstacle: bool, timeout: float = 5.0) -> float:
+        """Put (or take away) the wall; the publish time of the first scan that shows it."""
+        n = len(self._flips)
+        self.set(obstacle=obstacle)
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for f in self._flips[n:]:
+                if f["obstacle"] == obstacle:
+                    return f["t"]
+            time.sleep(0.0005)
+        raise AssertionError(f"the sensor process did not flip to obstacle={obstacle}")
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.proc.kill()
+        self.proc.communicate()
 
 
 def profile_text(scan_max_age: float | None = None) -> str:
@@ -201,21 +249,14 @@ class Rig:
         driving = self.wait_driving(first, timeout)
         return Trial(stopped - last, driving - first)
 
-    def _scan_after(self, t: float) -> float:
-        """Publish time of the first scan after ``t``."""
-        while self.car.last_published.get("scan", 0.0) <= t:
-            time.sleep(0.0005)
-        return self.car.last_published["scan"]
-
-    def latency_trial(self, timeout: float = 3.0) -> tuple[float, float]:
-        """(wall ahead -> stop, wall gone -> driving) at the car, s: two sensor-to-command latencies."""
+    def latency_trial(self, sensors: Sensors, timeout: float = 3.0) -> tuple[float, float]:
+        """(wall ahead -> stop, wall gone -> driving) at the car, s: two sensor-to-command latencies,
+        from the first scan of ``sensors`` that shows the change to the first command that does."""
         self.wait_driving(time.monotonic(), timeout)
-        time.sleep(0.05)
-        self.car.obstacle = True
-        seen = self._scan_after(time.monotonic())
+        time.sleep(0.03)
+        seen = sensors.flip(True)
         stopped = self.first(seen, False, timeout)
-        time.sleep(0.05)
-        self.car.obstacle = False
-        seen_clear = self._scan_after(time.monotonic())
+        time.sleep(0.03)
+        seen_clear = sensors.flip(False)
         driving = self.first(seen_clear, True, timeout)
         return stopped - seen, driving - seen_clear
