@@ -168,6 +168,7 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         self.budget: float | None = None  # wall seconds; None: not checked (no profile)
         self._overrun_said = -math.inf
         self._fault_source = f"{name} (fault)"
+        self._ticked: list | None = None  # the service's record of the leaves ticked this tick (racetree.watchdog)
 
     def keys_used(self) -> dict[str, Key]:
         """The declared keys this instance registers: all of ``KEYS``, unless its parameters pick
@@ -203,6 +204,7 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         self.arbiter = kwargs.get("arbiter")
         self.events = kwargs.get("events")
         self.profile = kwargs.get("profile")
+        self._ticked = kwargs.get("ticked")
         if self.profile is not None:
             self.budget = self.profile.limits.leaf_budget_s or BUDGET_SHARE / self.profile.tick_hz
 
@@ -214,6 +216,8 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         yield); an exception becomes FAILURE through :meth:`fault` instead of leaving the tree's
         tick half done. Without this one leaf's bug aborted the whole tick and the car stopped
         for every branch at once, with nothing in the tree saying which node it was."""
+        if self._ticked is not None:
+            self._ticked.append(self)
         t0 = time.perf_counter()
         try:
             if self.status != py_trees.common.Status.RUNNING:

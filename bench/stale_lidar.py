@@ -26,20 +26,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.deadman import line  # noqa: E402
 from tests.conftest_bridge import launch_ros2dds_bridge  # noqa: E402
 from tests.standin_car import StandinCar  # noqa: E402
 from tests.watchdog_rig import Rig, Sensors  # noqa: E402
-
-
-def pct(values: list[float], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
-
-
-def line(name: str, values: list[float]) -> str:
-    ms = [v * 1000 for v in values]
-    return (f"{name:<46} n={len(ms):<3} p50 {statistics.median(ms):7.1f} ms  p99 {pct(ms, 0.99):7.1f} ms  "
-            f"max {max(ms):7.1f} ms")
 
 
 def main() -> int:

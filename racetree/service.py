@@ -101,7 +101,6 @@ class Service:
         self.sensors = channels_read()
         self.watchdog = wd.InputWatchdog(profile.limits.max_age)
         self.ticked_reads = wd.TickedReads(self.sensors)
-        self.tree.visitors.append(self.ticked_reads)
         self.clock_watch = (wd.ClockWatch(lambda: self.clock.last_sample, profile.limits.max_age["clock"],
                                        self._clock_stale, self._clock_fresh)
                             if isinstance(self.clock, SimClock) else None)
@@ -117,7 +116,8 @@ class Service:
         self._attach_snapshots()
         # 60 s: the leaves load maps and compile their numba kernels here, and on a loaded 2-core host
         # (a campaign beside other jobs) that took more than 15 s.
-        self.tree.setup(timeout=60.0, clock=self.clock, arbiter=self.arbiter, events=self.events, profile=profile)
+        self.tree.setup(timeout=60.0, clock=self.clock, arbiter=self.arbiter, events=self.events, profile=profile,
+                        ticked=self.ticked_reads.leaves)
         self.alive_key = self.bus.declare_alive(name)
 
     # --- input callbacks (Zenoh threads): decode, validate, enqueue; never touch the tree -------
@@ -178,6 +178,7 @@ class Service:
         if step:
             self._clock_jumped(step)
         self._apply_inputs()
+        self.ticked_reads.start()
         try:
             self.tree.tick()
         except Exception as exc:  # a broken behaviour must not take the car's stop command with it

@@ -48,26 +48,39 @@ def sensor_reads(node: py_trees.behaviour.Behaviour, channels: Iterable[str]) ->
                  and (f"/sensors/{ch}" in keys or f"/sensors/{ch}_received" in keys))
 
 
-class TickedReads(py_trees.visitors.VisitorBase):
-    """A visitor of the nodes ticked in one tick: which sensor each channel's readers are.
+class TickedReads:
+    """Which sensor channels the leaves ticked in one tick read, and who reads each.
 
-    What a node reads is worked out once per node (its registrations do not change)."""
+    The leaves say they were ticked themselves: ``RaceBehaviour.tick`` appends itself to the list
+    it got as ``setup(ticked=...)`` (:attr:`leaves`). That costs a list append per leaf, where a
+    py_trees visitor costs two calls per ticked node of any kind, and it also sees the leaves an
+    ``EternalGuard`` ticks as its condition, which a visitor of the tree's tick does not. What a
+    leaf reads is worked out once per leaf (its registrations do not change)."""
 
     def __init__(self, channels: Iterable[str]):
-        super().__init__(full=False)
         self.channels = tuple(channels)
-        self._reads: dict[object, tuple[str, ...]] = {}
-        self.readers: dict[str, list[str]] = {}
+        self.leaves: list[py_trees.behaviour.Behaviour] = []
+        self._reads: dict[int, tuple[str, ...]] = {}  # by id(leaf); the tree keeps its leaves alive
 
-    def initialise(self) -> None:
-        self.readers = {}
+    def start(self) -> None:
+        """Before the tree's tick."""
+        self.leaves.clear()
 
-    def run(self, behaviour: py_trees.behaviour.Behaviour) -> None:
-        reads = self._reads.get(behaviour.id)
-        if reads is None:
-            reads = self._reads[behaviour.id] = sensor_reads(behaviour, self.channels)
-        for ch in reads:
-            self.readers.setdefault(ch, []).append(behaviour.name)
+    @property
+    def readers(self) -> dict[str, list[str]]:
+        """After the tick: channel -> names of the ticked leaves that read it, in tick order."""
+        out: dict[str, list[str]] = {}
+        for leaf in self.leaves:
+            reads = self._reads.get(id(leaf))
+            if reads is None:
+                reads = self._reads[id(leaf)] = sensor_reads(leaf, self.channels)
+            for ch in reads:
+                names = out.get(ch)
+                if names is None:
+                    out[ch] = [leaf.name]
+                elif leaf.name not in names:
+                    names.append(leaf.name)
+        return out
 
 
 @dataclass

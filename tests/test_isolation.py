@@ -48,7 +48,7 @@ def rig():
     root = py_trees.composites.Selector("Root", memory=False, children=[boom, Stop("Idle", priority="idle")])
     tree = py_trees.trees.BehaviourTree(root)
     profile = Profile(tick_hz=50.0)
-    profile.limits.leaf_budget_s = 0.002
+    profile.limits.leaf_budget_s = 0.01
     tree.setup(clock=clock, arbiter=arbiter, events=events, profile=profile)
 
     def tick(t: float):
@@ -100,15 +100,13 @@ def test_a_fault_stop_goes_when_the_leaf_is_halted_or_no_longer_ticked(rig):
 
 def test_an_update_over_budget_is_counted_each_time_and_reported_once_in_a_while(rig):
     boom, tick, events = rig
-    tick(0.0)
-    assert boom.overruns == 0  # well within 2 ms
-    boom.sleep_s = 0.004
-    for k in range(1, 4):
+    boom.sleep_s = 0.02
+    for k in range(3):
         tick(0.02 * k)
-    assert boom.overruns == 3 and boom.worst_s >= 0.004
+    assert boom.overruns == 3 and boom.worst_s >= 0.02
     reported = [e for e in events.recent if e["type"] == "leaf_overrun"]
-    assert len(reported) == 1 and reported[0]["source"] == "Boom" and reported[0]["budget_ms"] == 2.0
-    assert reported[0]["took_ms"] >= 4.0
+    assert len(reported) == 1 and reported[0]["source"] == "Boom" and reported[0]["budget_ms"] == 10.0
+    assert reported[0]["took_ms"] >= 20.0
 
 
 def test_the_budget_defaults_to_half_a_tick():

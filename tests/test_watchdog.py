@@ -78,13 +78,13 @@ def tree(tmp_path):
     clock = SimClock()
     clock.set(0.0)
     t = py_trees.trees.BehaviourTree(load(path).build())
-    t.setup(clock=clock, arbiter=Arbiter(clock), events=None, profile=None)
+    reads = wd.TickedReads(("scan", "image", "odom", "pose"))
+    t.setup(clock=clock, arbiter=Arbiter(clock), events=None, profile=None, ticked=reads.leaves)
+    t.add_pre_tick_handler(lambda _: reads.start())
     writer = py_trees.blackboard.Client(name="test")
     for key in ("/sensors/image_received", "/sensors/image", "/sensors/odom", "/sensors/scan_received"):
         writer.register_key(key=key, access=Access.WRITE)
         writer.set(key, None)
-    reads = wd.TickedReads(("scan", "image", "odom", "pose"))
-    t.visitors.append(reads)
     yield t, reads, writer, clock
     py_trees.blackboard.Blackboard.clear()
 

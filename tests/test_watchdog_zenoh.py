@@ -18,21 +18,9 @@ from racetree.profile import Profile
 from racetree.service import Service
 from tests.conftest import zenoh_session
 from tests.test_service_zenoh import Collector, wait_for
+from tests.watchdog_rig import guarded_tree
 
-TREE = """name: scan_drive
-root:
-  type: Selector
-  name: Root
-  memory: false
-  children:
-    - type: Sequence
-      name: Safety
-      memory: false
-      children:
-        - {type: ObstacleAhead, name: Obstacle ahead, distance: 0.1, margin: 0.0}
-        - {type: Stop, name: Safety stop, priority: safety, reason: obstacle}
-    - {type: ConstantDrive, name: Drive, speed: 1.0, reason: driving}
-"""
+TREE = guarded_tree("    - {type: ConstantDrive, name: Drive, speed: 1.0, reason: driving}\n")
 
 SCAN = cdr.SCAN.encode(Scan(0.0, -2.35, 0.0044, 0.06, 30.0, np.full(1081, 5.0, np.float32)))
 ODOM = cdr.ODOMETRY.encode(Odometry(0.0, 0.0, 0.0, 0.0, speed=1.0))

@@ -32,25 +32,21 @@ from tests.standin_car import StandinCar
 REPO = Path(__file__).resolve().parents[1]
 SPEED = 1.25
 
-TREE = f"""name: scan_drive
-root:
-  type: Selector
-  name: Root
-  memory: false
-  children:
-    - type: Sequence
-      name: Safety
-      memory: false
-      children:
-        - {{type: ObstacleAhead, name: Obstacle ahead, distance: 0.1, margin: 0.0, clear_s: 0.0}}
-        - {{type: Stop, name: Safety stop, priority: safety, reason: obstacle}}
-    - type: Sequence
-      name: Go
-      memory: false
-      children:
-        - {{type: SensorFresh, name: Camera fresh, sensor: image, max_age: 2.0}}
-        - {{type: ConstantDrive, name: Drive, speed: {SPEED}, reason: driving}}
-"""
+def guarded_tree(*branches: str, clear_s: float | None = None) -> str:
+    """A tree whose first branch holds the car for a LiDAR return within 0.1 m ahead
+    (ObstacleAhead: the stand-in's scans, 1 m and more, never trigger it), then ``branches``
+    (YAML lines of the root Selector's children, indented by four spaces)."""
+    clear = "" if clear_s is None else f", clear_s: {clear_s}"
+    return ("name: guarded\nroot:\n  type: Selector\n  name: Root\n  memory: false\n  children:\n"
+            "    - type: Sequence\n      name: Safety\n      memory: false\n      children:\n"
+            f"        - {{type: ObstacleAhead, name: Obstacle ahead, distance: 0.1, margin: 0.0{clear}}}\n"
+            "        - {type: Stop, name: Safety stop, priority: safety, reason: obstacle}\n" + "".join(branches))
+
+
+TREE = guarded_tree(
+    "    - type: Sequence\n      name: Go\n      memory: false\n      children:\n"
+    "        - {type: SensorFresh, name: Camera fresh, sensor: image, max_age: 2.0}\n"
+    f"        - {{type: ConstantDrive, name: Drive, speed: {SPEED}, reason: driving}}\n", clear_s=0.0)
 
 
 SENSORS_SCRIPT = """
