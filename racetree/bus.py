@@ -115,8 +115,12 @@ class Bus:
         else:
             self.style = make_style("ros2dds")
             self._json_prefix = ""
-        self.session = zenoh.open(zenoh_config(profile, connect, listen, mode))
+        conf = zenoh_config(profile, connect, listen, mode)
+        #: whether the session connects out (to a router or peer), i.e. has a link it can lose
+        self.connects_out = json.loads(conf.get_json("connect/endpoints")) not in ([], {}, None)
+        self.session = zenoh.open(conf)
         self._handles: list[Any] = []  # keep declarations (and the liveliness token) alive
+        self._json_publishers: dict[str, zenoh.Publisher] = {}
 
     def subscribe_ros(self, channel: str, on_value: Callable[[Any], None], on_error: Callable[[str], None]) -> None:
         """Decode each sample of a ROS channel; a malformed one goes to ``on_error``, never raises."""
@@ -151,7 +155,13 @@ class Bus:
     def json_publisher(self, channel: str) -> Callable[[dict], None]:
         pub = self.session.declare_publisher(self.json_key(channel), encoding=zenoh.Encoding.APPLICATION_JSON)
         self._handles.append(pub)
+        self._json_publishers[channel] = pub
         return lambda obj: pub.put(json.dumps(obj, separators=(",", ":")))
+
+    def has_subscribers(self, channel: str) -> bool:
+        """Whether some subscriber of a JSON channel declared so far is known to this session."""
+        pub = self._json_publishers.get(channel)
+        return pub is not None and pub.matching_status
 
     def json_text_publisher(self, channel: str) -> Callable[[str], None]:
         """For JSON already encoded (racetree.snapshot joins its text from cached parts)."""

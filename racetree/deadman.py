@@ -85,11 +85,9 @@ class Deadman:
         self.alive_key = f"{prefix}{profile.key('alive')}/{name}"
         self.events_key = prefix + profile.key("events")
         # Client of the car's router whatever the profile says: the deadman lives beside it. It
-        # retries a lost router every 100 ms (Zenoh's default starts at 1 s): its first stop
-        # after the router returns is then out within about 100 ms.
-        conf = zenoh_config(profile, connect, mode="client")
-        conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 1.5}')
-        self.session = zenoh.open(conf)
+        # retries a lost router after 100 ms, then every 500 ms at most (profile.RECONNECT_RETRY;
+        # Zenoh's default starts at 1 s): its first stop after the router returns is out soon after.
+        self.session = zenoh.open(zenoh_config(profile, connect, mode="client"))
         self._safety = style.publisher(self.session, profile.key("safety"), profile.typename("safety"))
         self._events = self.session.declare_publisher(self.events_key, encoding=zenoh.Encoding.APPLICATION_JSON)
         self._drive_sub = style.subscriber(self.session, profile.key("drive"), profile.typename("drive"), self._on_drive)

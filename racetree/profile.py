@@ -17,6 +17,12 @@ from racetree.diagnostics import Diagnostic, InputError, compose_yaml, mapping_i
 
 PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
 
+#: How often a session retries its ``connect`` endpoints after losing them (Zenoh re-declares
+#: everything on the new link by itself; racetree/link.py). Zenoh's default waits 1 s, then 2 s,
+#: then 4 s between tries, so a car whose router restarted could wait 4 s for its commands to
+#: resume; this retries after 0.1 s and then at least every 0.5 s (a refused connection costs nothing).
+RECONNECT_RETRY = '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}'
+
 #: channel -> (default key, ROS 2 type or "json"); keys follow zenoh-bridge-ros2dds naming
 CHANNELS: dict[str, tuple[str, str]] = {
     "scan": ("scan", "sensor_msgs/msg/LaserScan"),
@@ -194,6 +200,8 @@ def zenoh_config(profile: Profile, connect: list[str] | None = None, listen: lis
     conf = zenoh.Config.from_file(z.config_file) if z.config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode or z.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(z.multicast_scouting))
+    if conf.get_json("connect/retry") == "null":  # unless the profile's Zenoh file chose its own
+        conf.insert_json5("connect/retry", RECONNECT_RETRY)
     endpoints = connect if connect is not None else z.connect
     if endpoints:
         conf.insert_json5("connect/endpoints", json.dumps(endpoints))

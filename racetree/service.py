@@ -26,6 +26,7 @@ from racetree import goals as goal_msgs
 from racetree.arbiter import Arbiter, Decision
 from racetree.bus import Bus, Events, SensorInbox
 from racetree.clock import SimClock, WallClock
+from racetree.link import LinkMonitor
 from racetree.loader import TreeSpec
 from racetree.profile import Profile
 from racetree.runner import Runner
@@ -93,6 +94,8 @@ class Service:
 
         self.bus = Bus(profile, connect, listen, mode)
         self.events = Events(self.bus.json_publisher("events"), self.clock)
+        self.link = (LinkMonitor(self.bus.session, self.events, lambda: self.bus.has_subscribers("events"))
+                     if self.bus.connects_out else None)
         self.runner = Runner(self._tick, self.clock, 1.0 / profile.tick_hz)
         self._publish_drive = self.bus.ros_publisher("drive")
         self._publish_safety = self.bus.ros_publisher("safety")
@@ -254,6 +257,7 @@ class Service:
             "stopped_for": self._stopped_for(d),
             "ticks": self.runner.stats.summary(),
             "faults": self.faults,
+            "link": self.link.summary() if self.link else None,
             "sensors": self.inbox.summary(),
             "sensors_unused": [ch for ch in SENSOR_CHANNELS if ch not in self.sensors],
             "recent_events": self.events.recent[-10:],
@@ -316,4 +320,6 @@ class Service:
         self.events.emit("stopped", ticks=self.runner.stats.count)
         self._publish_status(self.status())
         self.tree.shutdown()
+        if self.link:
+            self.link.close()
         self.bus.close()
