@@ -130,15 +130,24 @@ def _progress(service, stop: threading.Event, every: float) -> None:
 
 def cmd_run(args) -> int:
     from racetree.diagnostics import InputError
-    from racetree.loader import load
+    from racetree.mission import Missions, parse_missions
     from racetree.profile import load_profile
+    from racetree.reload import Reloader, TreeSource
     from racetree.service import Service
 
     try:
-        spec = load(args.tree, args=_tree_args(args))
+        source = TreeSource(Path(args.tree), _tree_args(args))
+        spec = source.load()
         profile = load_profile(args.profile)
+        # the missions it may switch to: each checked now (their declared defaults), loaded again at a switch
+        allowed = {name: TreeSource(Path(path)) for name, path in parse_missions(args.mission or []).items()}
+        for mission in allowed.values():
+            mission.load()
     except (InputError, ValueError) as exc:
         return _input_error(exc)
+    if spec.name in allowed and allowed[spec.name].path.resolve() != source.path.resolve():
+        return _input_error(f"--mission {spec.name}=... names another file than the running tree '{spec.name}'")
+    allowed[spec.name] = source
     if args.namespace is not None:
         profile.zenoh.namespace = args.namespace or None
     if args.tick_hz:
@@ -153,6 +162,8 @@ def cmd_run(args) -> int:
     except Exception as exc:  # zenoh.ZError and friends: say what failed, no traceback
         print(f"racetree run: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
         return EXIT_FAIL
+    missions = Missions(service, allowed, current=spec.name)
+    reloader = Reloader(service, missions.current_source)
     interrupted = []
 
     def on_signal(signum, _frame):
@@ -166,10 +177,14 @@ def cmd_run(args) -> int:
     done = threading.Event()
     if not args.quiet:
         threading.Thread(target=_progress, args=(service, done, args.progress_every), daemon=True).start()
+    if args.watch:
+        print(f"racetree: watching {', '.join(spec.files)} (an edit reloads the tree)", file=sys.stderr)
+        reloader.start()
     try:
         service.run(max_ticks=args.ticks, duration=args.duration)
     finally:
         done.set()
+        reloader.stop()
     stats = service.runner.stats.summary()
     print(f"racetree: stopped after {stats['count']} ticks (median {stats.get('median_ms', 0):.3f} ms, "
           f"p99 {stats.get('p99_ms', 0):.3f} ms, {stats['overruns']} overruns)", file=sys.stderr)
@@ -225,31 +240,42 @@ def cmd_goal(args) -> int:
         print("racetree goal: give goal points (x,y ...) or --cancel, not both or neither", file=sys.stderr)
         return EXIT_INPUT
     payload = {"cancel": True} if args.cancel else {"goals": args.points, "mode": "append" if args.append else "replace"}
+    return _put_and_wait(args, "racetree/goals", json.dumps(payload),
+                         {"goal_accepted": EXIT_OK, "goals_cancelled": EXIT_OK, "goal_rejected": EXIT_FAIL})
+
+
+def cmd_mission(args) -> int:
+    return _put_and_wait(args, "racetree/mission", args.name,
+                         {"mission_switched": EXIT_OK, "mission_rejected": EXIT_FAIL, "mission_failed": EXIT_FAIL})
+
+
+def _put_and_wait(args, key: str, payload: str, answers: dict[str, int]) -> int:
+    """Put ``payload`` on ``key`` and print the service's first answer on racetree/events (one of
+    ``answers``: event type -> exit code), or fail after ``args.wait`` seconds."""
     session = _client_session(args)
-    answers: list[dict] = []
-    got = threading.Event()
+    got: list[dict] = []
+    answered = threading.Event()
 
     def on_event(sample) -> None:
         try:
             event = json.loads(sample.payload.to_bytes())
         except ValueError:
             return
-        if event.get("type") in ("goal_accepted", "goal_rejected", "goals_cancelled"):
-            answers.append(event)
-            got.set()
+        if event.get("type") in answers:
+            got.append(event)
+            answered.set()
 
     try:
         sub = session.declare_subscriber("racetree/events", on_event) if args.wait > 0 else None
         time.sleep(0.05 if sub else 0)
-        session.put("racetree/goals", json.dumps(payload))
+        session.put(key, payload)
         if args.wait <= 0:
-            print(json.dumps(payload))
+            print(payload)
             return EXIT_OK
-        if not got.wait(args.wait):
-            return _fail(f"sent {json.dumps(payload)} but no service answered on racetree/events within {args.wait:g} s")
-        event = answers[0]
-        print(json.dumps(event))
-        return EXIT_OK if event["type"] != "goal_rejected" else EXIT_FAIL
+        if not answered.wait(args.wait):
+            return _fail(f"sent {payload} on {key} but no service answered on racetree/events within {args.wait:g} s")
+        print(json.dumps(got[0]))
+        return answers[got[0]["type"]]
     finally:
         session.close()
 
@@ -336,6 +362,12 @@ def build_parser(with_sim: bool = True, command: str | None = None) -> argparse.
     p.add_argument("--duration", type=float, help="stop after this many clock seconds")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--progress-every", type=float, default=2.0, metavar="S", help="progress line period (s)")
+    p.add_argument("--watch", action="store_true",
+                   help="reload the tree when its file (or a file it includes) changes; a bad edit is refused "
+                        "with its errors on racetree/events and the running tree goes on")
+    p.add_argument("--mission", action="append", metavar="NAME=FILE",
+                   help="a tree `racetree mission NAME` (racetree/mission) may switch to; repeatable. The running "
+                        "tree is allowed under its own name")
     p.set_defaults(func=cmd_run)
 
     p = take_negative_values(sub.add_parser("goal", help="send goals to a running service on racetree/goals"))
@@ -346,6 +378,15 @@ def build_parser(with_sim: bool = True, command: str | None = None) -> argparse.
                    help="wait this long for the service's accept/reject event (0: fire and forget)")
     _client_options(p)
     p.set_defaults(func=cmd_goal)
+
+    p = sub.add_parser("mission", help="switch a running service to another of its missions (racetree/mission)")
+    p.add_argument("name", metavar="NAME", help="a mission the service allows (racetree run --mission NAME=FILE, "
+                                                 "or the running tree's name)")
+    p.add_argument("--wait", type=float, default=10.0, metavar="S",
+                   help="wait this long for the service's switched/rejected event (0: fire and forget); "
+                        "the new tree's setup may load maps")
+    _client_options(p)
+    p.set_defaults(func=cmd_mission)
 
     p = sub.add_parser("status", help="query a running service's status (JSON)")
     p.add_argument("--timeout", type=float, default=2.0, metavar="S")

@@ -34,6 +34,7 @@ CHANNELS: dict[str, tuple[str, str]] = {
     "clicked_goals": ("shell_points", "geometry_msgs/msg/PoseArray"),
     "clock": ("clock", "rosgraph_msgs/msg/Clock"),
     "goals": ("racetree/goals", "json"),
+    "mission": ("racetree/mission", "text"),  # a mission name (racetree/mission.py)
     "status": ("racetree/status", "json"),
     "tree": ("racetree/tree", "json"),
     "events": ("racetree/events", "json"),

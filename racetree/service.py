@@ -6,6 +6,9 @@ stamped with the tick's clock time, and publish the status if its summary change
 
 The same class runs on the car (wall clock, ROS 2 bridge keys) and against the simulator (``clock``
 key, lockstep): only the profile differs.
+
+The tree can be replaced while the service runs (:meth:`Service.replace_tree`, between two ticks;
+racetree/reload.py and racetree/mission.py use it): the session, the inputs and the goals stay.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import queue
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from typing import Any
 
 import py_trees
@@ -66,6 +70,17 @@ def input_writer() -> py_trees.blackboard.Client:
     return writer
 
 
+def forget_tree_clients(root: py_trees.behaviour.Behaviour) -> None:
+    """Unregister the blackboard clients of a tree's behaviours. py_trees keeps clients and key
+    metadata globally, so a replaced tree would otherwise stay registered (its keys "read" by no
+    one alive, e.g. a sensor subscription kept for nothing). A key no remaining client uses is
+    removed with its value."""
+    for node in root.iterate():
+        for client in node.blackboards:
+            if client.unique_identifier in py_trees.blackboard.Blackboard.clients:
+                client.unregister(clear=True)
+
+
 class Service:
     def __init__(self, spec: TreeSpec, profile: Profile, name: str = "racetree",
                  connect: list[str] | None = None, listen: list[str] | None = None, mode: str | None = None):
@@ -87,6 +102,7 @@ class Service:
         self._stop = threading.Event()
         self._started_wall = time.monotonic()
         self._said_waiting = False
+        self._between_ticks: queue.SimpleQueue[Callable[[], bool]] = queue.SimpleQueue()
 
         py_trees.blackboard.Blackboard.clear()  # one service per process owns the blackboard
         self.tree = py_trees.trees.BehaviourTree(spec.build())
@@ -100,10 +116,8 @@ class Service:
         self._publish_drive = self.bus.ros_publisher("drive")
         self._publish_safety = self.bus.ros_publisher("safety")
         self._publish_status = self.bus.json_publisher("status")
-        self.sensors = channels_read()
-        for ch in self.sensors:
-            self.bus.subscribe_ros(ch, lambda v, ch=ch: self.inbox.put(ch, v),
-                                   lambda reason, ch=ch: self._sensor_dropped(ch, reason))
+        self.sensors: tuple[str, ...] = ()
+        self._subscribe_sensors()
         self.bus.subscribe_raw("goals", self._on_goal_message)
         self.bus.subscribe_ros("clicked_goals", self._on_clicked_goals,
                                lambda reason: self._reject_goal(f"bad PoseArray on {profile.key('clicked_goals')}: {reason}"))
@@ -111,10 +125,79 @@ class Service:
             self.bus.subscribe_ros("clock", self.clock.receive, lambda reason: self._sensor_dropped("clock", reason))
         self.bus.json_queryable("status", self.status)
         self._attach_snapshots()
-        # 60 s: the leaves load maps and compile their numba kernels here, and on a loaded 2-core host
-        # (a campaign beside other jobs) that took more than 15 s.
-        self.tree.setup(timeout=60.0, clock=self.clock, arbiter=self.arbiter, events=self.events, profile=profile)
+        self._setup_tree()
         self.alive_key = self.bus.declare_alive(name)
+
+    def _setup_tree(self) -> None:
+        # 60 s: the leaves load maps and compile their numba kernels here, and on a loaded 2-core host
+        # (a campaign beside other jobs) that took more than 15 s. py_trees times the setup out with a
+        # signal, which only the main thread may set: a tree replaced on another runner thread waits.
+        main = threading.current_thread() is threading.main_thread()
+        self.tree.setup(timeout=60.0 if main else py_trees.common.Duration.INFINITE, clock=self.clock,
+                        arbiter=self.arbiter, events=self.events, profile=self.profile)
+
+    def _subscribe_sensors(self) -> None:
+        """Subscribe to the sensor channels the tree reads that are not subscribed yet (a channel
+        stays subscribed for the service's life: a later tree may read it again)."""
+        for ch in channels_read():
+            if ch not in self.sensors:
+                self.bus.subscribe_ros(ch, lambda v, ch=ch: self.inbox.put(ch, v),
+                                       lambda reason, ch=ch: self._sensor_dropped(ch, reason))
+                self.sensors = tuple(c for c in SENSOR_CHANNELS if c in (*self.sensors, ch))
+
+    # --- replacing the tree (hot reload, mission switch) ------------------------------------------
+    def call_between_ticks(self, action: Callable[[], bool]) -> None:
+        """Run ``action`` on the runner's thread before the next tick (thread-safe). It returns
+        True when it published that tick's drive command itself (the tree is then not ticked)."""
+        self._between_ticks.put(action)
+
+    def _run_between_ticks(self) -> bool:
+        sent = False
+        while True:
+            try:
+                action = self._between_ticks.get_nowait()
+            except queue.Empty:
+                return sent
+            sent = action() or sent
+
+    def replace_tree(self, spec: TreeSpec, stop_reason: str | None = None) -> None:
+        """Halt the running tree and set ``spec``'s up in its place; runner thread only (between ticks).
+
+        The new tree is built first, so a build error raises :class:`InputError` with nothing
+        changed. Then the old tree is halted (running leaves terminate and withdraw their proposals;
+        the arbiter forgets the rest), with ``stop_reason`` a stop is this tick's drive command (and
+        safety command), the old tree's blackboard clients are unregistered (keys only it used go,
+        keys the new tree also uses keep their values; the service's input writer stays), and the
+        new tree is set up. If its setup raises, the previous tree is built and set up again
+        (restarted) and the error is raised."""
+        root = spec.build()
+        old, old_spec = self.tree, self.spec
+        self._halt_tree(old)
+        if stop_reason is not None:
+            stop = Decision(0.0, 0.0, int(Priority.SAFETY), stop_reason, "service")
+            self._send(stop)
+            self._note_change(stop)
+            self.decision = stop
+        forget_tree_clients(old.root)
+        try:
+            self._install_tree(spec, root)
+        except Exception:
+            self._halt_tree(self.tree)
+            forget_tree_clients(root)
+            self._install_tree(old_spec, old_spec.build())
+            raise
+
+    def _halt_tree(self, tree: py_trees.trees.BehaviourTree) -> None:
+        if tree.root.status == Status.RUNNING:
+            tree.interrupt()
+        tree.shutdown()
+        self.arbiter.clear()
+
+    def _install_tree(self, spec: TreeSpec, root: py_trees.behaviour.Behaviour) -> None:
+        self.tree, self.spec = py_trees.trees.BehaviourTree(root), spec
+        self._snapshot_tree()
+        self._setup_tree()
+        self._subscribe_sensors()
 
     # --- input callbacks (Zenoh threads): decode, validate, enqueue; never touch the tree -------
     def _sensor_dropped(self, channel: str, reason: str) -> None:
@@ -170,6 +253,8 @@ class Service:
                              version=self.goals_version)
 
     def _tick(self) -> None:
+        if self._run_between_ticks():  # a mission switch: this tick's command was the stop between two trees
+            return
         self._apply_inputs()
         try:
             self.tree.tick()
@@ -287,12 +372,16 @@ class Service:
 
     # --- snapshots (racetree/tree, racetree/scene; docs/viewer.md) --------------------------------
     def _attach_snapshots(self) -> None:
+        self._snapshot_tree()
+        self._publish_tree = self.bus.json_text_publisher("tree")
+        self.bus.json_queryable("tree", lambda: self.snapshots.full_snapshot())
+        self.bus.json_queryable_at(SCENE_KEY, self.scene)
+
+    def _snapshot_tree(self) -> None:
+        """A new snapshot series (and scene) for the current tree."""
         self.snapshots = TreeSnapshots(self.tree, service=self.name, tree_name=self.spec.name)
         self.tree.visitors.append(self.snapshots)
-        self._publish_tree = self.bus.json_text_publisher("tree")
-        self.bus.json_queryable("tree", self.snapshots.full_snapshot)
         self._scene: dict | None = None
-        self.bus.json_queryable_at(SCENE_KEY, self.scene)
 
     def scene(self) -> dict:
         """The map and centerline of the tree's leaves, loaded at the first query (a viewer may never ask)."""
