@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.deadman import line  # noqa: E402
 from tests.conftest_bridge import bridge_cache_dir  # noqa: E402
-from tests.deadman_rig import PROFILE, Rig  # noqa: E402
+from tests.deadman_rig import PROFILE, Rig, wall_of  # noqa: E402
 
 ZENOH_DEFAULT_RETRY = {"period_init_ms": 1000, "period_max_ms": 4000, "period_increase_factor": 2}
 
@@ -44,16 +44,11 @@ def rig_for(workdir: Path, zenohd: Path, default_retry: bool) -> Rig:
 
 def restart(rig: Rig, down: float) -> tuple[float, float | None]:
     """(resume, release) seconds after the router listens again."""
-    rig.kill_router()
-    time.sleep(down)
-    rig.start_router()
-    back, back_wall = time.monotonic(), time.time()
-    resume = None
-    end = back + 10
-    while resume is None and time.monotonic() < end:
-        moving = [s for s in rig.since(back, "drive") if s[2] > 0]
-        resume = moving[0][0] - back if moving else None
-        time.sleep(0.005)
+    _, back = rig.restart_router(down)
+    back_wall = wall_of(back)
+    first = rig.first_drive_after(back, timeout=10)
+    resume = None if first is None else first - back
+    end = time.monotonic() + 10
     rig.wait_driving()
     released: list[float] = []
     while not released and time.monotonic() < end:  # its log can trail what the car sees

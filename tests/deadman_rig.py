@@ -202,6 +202,25 @@ class Rig:
         """SIGKILL the router; returns the wall time (the deadman's log is in wall time)."""
         return _kill(self.router, time.time)
 
+    def restart_router(self, down_s: float) -> tuple[float, float]:
+        """SIGKILL the router, keep it down ``down_s``, start it again: (monotonic time of the kill,
+        monotonic time it listens again)."""
+        killed = time.monotonic()
+        self.kill_router()
+        time.sleep(down_s)
+        self.start_router()
+        return killed, time.monotonic()
+
+    def first_drive_after(self, t: float, timeout: float = 5.0) -> float | None:
+        """Monotonic arrival of the first moving drive command after ``t``, or None."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            moving = [s for s in self.since(t, "drive") if s[2] > 0]
+            if moving:
+                return moving[0][0]
+            time.sleep(0.005)
+        return None
+
     def deadman_log_events(self) -> list[dict]:
         """The deadman's events as it logged them (journald's copy: it has them with no router too)."""
         events = []
@@ -229,6 +248,11 @@ class Rig:
                     return e["t"] - wall
             time.sleep(0.01)
         return None
+
+
+def wall_of(monotonic: float) -> float:
+    """A monotonic instant of this process as wall time (the deadman logs wall time)."""
+    return time.time() - (time.monotonic() - monotonic)
 
 
 def _kill(proc: subprocess.Popen | None, clock) -> float:

@@ -216,3 +216,15 @@ def test_mission_options_are_checked():
     for bad, message in ((["city"], "NAME=FILE"), (["a b=x.yaml"], "letters"), (["a=x", "a=y"], "twice")):
         with pytest.raises(ValueError, match=message):
             parse_missions(bad)
+
+
+def test_an_edit_whose_setup_fails_is_refused_and_the_previous_tree_drives_on(live):
+    service, car, trees = live
+    spec_before = service.spec
+    (trees / "bad_map.yaml").write_text("image: missing.png\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    write(trees / "drive.yaml", "root:\n  type: Localize\n  map: bad_map.yaml\n  start: [0, 0]\n")
+    failed = car.event("reload_failed", timeout=10.0)
+    assert failed["running"] == "a" and "missing.png" in failed["error"], failed
+    assert service.spec is spec_before  # the previous tree, set up again
+    car.first(1.0, time.monotonic())
+    assert set(py_trees.blackboard.Blackboard.clients) == tree_clients(service) | {service.writer.id()}

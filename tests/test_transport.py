@@ -16,35 +16,11 @@ import time
 import pytest
 
 from tests.conftest_bridge import bridge_cache_dir
-from tests.deadman_rig import Rig
+from tests.deadman_rig import Rig, wall_of
 
 pytestmark = pytest.mark.slow
 ZENOHD = bridge_cache_dir() / "zenohd"
 RESUME_LIMIT_S = 1.5  # ours: <= 0.5 s retry period + the handshake; Zenoh's default retry (1, 2, 4 s) misses it
-
-
-def router_restart(rig: Rig, down_s: float = 1.2) -> tuple[float, float]:
-    """Kill the router, keep it down ``down_s``, start it again; (monotonic kill, monotonic back)."""
-    killed = time.monotonic()
-    rig.kill_router()
-    time.sleep(down_s)
-    rig.start_router()  # returns once it listens again
-    return killed, time.monotonic()
-
-
-def rig_wall(monotonic: float) -> float:
-    """A monotonic instant of this process as wall time (the deadman logs wall time)."""
-    return time.time() - (time.monotonic() - monotonic)
-
-
-def first_drive_after(rig: Rig, t: float, timeout: float = 5.0) -> float | None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        moving = [s for s in rig.since(t, "drive") if s[2] > 0]
-        if moving:
-            return moving[0][0]
-        time.sleep(0.01)
-    return None
 
 
 def wait_for_release(rig: Rig, wall: float, timeout: float = 5.0) -> list[str]:
@@ -72,15 +48,15 @@ def test_router_restart_stops_the_car_then_the_service_reconnects_and_drives_on(
     with Rig(tmp_path, zenohd=ZENOHD) as rig:
         rig.wait_driving()
         ticks_before = service_status(rig)["ticks"]["count"]
-        killed, back = router_restart(rig)
+        killed, back = rig.restart_router(down_s=1.2)
         # nothing from the service reached the car while its router was down
         assert not [s for s in rig.since(killed + 0.05, "drive") if s[0] < back]
-        resumed = first_drive_after(rig, back)
+        resumed = rig.first_drive_after(back)
         assert resumed is not None, f"no drive command after the router came back; logs in {rig.dir}"
         assert resumed - back < RESUME_LIMIT_S, f"drive commands resumed {resumed - back:.3f} s after the router was back"
         # the car side: the deadman held the car stopped while its router was gone (its log:
         # journald's copy), never put anything but stops, and let go on the fresh commands
-        lost_wall = rig_wall(killed)
+        lost_wall = wall_of(killed)
         assert rig.router_lost_after(lost_wall) is not None, "the deadman did not notice the router loss"
         rig.wait_driving()
         assert all(speed == 0.0 for _, _, speed in rig.since(killed, "safety"))
