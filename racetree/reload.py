@@ -90,10 +90,19 @@ class Reloader:
         watched = set(spec.files)
         seen = signature(watched)
         settling: tuple | None = None
+        queued: list[TreeSpec] = []  # reloads queued since the last swap seen
+        latest: tuple = ()  # the files of the newest one, as loaded
         while not self._stop.wait(self.period):
             if self.service.spec is not spec:  # a reload or a mission switch went in: watch its files
                 spec = self.service.spec
-                watched, seen, settling = set(spec.files), signature(spec.files), None
+                watched, settling = set(spec.files), None
+                # as loaded (the newest queued applies after it), so an edit made while the swap
+                # waited for its tick is not taken for the baseline
+                ours = next((i for i, q in enumerate(queued) if q is spec), None)
+                if ours is None:  # a mission switch: what was queued is dropped at its swap
+                    seen, queued = signature(watched), []
+                else:
+                    seen, queued = latest, queued[ours + 1:]
                 continue
             now = signature(watched)
             if now == seen:
@@ -102,23 +111,29 @@ class Reloader:
                 settling = now  # changed: load once it held still for one poll
             else:
                 seen, settling = now, None
-                watched |= self._reload(spec, time.monotonic() - self.period)
-                seen = signature(watched)
+                loaded, more = self._reload(time.monotonic() - self.period)
+                if loaded is not None:
+                    queued.append(loaded[0])
+                    latest = loaded[1]
+                watched |= more
+                seen = signature(watched) if more else seen
 
-    def _reload(self, running: TreeSpec, changed_at: float) -> set[str]:
-        """Load the edited tree and queue the swap; returns files an error named (to watch too)."""
+    def _reload(self, changed_at: float) -> tuple[tuple[TreeSpec, tuple] | None, set[str]]:
+        """Load the edited tree and queue the swap: (the spec queued with its files' signature as
+        loaded, or None; files an error named, to watch too)."""
         source = self.source()
         try:
             spec = source.load()
         except InputError as exc:
             self._reject("reload_rejected", source, exc)
-            return {d.file for d in exc.diagnostics if os.path.exists(d.file)}
-        self.service.call_between_ticks(lambda: self._swap(running, spec, source, changed_at))
-        return set()
+            return None, {d.file for d in exc.diagnostics if os.path.exists(d.file)}
+        loaded = signature(spec.files)
+        self.service.call_between_ticks(lambda: self._swap(spec, source, changed_at))
+        return (spec, loaded), set()
 
-    def _swap(self, running: TreeSpec, spec: TreeSpec, source: TreeSource, changed_at: float) -> bool:
-        """Runner thread: put the new tree in, unless another change came first."""
-        if self.service.spec is not running:  # a mission switch got in between: this edit is of a tree gone
+    def _swap(self, spec: TreeSpec, source: TreeSource, changed_at: float) -> bool:
+        """Runner thread: put the new tree in, unless a mission switch came first."""
+        if source is not self.source():  # this edit is of a tree that is gone
             return False
         try:
             self.service.replace_tree(spec)

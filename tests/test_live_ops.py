@@ -149,6 +149,11 @@ def test_a_good_edit_takes_effect_within_a_second_and_keeps_the_goals(live, clie
     assert py_trees.blackboard.Blackboard.storage["/mission/goals"] == [(3.0, 4.0)]
     # the old tree's clients are gone: only the writer's and the new tree's remain
     assert set(py_trees.blackboard.Blackboard.clients) == tree_clients(service) | {service.writer.id()}
+    # an editor that saves by writing a new file and renaming it over the old one is seen too
+    (trees / "drive.yaml.new").write_text(DRIVE.format(name="Drive A", speed=0.75))
+    edited = time.monotonic()
+    os.replace(trees / "drive.yaml.new", trees / "drive.yaml")
+    assert car.first(0.75, edited) - edited < RELOAD_LIMIT_S
 
 
 def test_a_bad_edit_changes_nothing_and_the_events_say_where(live):
