@@ -29,6 +29,7 @@ from py_trees.common import Access, Status
 from behaviors.base import Key, Param, RaceBehaviour
 from behaviors.proposals import Priority
 from behaviors.registry import register
+from skills.colour import ColourTable, FrameColours
 from skills.homography import Homography
 from skills.maps import MapError, load_map
 from skills.pedestrians import scan_points
@@ -39,10 +40,11 @@ from skills.stoplight import (
     LightState,
     MappedLight,
     light_ahead,
+    light_bands,
     parse_traffic_map,
     read_light,
 )
-from skills.stopsign import detect_stop_signs, sign_ground_point
+from skills.stopsign import detect_stop_signs, sign_band, sign_ground_point
 
 FRONT_OVERHANG = 0.4125  # m from base_link to the front bumper (sim.car.CarParams)
 FOV_DEG = 100.0  # the course camera's horizontal field of view (fitted pinhole: f 269 px over 672 px)
@@ -115,6 +117,34 @@ def _fmt(obj) -> str:
     return f"({obj.x:.2f}, {obj.y:.2f})"
 
 
+class SharedColours:
+    """The colour work of the latest camera frame, shared by the camera leaves of a process.
+
+    StopForLight and StopForSign read the same frames: one HSV conversion and one table lookup a
+    frame serve both (skills.colour; the verdicts are the same as each detector alone). The
+    table is built once, at the first leaf's setup, not in a tick."""
+
+    def __init__(self):
+        self.table: ColourTable | None = None
+        self._image = None
+        self._colours: FrameColours | None = None
+
+    def prepare(self) -> None:
+        if self.table is None:
+            self.table = ColourTable([*light_bands(), sign_band()])
+            self.table.bits(np.zeros((1, 1, 3), np.uint8))  # its kernel loaded (or compiled) now
+
+    def of(self, image) -> FrameColours:
+        """The FrameColours of ``image`` (a bridges.types.Image), made at its first reader."""
+        if image is not self._image:
+            self.prepare()
+            self._image, self._colours = image, FrameColours(image.pixels, self.table)
+        return self._colours
+
+
+COLOURS = SharedColours()
+
+
 class _TrafficStop(RaceBehaviour):
     """What both traffic stops share: the traffic map, fresh pose and frames, the approach."""
 
@@ -142,6 +172,8 @@ class _TrafficStop(RaceBehaviour):
         except MapError as exc:
             raise MapError(f"{self.name}: {exc}") from exc
         self.fov = math.radians(self.p.fov_deg) if "fov_deg" in self.PARAMS else None  # the camera leaves
+        if self.fov is not None:
+            COLOURS.prepare()
         self.frame_stamp = None
         self.limit_source = f"{self.name} (approach)"
         self.stopped_for = None  # what a stopped_for event went out for
@@ -249,7 +281,7 @@ class StopForLight(_TrafficStop):
             self.light, self.holding, self.through = light, False, None
             self.state.reset()
         frame = self.new_frame() if light is not None or self.p.every_frame else None
-        reading = read_light(frame.pixels).state if frame is not None else None
+        reading = read_light(frame.pixels, colours=COLOURS.of(frame)).state if frame is not None else None
         if light is None:  # (with every_frame the frame was read, and its verdict counts for nothing)
             self.write("light", None)
             return self.release("no light ahead")
@@ -334,7 +366,7 @@ class StopForSign(_TrafficStop):
 
     def _measure(self, frame, pose) -> None:
         """Update ``self.sign`` from the best sign in the frame, unless it is one already held at."""
-        for det in detect_stop_signs(frame.pixels):
+        for det in detect_stop_signs(frame.pixels, colours=COLOURS.of(frame)):
             ground = sign_ground_point(det.box, self.homography)
             if ground is None:
                 continue

@@ -34,14 +34,14 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from skills.colour import Box, check_bgr, hue_mask
+from skills.colour import Band, Box, FrameColours, check_bgr
 from skills.maps import MapError
 
 RED, GREEN, NONE = "red", "green", "none"
@@ -87,20 +87,30 @@ class LightReading:
     box: Box | None
 
 
-def read_light(image_bgr: np.ndarray, params: LightParams | None = None) -> LightReading:
+def light_bands(params: LightParams | None = None) -> tuple[Band, Band]:
+    """The red and green lamp colours :func:`read_light` masks (for a shared ColourTable)."""
+    p = params or LightParams()
+    return Band(p.red_hue, p.s_min, p.v_min), Band(p.green_hue, p.s_min, p.v_min)
+
+
+def read_light(image_bgr: np.ndarray, params: LightParams | None = None,
+               colours: FrameColours | None = None) -> LightReading:
     """The lit lamp in a BGR frame: red, green or none, with a score and the lamp's box.
 
+    ``colours``: the frame's shared colour work (a FrameColours of this very image), when other
+    detectors read the frame too; the verdict is the same with or without it.
     Raises ValueError for anything that is not an HxWx3 uint8 image of at least 16 px a side."""
     p = params or LightParams()
     img = check_bgr(image_bgr, "read_light")
+    if colours is None:
+        colours = FrameColours(img)
     h = img.shape[0]
     r0, r1 = int(p.band[0] * h), max(int(p.band[1] * h), int(p.band[0] * h) + 1)
-    hsv = cv2.cvtColor(img[r0:r1], cv2.COLOR_BGR2HSV)
     max_px = max(p.min_px, int(p.max_px_frac * h))
     best = LightReading(NONE, 0.0, None)
-    for state, hue in ((RED, p.red_hue), (GREEN, p.green_hue)):
-        mask = hue_mask(hsv, hue, p.s_min, p.v_min)
-        found = _best_lamp(mask, hsv, max_px, p)
+    for state, band in zip((RED, GREEN), light_bands(p), strict=True):
+        mask = colours.mask(band)[r0:r1]  # (per pixel: the band's rows of the frame's mask)
+        found = _best_lamp(mask, lambda: colours.hsv[r0:r1], max_px, p)
         if found is not None and found[0] > best.score:
             score, (x0, y0, x1, y1) = found
             best = LightReading(state, score, Box(x0, y0 + r0, x1, y1 + r0))
@@ -113,15 +123,19 @@ def find_red_light(image_bgr: np.ndarray, params: LightParams | None = None) -> 
     return reading.box if reading.state == RED else None
 
 
-def _best_lamp(mask: np.ndarray, hsv: np.ndarray, max_px: int, p: LightParams):
-    """(score, (x0, y0, x1, y1)) of the best lamp-like blob of ``mask``, or None."""
-    value = hsv[..., 2]
+def _best_lamp(mask: np.ndarray, hsv_of: Callable[[], np.ndarray], max_px: int, p: LightParams):
+    """(score, (x0, y0, x1, y1)) of the best lamp-like blob of ``mask``, or None. ``hsv_of()``
+    gives the HSV image, asked for only once a blob is worth judging."""
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     best = None
+    hsv = value = None
     for c in contours:
         x, y, w, h = cv2.boundingRect(c)
         if min(w, h) < p.min_px or max(w, h) > max_px or not (p.aspect[0] <= w / h <= p.aspect[1]):
             continue
+        if hsv is None:
+            hsv = hsv_of()
+            value = hsv[..., 2]
         box = _lamp_square(value, x, y, w, h)
         found = _judge_lamp(mask, value, box, p)
         if found is not None and (best is None or found > best[0]) and not _painted(c, hsv, x, y, w, h, p):

@@ -36,7 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from skills.colour import Box, check_bgr, hue_mask
+from skills.colour import Band, Box, FrameColours, check_bgr
 from skills.homography import Homography
 
 #: COCO's class index of "stop sign" in the 80-class list YOLO models are trained on.
@@ -91,24 +91,33 @@ class SignParams:
     min_score: float = 0.5
 
 
+def sign_band(params: SignParams | None = None) -> Band:
+    """The red :func:`detect_stop_signs` masks (for a shared ColourTable)."""
+    p = params or SignParams()
+    return Band(p.red_hue, p.s_min, p.v_min)
+
+
 def detect_stop_signs(image_bgr: np.ndarray, model: YoloOnnx | None = None,
-                      params: SignParams | None = None) -> list[Detection]:
+                      params: SignParams | None = None, colours: FrameColours | None = None) -> list[Detection]:
     """Stop signs in a BGR frame, best first: the classical backend, or ``model``'s when given.
 
+    ``colours``: the frame's shared colour work (a FrameColours of this very image), when other
+    detectors read the frame too; the detections are the same with or without it.
     Raises ValueError for anything that is not an HxWx3 uint8 image of at least 16 px a side."""
     if model is not None:
         return model.detect(image_bgr)
     img = check_bgr(image_bgr, "detect_stop_signs")
     p = params or SignParams()
-    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
-    red = hue_mask(hsv, p.red_hue, p.s_min, p.v_min)
+    if colours is None:
+        colours = FrameColours(img)
+    red = colours.mask(sign_band(p))
     contours, _ = cv2.findContours(red, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     out = []
     for c in contours:
         x, y, w, h = cv2.boundingRect(c)
         if min(w, h) < p.min_px and y > 0:  # (one cut by the top edge is judged by its width)
             continue
-        judged = _judge_sign(c, (x, y, w, h), hsv, red, p)
+        judged = _judge_sign(c, (x, y, w, h), colours.hsv, red, p)
         if judged is not None:
             score, legend = judged
             top, bottom = _edges_subpixel(img, red, x, y, w, h)
