@@ -50,12 +50,12 @@ def driving_line(world: World) -> np.ndarray:
     return np.vstack([line, line[1:]])
 
 
-def timed(totals: dict[str, float], name: str, fn):
-    """``fn``, adding the wall time of each call to ``totals[name]``."""
+def timed(totals: dict[str, float], name: str, fn, clock=time.perf_counter):
+    """``fn``, adding the time of each call on ``clock`` (wall by default) to ``totals[name]``."""
     def wrapper(*a, **kw):
-        t0 = time.perf_counter()
+        t0 = clock()
         out = fn(*a, **kw)
-        totals[name] += time.perf_counter() - t0
+        totals[name] += clock() - t0
         return out
     return wrapper
 
@@ -64,9 +64,10 @@ def timed(totals: dict[str, float], name: str, fn):
 def engine_rtf(world: World, seconds: float) -> dict:
     sim = Simulation(world, SimConfig(seed=0))
     parts = {"lidar": 0.0, "camera": 0.0, "score": 0.0}
-    sim.lidar.scan = timed(parts, "lidar", sim.lidar.scan)
-    sim.camera.render = timed(parts, "camera", sim.camera.render)
-    sim.scorer.update = timed(parts, "score", sim.scorer.update)
+    # CPU time of this thread (everything runs on it here): a loaded host inflates wall time.
+    sim.lidar.scan = timed(parts, "lidar", sim.lidar.scan, time.thread_time)
+    sim.camera.render = timed(parts, "camera", sim.camera.render, time.thread_time)
+    sim.scorer.update = timed(parts, "score", sim.scorer.update, time.thread_time)
     pp = PurePursuit(lookahead=1.0)
     path = driving_line(world)
     sim.start()
@@ -250,31 +251,49 @@ def traffic_trees(directory: Path) -> dict[str, Path]:
     return out
 
 
+def cpu_bound(cpu_ms: list[float], cores: int = 2) -> float:
+    """The real-time factor the processes' CPU per simulated second allows on ``cores`` idle
+    cores: their sum shares the cores, and none can go faster than one core."""
+    return min(1000.0 * cores / sum(cpu_ms), 1000.0 / max(cpu_ms))
+
+
 def traffic_pairs(seconds: float, rounds: int) -> None:
-    """The city run with and without the traffic leaves, alternating, beside the engine alone."""
+    """Issue 12's table: the city run with the traffic leaves reading every camera frame, beside
+    the run without them and the engine alone, in alternating rounds (the order reversed every
+    other round); the real-time factor's median and the CPU per simulated second of each process."""
     import tempfile
 
     city = load_world(resolve_world("city"))
     rows: dict[str, list[dict]] = {}
+    loads = [os.getloadavg()[0]]
     with tempfile.TemporaryDirectory() as tmp:
         trees = traffic_trees(Path(tmp))
-        for _ in range(rounds):
-            rows.setdefault("engine alone", []).append(engine_rtf(city, seconds))
-            for name, tree in trees.items():
-                rows.setdefault(name, []).append(breakdown_rtf(seconds, tree=tree))
-    load = os.getloadavg()
-    print(f"\n## The traffic leaves' cost: {rounds} alternating rounds, city world, {seconds:g} s simulated; "
-          f"load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f} on {os.cpu_count()} cores")
-    print("| run | real-time factor (median) | x vs no traffic | simulator CPU ms / sim s | service CPU ms / sim s |"
-          " missed ticks |")
-    print("|---|---:|---:|---:|---:|---:|")
+        runs = [("engine alone", None), *trees.items()]
+        for k in range(rounds):
+            for name, tree in runs if k % 2 == 0 else runs[::-1]:
+                rows.setdefault(name, []).append(engine_rtf(city, seconds) if tree is None
+                                                 else breakdown_rtf(seconds, tree=tree))
+                loads.append(os.getloadavg()[0])
+    rows = {name: rows[name] for name, _ in runs}
+    print(f"\n## Real-time factor with the traffic leaves: city world, {seconds:g} s simulated per run, {rounds} "
+          f"alternating rounds; load average {min(loads):.1f}-{max(loads):.1f} on {os.cpu_count()} cores")
+    print("| run | real-time factor (median) | x vs without traffic leaves | simulator CPU ms / sim s | "
+          "service CPU ms / sim s | sum | CPU bound on 2 idle cores | missed ticks |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     base = statistics.median(r["rtf"] for r in rows["no traffic branch"])
     for name, rs in rows.items():
         rtf = statistics.median(r["rtf"] for r in rs)
-        sim_cpu = statistics.median(r["sim_cpu_ms_per_sim_s"] for r in rs)
-        svc = statistics.median(r.get("service_cpu_ms_per_sim_s", 0.0) for r in rs)
+        cpu = [statistics.median(r["sim_cpu_ms_per_sim_s"] for r in rs)]
+        if name != "engine alone":
+            cpu.append(statistics.median(r["service_cpu_ms_per_sim_s"] for r in rs))
         missed = sum(r.get("missed_ticks", 0) for r in rs)
-        print(f"| {name} | x{rtf:.2f} | {rtf / base:.2f} | {sim_cpu:.0f} | {svc:.0f} | {missed} |")
+        print(f"| {name} | x{rtf:.2f} | {rtf / base:.2f} | {cpu[0]:.0f} | {cpu[1] if len(cpu) > 1 else 0:.0f} | "
+              f"{sum(cpu):.0f} | x{cpu_bound(cpu):.1f} | {missed} |")
+    e = rows["engine alone"]
+    print("engine alone, CPU ms per simulated second by part (median): " + ", ".join(
+        f"{k} {statistics.median(r[f'{k}_ms_per_sim_s'] for r in e):.0f}" for k in ("camera", "lidar", "score")))
+    print("default: camera leaves only where the traffic map puts a light or sign ahead; every frame: "
+          "StopForLight and StopForSign with every_frame: true (issue 12's run)")
 
 
 # --- 2: LiDAR throughput ----------------------------------------------------------------------------
