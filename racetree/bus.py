@@ -40,6 +40,7 @@ def client_config(connect: list[str], namespace: str | None = None) -> zenoh.Con
 class ChannelStats:
     received: int = 0
     dropped: int = 0
+    superseded: int = 0  # replaced by a newer sample before any tick took it
     last_error: str = ""
 
 
@@ -52,6 +53,9 @@ class SensorInbox:
     here, in arrival order, until the tick they precede. Each counts as received at that tick's
     time. The simulator decides by where it puts a sample in the stream which tick first sees it,
     so a run stays a function of the seed. On the wall clock nothing waits.
+
+    Each sample's arrival (``time.monotonic()`` in the callback) is kept with it: :attr:`taken`
+    holds those of the samples the last :meth:`take` handed out, for racetree.latency.
     """
 
     def __init__(self, clock):
@@ -59,10 +63,13 @@ class SensorInbox:
         self._hold = bool(getattr(clock, "sim", False))
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[Any, float]] = {}
-        self._held: dict[str, deque[tuple[int, Any]]] = {}
+        self._arrival: dict[str, float] = {}  # channel -> arrival of the sample in _latest
+        self._held: dict[str, deque[tuple[int, Any, float]]] = {}
         self.stats: dict[str, ChannelStats] = {}
+        self.taken: dict[str, float] = {}
 
     def put(self, channel: str, value: Any) -> None:
+        arrival = time.monotonic()
         with self._lock:
             st = self.stats.get(channel)
             if st is None:
@@ -72,9 +79,12 @@ class SensorInbox:
                 held = self._held.get(channel)
                 if held is None:
                     held = self._held[channel] = deque()
-                held.append((self._clock.received, value))
+                held.append((self._clock.received, value, arrival))
             else:
+                if channel in self._latest:
+                    st.superseded += 1
                 self._latest[channel] = (value, self._clock.now())
+                self._arrival[channel] = arrival
 
     def drop(self, channel: str, reason: str) -> int:
         with self._lock:
@@ -91,13 +101,18 @@ class SensorInbox:
                 index, now = self._clock.index, self._clock.now()
                 for channel, held in self._held.items():
                     while held and held[0][0] < index:
-                        self._latest[channel] = (held.popleft()[1], now)
+                        if channel in self._latest:
+                            self.stats[channel].superseded += 1
+                        _, value, self._arrival[channel] = held.popleft()
+                        self._latest[channel] = (value, now)
             latest, self._latest = self._latest, {}
+            self.taken = {channel: self._arrival[channel] for channel in latest}
             return latest
 
     def summary(self) -> dict[str, dict[str, Any]]:
         with self._lock:
-            return {c: {"received": s.received, "dropped": s.dropped, **({"last_error": s.last_error} if s.last_error else {})}
+            return {c: {"received": s.received, "dropped": s.dropped, "superseded": s.superseded,
+                        **({"last_error": s.last_error} if s.last_error else {})}
                     for c, s in self.stats.items()}
 
 

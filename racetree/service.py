@@ -26,6 +26,7 @@ from racetree import goals as goal_msgs
 from racetree.arbiter import Arbiter, Decision
 from racetree.bus import Bus, Events, SensorInbox
 from racetree.clock import SimClock, WallClock
+from racetree.latency import LatencyRecorder
 from racetree.loader import TreeSpec
 from racetree.profile import Profile
 from racetree.runner import Runner
@@ -75,6 +76,7 @@ class Service:
         self.arbiter = Arbiter(self.clock, profile.limits.proposal_timeout_s, profile.limits.max_speed,
                                profile.limits.max_steering)
         self.inbox = SensorInbox(self.clock)
+        self.latency = LatencyRecorder()  # sensor arrival -> the drive command that first used it
         self._goal_queue: queue.SimpleQueue[goal_msgs.GoalCommand] = queue.SimpleQueue()
         self.goals: list[tuple[float, float]] = []
         self.goals_version = 0
@@ -178,6 +180,7 @@ class Service:
             self.arbiter.clear()
         decision = self.arbiter.decide()
         self._send(decision)
+        self.latency.used(self.inbox.taken, time.monotonic())
         self._note_change(decision)
         self.decision = decision
         summary = self._summary()
@@ -255,6 +258,7 @@ class Service:
             "ticks": self.runner.stats.summary(),
             "faults": self.faults,
             "sensors": self.inbox.summary(),
+            "latency": self.latency.summary(),
             "sensors_unused": [ch for ch in SENSOR_CHANNELS if ch not in self.sensors],
             "recent_events": self.events.recent[-10:],
         }
