@@ -16,18 +16,23 @@ from collections.abc import Callable
 
 import numpy as np
 
+from racetree.latency import LatencyRecorder
+
 
 class TickStats:
-    """Durations of recent ticks (wall seconds) and counts since start."""
+    """Durations of recent ticks (wall seconds), counts since start, and the percentiles of every
+    tick since start (a histogram: a long run's summary without keeping its ticks)."""
 
     def __init__(self, keep: int = 2000):
         self.durations: deque[float] = deque(maxlen=keep)
+        self._all = LatencyRecorder()
         self.count = 0
         self.overruns = 0
         self._started = time.monotonic()
 
     def record(self, seconds: float) -> None:
         self.durations.append(seconds)
+        self._all.record("tick", seconds)
         self.count += 1
 
     def summary(self) -> dict[str, float]:
@@ -37,6 +42,8 @@ class TickStats:
         if len(d):
             out.update(median_ms=round(float(np.median(d)), 3), p99_ms=round(float(np.percentile(d, 99)), 3),
                        max_ms=round(float(d.max()), 3))
+            whole = self._all.summary()["tick"]
+            out["since_start"] = {k: whole[k] for k in ("p50_ms", "p90_ms", "p99_ms", "max_ms")}
         return out
 
 

@@ -49,3 +49,14 @@ def test_on_the_sim_clock_a_held_sample_keeps_its_arrival_and_the_skipped_ones_c
     assert inbox.take()["odom"][0] == 2
     assert inbox.taken["odom"] <= arrived
     assert inbox.summary()["odom"]["superseded"] == 1
+
+
+def test_tick_stats_keep_every_ticks_percentiles_beyond_their_window():
+    from racetree.runner import TickStats
+
+    stats = TickStats(keep=10)
+    for k in range(100):
+        stats.record(0.050 if k < 50 else 0.001)  # the slow half is out of the window by now
+    s = stats.summary()
+    assert s["max_ms"] == 1.0
+    assert s["since_start"]["max_ms"] == 50.0 and s["since_start"]["p90_ms"] == pytest.approx(50.0, rel=0.025)
