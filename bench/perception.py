@@ -1,7 +1,8 @@
 """Traffic perception: speed and results of the light and stop-sign detectors.
 
 1. Per-frame CPU time (median, p90; one core, OpenCV single-threaded) on 672x376 frames, real
-   track frames and simulator frames interleaved, beside the original team's plain HSV threshold.
+   track frames and simulator frames interleaved, beside the original team's plain HSV threshold;
+   and both detectors on a frame, alone and sharing its colour work as the service's leaves do.
 2. What each detector reports on every real photo in ../shared/data.
 3. Rates on the simulator's camera: a light 1-8 m ahead in the right state, a sign 0.5-6 m ahead
    found with its ground distance within 10 % or 0.1 m, and false reports on as many frames with
@@ -29,9 +30,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from sim.camera import CameraParams  # noqa: E402
 from sim.scenes import HARSH, TRACK_FLOOR_BGR, SceneMaker  # noqa: E402
+from skills.colour import ColourTable, FrameColours  # noqa: E402
 from skills.homography import Homography  # noqa: E402
-from skills.stoplight import NONE, read_light  # noqa: E402
-from skills.stopsign import detect_stop_signs, sign_ground_point  # noqa: E402
+from skills.stoplight import NONE, light_bands, read_light  # noqa: E402
+from skills.stopsign import detect_stop_signs, sign_band, sign_ground_point  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 LIGHT_DISTRACTORS = [(), ("stop_sign",), ("pedestrian",), ("light_red_back",), ("stop_sign", "pedestrian")]
@@ -112,10 +114,18 @@ def timing(rounds: int, seed: int) -> dict[str, list[float]]:
         rng = np.random.default_rng(seed)
         kinds = ["light_red", "light_green", "stop_sign", None]
         frames += [maker.scene(rng, kinds[i % 4], rng.uniform(1.0, 6.0), ("pedestrian",)).image for i in range(68)]
+    table = ColourTable([*light_bands(), sign_band()])
+
+    def shared(img):  # what the service's two camera leaves do with a frame
+        colours = FrameColours(img, table)
+        return read_light(img, colours=colours), detect_stop_signs(img, colours=colours)
+
     peers = {
         "original HSV threshold (light)": original_hsv_threshold,
         "skills.stoplight.read_light": read_light,
         "skills.stopsign.detect_stop_signs (classical)": detect_stop_signs,
+        "read_light + detect_stop_signs, each alone": lambda img: (read_light(img), detect_stop_signs(img)),
+        "read_light + detect_stop_signs sharing the frame's colours (ColourTable)": shared,
     }
     for fn in peers.values():
         fn(frames[0])

@@ -84,6 +84,11 @@ class Soak:
             cwd=ROOT, stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL if args.service_log is None else open(args.service_log, "w"))  # noqa: SIM115
         self.node = None
+        self._events = None
+        if args.events:  # every event of the service, a JSON object a line (racetree sim --events does the same)
+            out = open(args.events, "w")  # noqa: SIM115 - open for the soak's life
+            self._events = (out, self.session.declare_subscriber(
+                "racetree/events", lambda sample: out.write(sample.payload.to_bytes().decode() + "\n")))
         self.samples: list[dict] = []
         self.missions: list[dict] = []
 
@@ -126,7 +131,9 @@ class Soak:
             s = sim.scorer
             self.missions.append({"seed": seed, "t0": round(t0, 2), "time_s": round(node.t - t0, 2),
                                   "legs": f"{s.legs_completed}/{s.legs_total}", "done": s.done,
-                                  "infractions": s.counts()})
+                                  "infractions": s.counts(),
+                                  "where": [{"kind": i.kind, "t": i.t, "x": round(i.x, 2), "y": round(i.y, 2)}
+                                            for i in s.infractions]})
             print(f"soak: mission {k + 1} (seed {seed}) {'done' if s.done else 'cut short'} in "
                   f"{node.t - t0:.1f} s, legs {s.legs_completed}/{s.legs_total}, infractions {s.counts()}; "
                   f"{node.t / 60:.1f}/{args.minutes:g} simulated min, {time.perf_counter() - wall0:.0f} s wall",
@@ -167,6 +174,9 @@ class Soak:
 
     def close(self) -> None:
         _stop(self.proc)
+        if self._events is not None:
+            self._events[1].undeclare()
+            self._events[0].close()
         if self.node is not None:
             self.node.close()
         self.session.close()
@@ -205,6 +215,7 @@ def main() -> int:
     ap.add_argument("--warmup", type=float, default=3.0, help="simulated minutes before memory growth counts")
     ap.add_argument("--mission-timeout", type=float, default=300.0, help="simulated s after which a mission is cut")
     ap.add_argument("--json", help="write the full report (with every memory sample) here")
+    ap.add_argument("--events", help="write the service's events (racetree/events, JSON lines) here")
     ap.add_argument("--service-log", help="write the service's stderr here (default: discarded)")
     args = ap.parse_args()
     import cv2
