@@ -124,7 +124,8 @@ class _Gate:
     x: float
     y: float
     yaw: float
-    prev_front: float = math.inf
+    prev_front: float = math.inf  # the front bumper's distance before the line at the last step; inf: no step
+    # yet (a scorer that starts with the car past a line, as a soak's next mission can, saw no crossing)
     stopped_ok: bool = False
 
     def along(self, px: float, py: float) -> float:
@@ -221,7 +222,7 @@ class Scorer:
         for gate, red in zip(self._lights, lights_red, strict=False):
             d = gate.along(fx, fy)
             towards = math.cos(s.yaw - gate.yaw) < 0
-            if gate.prev_front > 0 >= d and towards and abs(gate.lateral(fx, fy)) < GATE and red:
+            if 0 < gate.prev_front < math.inf and d <= 0 and towards and abs(gate.lateral(fx, fy)) < GATE and red:
                 self._add("red_light_violations", t, fx, fy)
             gate.prev_front = d
         for gate in self._signs:
@@ -234,7 +235,7 @@ class Scorer:
             if (towards and lateral_ok and abs(s.speed) <= STOP_SPEED
                     and STOP_WINDOW[0] <= d_base <= STOP_WINDOW[1]):
                 gate.stopped_ok = True
-            if gate.prev_front > 0 >= d and towards and lateral_ok:
+            if 0 < gate.prev_front < math.inf and d <= 0 and towards and lateral_ok:
                 if not gate.stopped_ok:
                     self._add("stop_sign_violations", t, fx, fy)
                 gate.stopped_ok = False

@@ -106,6 +106,19 @@ def test_stop_sign_requires_a_full_stop_half_to_one_metre_before(tmp_path, stop_
     assert sc.counts()["stop_sign_violations"] == expected
 
 
+def test_a_scorer_started_past_a_line_counts_no_crossing(tmp_path):
+    """A soak's next mission starts a fresh scorer where the last one ended, maybe past a line."""
+    extra = {"stop_signs": [{"x": 6.0, "y": 2.0, "yaw": math.pi}],
+             "traffic_lights": [{"x": 8.0, "y": 2.0, "yaw": math.pi, "red_s": 100.0, "green_s": 100.0}]}
+    world = load_world(box_world(tmp_path, size=(12.0, 6.0), start=(1.5, 3.0, 0.0), extra=extra))
+    sc = Scorer(world, [])
+    _drive(sc, _straight(8.0, 9.0, 2.7), reds=[True])  # the front is past both lines from the first step
+    assert sc.counts()["stop_sign_violations"] == 0 and sc.counts()["red_light_violations"] == 0
+    sc = Scorer(world, [])
+    _drive(sc, _straight(3.0, 9.0, 2.7), reds=[True])  # crossing them still counts
+    assert sc.counts()["stop_sign_violations"] == 1 and sc.counts()["red_light_violations"] == 1
+
+
 def test_pedestrian_collision(room):
     sc = Scorer(room, [])
     _drive(sc, _straight(1.0, 3.0, 3.0), peds=[(2.6, 3.3, 0.25)])
