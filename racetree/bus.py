@@ -64,6 +64,9 @@ class SensorInbox:
     ticks have not reached, at most :data:`HOLD_MAX`. A flood of scans costs a dictionary store
     each, not memory or a longer tick. On the wall clock a sample's age is measured on the
     monotonic clock, so a wall clock step between its arrival and its tick does not change it.
+
+    Each sample's arrival (``time.monotonic()`` in the callback) is kept with it: :attr:`taken`
+    holds those of the samples the last :meth:`take` handed out, for racetree.latency.
     """
 
     def __init__(self, clock):
@@ -71,10 +74,13 @@ class SensorInbox:
         self._hold = bool(getattr(clock, "sim", False))
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[Any, float]] = {}  # value, monotonic arrival (wall) / tick time (sim)
-        self._held: dict[str, deque[tuple[int, Any]]] = {}
+        self._arrival: dict[str, float] = {}  # channel -> arrival of the sample in _latest
+        self._held: dict[str, deque[tuple[int, Any, float]]] = {}
         self.stats: dict[str, ChannelStats] = {}
+        self.taken: dict[str, float] = {}
 
     def put(self, channel: str, value: Any) -> None:
+        arrival = time.monotonic()
         with self._lock:
             st = self.stats.get(channel)
             if st is None:
@@ -86,14 +92,15 @@ class SensorInbox:
                     held = self._held[channel] = deque(maxlen=HOLD_MAX)
                 tag = self._clock.received
                 if held and held[-1][0] == tag:  # the same tick would see only this one
-                    held[-1] = (tag, value)
+                    held[-1] = (tag, value, arrival)
                     st.superseded += 1
                 else:
-                    held.append((tag, value))
+                    held.append((tag, value, arrival))
             else:
                 if channel in self._latest:
                     st.superseded += 1
-                self._latest[channel] = (value, time.monotonic())
+                self._latest[channel] = (value, arrival)
+                self._arrival[channel] = arrival
 
     def drop(self, channel: str, reason: str) -> int:
         with self._lock:
@@ -111,18 +118,21 @@ class SensorInbox:
                 index = self._clock.index
                 for channel, held in self._held.items():
                     while held and held[0][0] < index:
-                        self._latest[channel] = (held.popleft()[1], now)
+                        if channel in self._latest:  # the ticks fell behind: only the newest is used
+                            self.stats[channel].superseded += 1
+                        _, value, self._arrival[channel] = held.popleft()
+                        self._latest[channel] = (value, now)
                 latest = self._latest
             else:
                 mono = time.monotonic()
                 latest = {ch: (value, now - (mono - arrived)) for ch, (value, arrived) in self._latest.items()}
             self._latest = {}
+            self.taken = {channel: self._arrival[channel] for channel in latest}
             return latest
 
     def summary(self) -> dict[str, dict[str, Any]]:
         with self._lock:
-            return {c: {"received": s.received, "dropped": s.dropped,
-                        **({"superseded": s.superseded} if s.superseded else {}),
+            return {c: {"received": s.received, "dropped": s.dropped, "superseded": s.superseded,
                         **({"last_error": s.last_error} if s.last_error else {})}
                     for c, s in self.stats.items()}
 
