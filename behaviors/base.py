@@ -205,8 +205,9 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         self.events = kwargs.get("events")
         self.profile = kwargs.get("profile")
         self._ticked = kwargs.get("ticked")
-        if self.profile is not None:
-            self.budget = self.profile.limits.leaf_budget_s or BUDGET_SHARE / self.profile.tick_hz
+        limits, tick_hz = getattr(self.profile, "limits", None), getattr(self.profile, "tick_hz", None)
+        if tick_hz:  # a test may hand a bare stand-in for the profile: then no budget is checked
+            self.budget = getattr(limits, "leaf_budget_s", None) or BUDGET_SHARE / tick_hz
 
     # --- isolation ---------------------------------------------------------------------------------
     def tick(self):

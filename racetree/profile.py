@@ -48,8 +48,9 @@ class ZenohSettings:
 #: Input watchdog deadlines, s (racetree.watchdog): 6-10 periods of each input's usual rate (LiDAR
 #: 40 Hz, odometry 50 Hz, camera 15-30 Hz, particle filter 20-40 Hz), so a late or lost sample or
 #: two is no stop; the LiDAR's short enough that the car stops within 0.3 s of its last scan (1.2 m
-#: at 4 m/s). ``clock`` is wall seconds without a sample of the simulator's clock (sim clock only).
-MAX_AGE_DEFAULTS: dict[str, float] = {"scan": 0.15, "image": 0.3, "odom": 0.2, "pose": 0.3, "clock": 0.5}
+#: at 4 m/s). ``clock`` is wall seconds without a sample of the simulator's clock (sim clock only;
+#: a simulator on a loaded host pauses for half a second now and then).
+MAX_AGE_DEFAULTS: dict[str, float] = {"scan": 0.15, "image": 0.3, "odom": 0.2, "pose": 0.3, "clock": 1.0}
 
 
 @dataclass

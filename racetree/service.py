@@ -220,6 +220,7 @@ class Service:
         """Move the jump out of every time the service keeps: ages and timeouts go on as before."""
         wd.shift_received(SENSOR_CHANNELS, step)
         self.arbiter.shift(step)
+        self.watchdog.shift(step)
         self.events.emit("clock_jump", step_s=round(step, 4), clock="sim" if self.clock.sim else "wall",
                          count=self.clock.jumps)
 

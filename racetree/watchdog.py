@@ -13,7 +13,9 @@ each tick with a stale input, withdrawn at the first tick without one. The tree 
 keeps its state, so the mission resumes where it was when the input comes back.
 
 Ages come from the blackboard's ``/sensors/<ch>_received`` (whoever wrote it: the service, or a
-leaf such as ``Localize`` that makes the pose itself), against the service clock. A clock jump is
+leaf such as ``Localize`` that makes the pose itself), against the service clock. An input not
+received yet has its deadline from the first tick: the tree's own start-up (a lane follower
+waiting for its first frame) is left alone, a camera that never comes stops the car. A clock jump is
 moved out of those stamps (:func:`shift_received`) before they are compared, and an age below zero
 (a stamp from the future, which no jump handling should leave behind) counts as stale.
 """
@@ -110,11 +112,19 @@ class InputWatchdog:
         self.stale: dict[str, Stale] = {}
         self.ages: dict[str, float | None] = {}  # at the last check, of the channels read then
         self.stops = 0  # stale episodes so far
+        self.start: float | None = None  # clock time of the first check
+
+    def shift(self, step: float) -> None:
+        """A clock jump (racetree.clock): the start moves with the receive stamps."""
+        if self.start is not None:
+            self.start += step
 
     def check(self, now: float, received: Mapping[str, float | None],
               readers: Mapping[str, list[str]]) -> tuple[list[Stale], list[tuple[Stale, float]]]:
         """Compare; returns the episodes that began this tick and those that ended (with how long
         they lasted). An input no ticked leaf reads any more ends its episode too."""
+        if self.start is None:
+            self.start = now
         began: list[Stale] = []
         ages: dict[str, float | None] = {}
         for ch, names in readers.items():
@@ -124,8 +134,8 @@ class InputWatchdog:
             t = received.get(ch)
             age = None if t is None else now - t
             ages[ch] = age
-            if age is not None and -FUTURE_TOLERANCE_S <= age <= limit:
-                continue
+            if -FUTURE_TOLERANCE_S <= (now - self.start if age is None else age) <= limit:
+                continue  # fresh; an input not received yet has its deadline from the first tick
             if ch not in self.stale:
                 self.stale[ch] = Stale(ch, age, limit, now, list(names))
                 self.stops += 1

@@ -17,7 +17,7 @@ from racetree.bus import HOLD_MAX, SensorInbox
 from racetree.clock import SimClock, WallClock
 from racetree.loader import load
 
-MAX = {"scan": 0.15, "image": 0.3, "odom": 0.2, "pose": 0.3, "clock": 0.5}
+MAX = {"scan": 0.15, "image": 0.3, "odom": 0.2, "pose": 0.3, "clock": 1.0}
 
 
 def test_fresh_inputs_pass_and_a_stale_one_starts_and_ends_an_episode():
@@ -39,11 +39,14 @@ def test_fresh_inputs_pass_and_a_stale_one_starts_and_ends_an_episode():
 
 def test_never_received_from_the_future_and_no_longer_read():
     dog = wd.InputWatchdog(MAX)
-    dog.check(5.0, {"image": None, "pose": 6.0}, {"image": ["Follow lane"], "pose": ["Follow path"]})
-    assert dog.reason == ("stale image: none received yet (max 0.30 s); "
-                          "stale pose: stamped 1.00 s in the future")
+    readers = {"image": ["Follow lane"], "pose": ["Follow path"]}
+    dog.check(5.0, {"image": None, "pose": 6.0}, readers)
+    assert dog.reason == "stale pose: stamped 1.00 s in the future"  # the image's deadline runs from this first tick
+    dog.check(5.31, {"image": None, "pose": 6.0}, readers)
+    assert dog.reason == ("stale pose: stamped 1.00 s in the future; "
+                          "stale image: none received yet (max 0.30 s)")
     # the branch that read them stopped being ticked: nobody depends on them, the car may move
-    began, ended = dog.check(5.1, {"image": None, "pose": 6.0}, {})
+    began, ended = dog.check(5.4, {"image": None, "pose": 6.0}, {})
     assert not began and {s.channel for s, _ in ended} == {"image", "pose"} and dog.reason is None
 
 

@@ -50,6 +50,7 @@ class Sim:
 def sim_service(tmp_path, router_endpoint):
     (tmp_path / "tree.yaml").write_text(TREE)
     profile = Profile(name="test", clock="sim", tick_hz=50.0)
+    profile.limits.max_age["clock"] = 0.5
     service = Service(load(tmp_path / "tree.yaml"), profile, name="svc", connect=[router_endpoint])
     thread = threading.Thread(target=service.run, daemon=True)
     session = zenoh_session("peer", connect=[router_endpoint])

@@ -60,13 +60,15 @@ conf.insert_json5("mode", '"client"')
 conf.insert_json5("scouting/multicast/enabled", "false")
 conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
 session = zenoh.open(conf)
-state = {"scan_hz": 40.0, "image_hz": 15.0, "obstacle": False, "flip": None}
+state = {"scan_hz": 40.0, "image_hz": 15.0, "obstacle": False, "flip": None, "seq": 0}
 lock = threading.Lock()
 def control(sample):
     with lock:
         new = json.loads(sample.payload.to_bytes())
-        if new.get("obstacle", state["obstacle"]) != state["obstacle"]:
-            state["flip"] = new["obstacle"]
+        if new.get("seq", 0) > state["seq"]:  # a new flip (the same one again is a resend: ignored)
+            state["flip"] = new["seq"]
+        elif "seq" in new:
+            return
         state.update(new)
 session.declare_subscriber("rig/sensors", control)
 flipped = session.declare_publisher("rig/flipped")
@@ -84,7 +86,7 @@ def loop(key, rate, payload):
                 state["flip"] = None
         pub.put(data)
         if flip is not None:
-            flipped.put(json.dumps({"obstacle": flip, "t": time.monotonic()}))
+            flipped.put(json.dumps({"seq": flip, "t": time.monotonic()}))
         due = max(due + 1.0 / hz, time.monotonic() - 0.1)
         time.sleep(max(0.0, due - time.monotonic()))
 threading.Thread(target=loop, args=("zed/zed_node/rgb/image_rect_color", "image_hz", lambda: image), daemon=True).start()
@@ -103,6 +105,7 @@ class Sensors:
 
     def __init__(self, session: zenoh.Session, endpoint: str):
         self.session = session
+        self._seq = 0
         self._flips: list[dict] = []
         self._sub = session.declare_subscriber("rig/flipped", lambda s: self._flips.append(json.loads(s.payload.to_bytes())))
         self.proc = subprocess.Popen([sys.executable, "-c", SENSORS_SCRIPT, endpoint], cwd=REPO, stdin=subprocess.PIPE,
@@ -113,16 +116,23 @@ class Sensors:
         self.session.put("rig/sensors", json.dumps(state))
 
     def flip(self, obstacle: bool, timeout: float = 5.0) -> float:
-        """Put (or take away) the wall; the publish time of the first scan that shows it."""
-        n = len(self._flips)
-        self.set(obstacle=obstacle)
+        """Put (or take away) the wall; the publish time of the first scan that shows it. The
+        order is numbered and sent again every 0.5 s until the process says it was done (a
+        loaded host once left one unanswered for 5 s)."""
+        self._seq += 1
+        order = {"obstacle": obstacle, "seq": self._seq}
         end = time.monotonic() + timeout
+        sent = 0.0
         while time.monotonic() < end:
-            for f in self._flips[n:]:
-                if f["obstacle"] == obstacle:
+            if time.monotonic() - sent > 0.5:
+                self.set(**order)
+                sent = time.monotonic()
+            for f in self._flips:
+                if f["seq"] == self._seq:
                     return f["t"]
             time.sleep(0.0005)
-        raise AssertionError(f"the sensor process did not flip to obstacle={obstacle}")
+        raise AssertionError(f"the sensor process did not flip to obstacle={obstacle} (order {self._seq}); "
+                             f"alive: {self.proc.poll() is None}")
 
     def close(self) -> None:
         self._sub.undeclare()
