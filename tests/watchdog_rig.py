@@ -21,6 +21,7 @@ import json
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,18 +66,30 @@ lock = threading.Lock()
 def control(sample):
     with lock:
         new = json.loads(sample.payload.to_bytes())
-        if new.get("seq", 0) > state["seq"]:  # a new flip (the same one again is a resend: ignored)
+        if new.get("seq", 0) > state["seq"]:  # a new flip
             state["flip"] = new["seq"]
-        elif "seq" in new:
+        elif "seq" in new:  # the same again: its answer was lost, say it again
+            if new["seq"] in done:
+                flipped.put(done[new["seq"]])
             return
         state.update(new)
+# the answers must not queue behind (or be dropped with) a flood of frames on the same link
+flipped = session.declare_publisher("rig/flipped", congestion_control=zenoh.CongestionControl.BLOCK,
+                                    priority=zenoh.Priority.REAL_TIME)
+done = {}
 session.declare_subscriber("rig/sensors", control)
-flipped = session.declare_publisher("rig/flipped")
 pixels = np.broadcast_to(np.arange(376, dtype=np.uint8)[:, None, None], (376, 672, 3)).copy()
 image = cdr.IMAGE.encode(Image(time.time(), pixels, "zed_left_camera_optical_frame"))
 ranges = {False: (1.0 + (np.arange(1081) % 50) / 10.0).astype(np.float32), True: np.full(1081, 0.1, np.float32)}
 scans = {k: cdr.SCAN.encode(Scan(0.0, -2.356, 0.004363, 0.06, 30.0, r)) for k, r in ranges.items()}
 def loop(key, rate, payload):
+    try:
+        run(key, rate, payload)
+    except BaseException:
+        import traceback
+        traceback.print_exc()
+        raise
+def run(key, rate, payload):
     pub = session.declare_publisher(key)
     due = time.monotonic()
     while True:
@@ -86,7 +99,8 @@ def loop(key, rate, payload):
                 state["flip"] = None
         pub.put(data)
         if flip is not None:
-            flipped.put(json.dumps({"seq": flip, "t": time.monotonic()}))
+            done[flip] = json.dumps({"seq": flip, "t": time.monotonic()})
+            flipped.put(done[flip])
         due = max(due + 1.0 / hz, time.monotonic() - 0.1)
         time.sleep(max(0.0, due - time.monotonic()))
 threading.Thread(target=loop, args=("zed/zed_node/rgb/image_rect_color", "image_hz", lambda: image), daemon=True).start()
@@ -108,8 +122,9 @@ class Sensors:
         self._seq = 0
         self._flips: list[dict] = []
         self._sub = session.declare_subscriber("rig/flipped", lambda s: self._flips.append(json.loads(s.payload.to_bytes())))
+        self.log = tempfile.TemporaryFile("w+")  # noqa: SIM115 - open for the process's life, closed in close()
         self.proc = subprocess.Popen([sys.executable, "-c", SENSORS_SCRIPT, endpoint], cwd=REPO, stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, text=True)
+                                     stdout=subprocess.PIPE, stderr=self.log, text=True)
         assert self.proc.stdout is not None and self.proc.stdout.readline().strip() == "ready"
 
     def set(self, **state) -> None:
@@ -118,7 +133,7 @@ class Sensors:
     def flip(self, obstacle: bool, timeout: float = 5.0) -> float:
         """Put (or take away) the wall; the publish time of the first scan that shows it. The
         order is numbered and sent again every 0.5 s until the process says it was done (a
-        loaded host once left one unanswered for 5 s)."""
+        flood once left one unanswered: the answer is sent at real-time priority now, blocking)."""
         self._seq += 1
         order = {"obstacle": obstacle, "seq": self._seq}
         end = time.monotonic() + timeout
@@ -131,13 +146,15 @@ class Sensors:
                 if f["seq"] == self._seq:
                     return f["t"]
             time.sleep(0.0005)
+        self.log.seek(0)
         raise AssertionError(f"the sensor process did not flip to obstacle={obstacle} (order {self._seq}); "
-                             f"alive: {self.proc.poll() is None}")
+                             f"alive: {self.proc.poll() is None}; its stderr:\n{self.log.read()[-3000:]}")
 
     def close(self) -> None:
         self._sub.undeclare()
         self.proc.kill()
         self.proc.communicate()
+        self.log.close()
 
 
 def profile_text(scan_max_age: float | None = None) -> str:
