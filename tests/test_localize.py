@@ -44,80 +44,193 @@ def scan_at(caster, x, y, yaw, lidar_x=0.27):
     return caster.cast_rigid(x, y, yaw, mount, REL).astype(np.float32)
 
 
-def test_localize_tracks_a_driven_pose_from_a_wrong_start_without_blocking_the_tick(room):
-    occ, path = room
-    py_trees.blackboard.Blackboard.clear()
-    clock = SimClock()
-    clock.set(0.0)
-    node = Localize(name="loc", map=str(path), start=[2.3, 3.3], start_yaw=0.05, particles=1000)
-    node.setup(clock=clock)
+class ManualClock:
+    """A clock the test sets; ``sim`` says which schedule the leaf follows."""
+
+    def __init__(self, sim: bool):
+        self.sim = sim
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+
+def board(*keys):
     w = py_trees.blackboard.Client(name="writer")
-    for key in ("/sensors/scan", "/sensors/odom", "/sensors/initialpose"):
+    for key in keys:
         w.register_key(key, access=Access.WRITE)
         w.set(key, None)
-    caster = RayCaster(occ, 10.0)
-    # the car really starts at (2.0, 3.0), heading +x, and drives at 0.5 m/s; odometry starts at 0
-    x, y, yaw = 2.0, 3.0, 0.0
-    slowest, errors = 0.0, []
+    return w
+
+
+KEYS = ("/sensors/scan", "/sensors/odom", "/sensors/initialpose", "/sensors/pose", "/sensors/pose_received")
+
+
+def drive(node, clock, w, caster, ticks, first=0, car_pose=None, sleep=0.0):
+    """Tick ``node`` at 50 Hz from tick ``first`` while the car drives +x at 0.5 m/s from (2, 3),
+    scans at 25 Hz; ``car_pose(k)`` says whether the car's own pose comes with tick k's scan.
+    Returns per tick the pose the leaf left on the board, the truth, and the tick's CPU time."""
+    out = []
+    for k in range(first, first + ticks):
+        t = 0.02 * k
+        clock.t = t
+        x, y, yaw = 2.0 + 0.5 * t, 3.0, 0.0
+        w.set("/sensors/odom", Odometry(t, x - 2.0, 0.0, 0.0, 0.5))
+        if k % 2 == 0:
+            w.set("/sensors/scan", Scan(t, ANGLE_MIN, ANGLE_INC, 0.06, 10.0, scan_at(caster, x, y, yaw)))
+            if car_pose is not None and car_pose(k):
+                w.set("/sensors/pose", Odometry(t, x, y, yaw, 0.5, 0.0, "map"))
+                w.set("/sensors/pose_received", t)
+        t0 = time.thread_time()  # CPU of this thread: what the tick itself computed, not waits for the GIL
+        node.tick_once()
+        cpu = time.thread_time() - t0
+        assert node.status == Status.FAILURE  # it never decides
+        out.append((node.read("pose"), (x, y, yaw), cpu))
+        time.sleep(sleep)
+    return out
+
+
+def ready(node):
+    for _ in range(500):  # the worker builds its filter first
+        if node.worker.mcl is not None:
+            return
+        time.sleep(0.01)
+    raise AssertionError(node.worker.error)
+
+
+def test_wall_clock_tracks_from_a_wrong_start_without_blocking_the_tick(room):
+    occ, path = room
+    py_trees.blackboard.Blackboard.clear()
+    clock = ManualClock(sim=False)
+    node = Localize(name="loc", map=str(path), start=[2.3, 3.3], start_yaw=0.05, particles=1000)
+    node.setup(clock=clock)
+    w = board(*KEYS)
     try:
-        for k in range(200):
-            t = 0.02 * k
-            clock.set(t)
-            x = 2.0 + 0.5 * t
-            w.set("/sensors/odom", Odometry(t, x - 2.0, 0.0, 0.0, 0.5))
-            if k % 2 == 0:
-                w.set("/sensors/scan", Scan(t, ANGLE_MIN, ANGLE_INC, 0.06, 10.0, scan_at(caster, x, y, yaw)))
-            t0 = time.thread_time()  # CPU of this thread: what the tick itself computed, not waits for the GIL
-            node.tick_once()
-            slowest = max(slowest, time.thread_time() - t0)
-            assert node.status == Status.FAILURE  # it never decides
-            pose = node.read("pose")
-            if pose is not None and k > 100:
-                errors.append(math.hypot(pose.x - x, pose.y - y))
-            time.sleep(0.004)  # the worker gets its time, as it would beside a real tick
-        assert node.worker.updates >= 5
-        assert errors and np.mean(errors) < 0.12, (np.mean(errors), node.feedback_message)
+        ready(node)
+        # the worker gets 4 ms between ticks, as it would beside a real tick
+        run = drive(node, clock, w, RayCaster(occ, 10.0), 200, sleep=0.004)
+        errors = [math.hypot(p.x - x, p.y - y) for p, (x, y, _), _ in run[100:]]
+        assert node.worker.updates >= 5 and node.mode == "mcl"
+        assert np.mean(errors) < 0.12, (np.mean(errors), node.feedback_message)
         assert node.read("pose_received") is not None and node.read("pose").frame_id == "map"
         # an update takes tens of ms; the tick that hands over scans and reads the pose does not wait for it
         per_update = node.worker.cpu_s / node.worker.updates
+        slowest = max(cpu for _, _, cpu in run[1:])
         assert slowest < 0.25 * per_update, (slowest, per_update)
-        # an initial pose restarts the filter there
-        w.set("/sensors/initialpose", Pose(5.0, 3.0, 5.0, 1.0))
+        # an initial pose restarts the filter there, with the spread its covariance gives
+        cov = np.zeros(36)
+        cov[0] = cov[7] = 0.04
+        cov[35] = 0.01
+        w.set("/sensors/initialpose", Pose(5.0, 3.0, 5.0, 1.0, "map", cov))
         node.tick_once()
-        assert node.worker.latest() is None  # the old estimate is dropped at once
+        assert node.read("pose").x == pytest.approx(3.0) and node.read("pose").y == pytest.approx(5.0)
         for _ in range(200):
-            centre = node.worker.mcl.particles[:, :2].mean(axis=0)
-            if np.hypot(*(centre - (3.0, 5.0))) < 0.1:
+            if node.worker.updates == 0 or node.worker._generation and not node.worker._queue:
                 break
             time.sleep(0.01)
-        assert np.hypot(*(centre - (3.0, 5.0))) < 0.1
+        spread = node.worker.mcl.particles[:, :2]
+        assert np.hypot(*(spread.mean(axis=0) - (3.0, 5.0))) < 0.1
+        assert 0.1 < spread[:, 0].std() < 0.3  # 0.2 m from the covariance, not start_std's 0.3
     finally:
         node.shutdown()
     assert node.worker is None
 
 
-def test_bad_odometry_is_skipped_and_a_malformed_scan_dropped_by_the_worker_not_fatal(room):
+def test_sim_clock_updates_on_a_fixed_schedule_and_repeats_bit_for_bit(room):
+    """On the simulated clock the estimate of a scan is applied sim_latency later whatever the
+    worker's speed: two runs, one with the tick racing ahead, give the same poses."""
+    occ, path = room
+    caster = RayCaster(occ, 10.0)
+    runs = []
+    for sleep in (0.0, 0.005):
+        py_trees.blackboard.Blackboard.clear()
+        clock = ManualClock(sim=True)
+        node = Localize(name="loc", map=str(path), start=[2.3, 3.3], start_yaw=0.05, particles=500,
+                        sim_period=0.1, sim_latency=0.06)
+        node.setup(clock=clock)
+        w = board(*KEYS)
+        try:
+            runs.append(drive(node, clock, w, caster, 150, sleep=sleep))
+            assert node.worker.updates == 30  # one every 0.1 s for 3 s, none skipped
+        finally:
+            node.shutdown()
+    a, b = ([(p.x, p.y, p.yaw) for p, _, _ in run] for run in runs)
+    assert a == b
+    err = [math.hypot(p.x - x, p.y - y) for p, (x, y, _), _ in runs[0][75:]]
+    assert np.mean(err) < 0.12
+    # until the first estimate is due (0.06 s) the pose is the start moved on by the odometry
+    first = [p for p, _, _ in runs[0][:3]]
+    for k, p in enumerate(first):
+        assert (p.x, p.y, p.yaw) == pytest.approx(compose((2.3, 3.3, 0.05), (0.01 * k, 0.0, 0.0)), abs=1e-12)
+    assert runs[0][3][0].x != pytest.approx(compose((2.3, 3.3, 0.05), (0.03, 0.0, 0.0))[0], abs=1e-6)
+
+
+def test_the_car_pose_passes_through_the_filter_takes_over_without_it_and_hands_back(room):
+    occ, path = room
+    py_trees.blackboard.Blackboard.clear()
+    clock = ManualClock(sim=True)
+    node = Localize(name="loc", map=str(path), particles=500, handover_s=0.2)
+    node.setup(clock=clock)
+    w = board(*KEYS)
+    caster = RayCaster(occ, 10.0)
+    try:
+        # nothing to start from: no pose written
+        drive(node, clock, w, caster, 1, car_pose=lambda k: False)
+        assert node.read("pose") is None and node.mode == "waiting" and "initial pose" in node.feedback_message
+        # the car's pose: on the board as it came, the filter idle
+        run = drive(node, clock, w, caster, 50, first=1, car_pose=lambda k: True)
+        assert node.mode == "car" and node.worker.updates == 0
+        assert all(p.stamp == round(0.02 * (k - k % 2), 9) for k, (p, _, _) in enumerate(run[1:], start=2))
+        # the car's filter stops at tick 51: 0.2 s later the service's filter takes over from its last pose
+        run = drive(node, clock, w, caster, 150, first=51, car_pose=lambda k: False)
+        took = next(k for k, (p, _, _) in enumerate(run, start=51) if p.stamp == round(0.02 * k, 9))
+        assert 0.2 <= 0.02 * took - 1.0 <= 0.24
+        err = [math.hypot(p.x - x, p.y - y) for p, (x, y, _), _ in run[took - 51:]]
+        assert max(err) < 0.1 and node.worker.updates > 5 and node.mode == "mcl"
+        # and it hands back as soon as the car's pose returns
+        run = drive(node, clock, w, caster, 2, first=201, car_pose=lambda k: True)
+        assert node.mode == "car" and run[-1][0].stamp == round(0.02 * 202, 9) and run[-1][0].frame_id == "map"
+    finally:
+        node.shutdown()
+
+
+class EventSink:
+    def __init__(self):
+        self.events = []
+
+    def emit(self, kind, **fields):
+        self.events.append({"type": kind, **fields})
+
+
+def test_bad_odometry_a_bad_initial_pose_and_a_malformed_scan_are_dropped_not_fatal(room):
     _, path = room
     py_trees.blackboard.Blackboard.clear()
     clock = SimClock()
     clock.set(0.0)
-    node = Localize(name="loc", map=str(path), start=[2.0, 3.0], particles=200)
-    node.setup(clock=clock)
+    sink = EventSink()
+    node = Localize(name="loc", map=str(path), particles=200)
+    node.setup(clock=clock, events=sink)
     try:
-        w = py_trees.blackboard.Client(name="writer")
-        for key in ("/sensors/scan", "/sensors/odom"):
-            w.register_key(key, access=Access.WRITE)
+        w = board(*KEYS)
         w.set("/sensors/odom", Odometry(0.0, math.nan, 0.0, 0.0))
         w.set("/sensors/scan", Scan(0.0, ANGLE_MIN, ANGLE_INC, 0.06, 10.0, np.ones(N_BEAMS, dtype=np.float32)))
+        w.set("/sensors/initialpose", Pose(0.0, 2.0, math.inf, 0.0, "map"))
         node.tick_once()
-        assert node.feedback_message == "odometry not finite: skipped" and node.scan_stamp is None
-        node.worker.submit(0.0, np.empty(0, dtype=np.float32), 0.0, 0.01, (0.0, 0.0, 0.0))
-        for _ in range(100):
-            if node.worker.error:
-                break
-            time.sleep(0.01)
-        assert "non-empty" in node.worker.error
+        assert node.feedback_message == "odometry not finite: skipped" and node.read("pose") is None
+        assert sink.events[-1]["type"] == "initial_pose_rejected" and "finite" in sink.events[-1]["reason"]
+        w.set("/sensors/initialpose", Pose(0.0, 2.0, 3.0, 0.0, "odom"))
+        node.tick_once()
+        assert sink.events[-1]["type"] == "initial_pose_rejected" and "'odom'" in sink.events[-1]["reason"]
+        assert node.mode == "waiting"
+        job = node.worker.submit(0.0, np.empty(0, dtype=np.float32), 0.0, 0.01, (0.0, 0.0, 0.0))
+        assert node.worker.result(job) is None and "non-empty" in node.worker.error
         assert node.worker._thread.is_alive()
+        # a good one starts the filter there
+        w.set("/sensors/odom", Odometry(0.0, 0.0, 0.0, 0.0))
+        w.set("/sensors/initialpose", Pose(0.0, 2.0, 3.0, 0.0, "map"))
+        node.tick_once()
+        assert node.mode == "mcl" and (node.read("pose").x, node.read("pose").y) == (2.0, 3.0)
+        assert [e["type"] for e in sink.events[-2:]] == ["initial_pose", "localizing"]
     finally:
         node.shutdown()
 
