@@ -160,7 +160,9 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
             raise TypeError(f"{cls.__name__} has no parameter(s) {sorted(unknown)}")
         out = {}
         for pname, spec in cls.PARAMS.items():
-            if pname in params:
+            if pname in params and params[pname] is None and spec.default is None:  # an optional one, unset
+                out[pname] = None
+            elif pname in params:
                 problem = spec.check(params[pname])
                 if problem:
                     raise TypeError(f"{cls.__name__}.{pname} {problem}")

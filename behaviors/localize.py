@@ -210,8 +210,10 @@ class Localize(RaceBehaviour):
         "lidar_x": Param(float, 0.27, "LiDAR position ahead of the car's origin, m"),
         "max_lag": Param(float, 1.0, "s after which the newest estimate is too old to use", minimum=0.05),
         "sim_period": Param(float, 0.2, "simulated clock: s between filter updates", minimum=0.01),
-        "sim_latency": Param(float, 0.1, "simulated clock: s from an update's scan to its estimate's use "
+        "sim_latency": Param(float, 0.2, "simulated clock: s from an update's scan to its estimate's use "
                                          "(at least the update's cost on the car)", minimum=0.0),
+        "probe_every": Param(int, 0, "updates between the filter's probes along the heading (0: never; "
+                                     "skills.localization.MCLConfig)", minimum=0),
         "seed": Param(int, 0, "the filter's random seed", minimum=0),
         "report_s": Param(float, 0.0, "emit a localization event with the pose every this many s while "
                                       "localizing (0: never)", minimum=0.0),
@@ -230,7 +232,8 @@ class Localize(RaceBehaviour):
             occ = load_map(self.p.map)
         except MapError as exc:
             raise MapError(f"{self.name}: {exc}") from exc
-        cfg = MCLConfig(n_particles=self.p.particles, n_beams=self.p.beams, laser_offset=(self.p.lidar_x, 0.0, 0.0))
+        cfg = MCLConfig(n_particles=self.p.particles, n_beams=self.p.beams, laser_offset=(self.p.lidar_x, 0.0, 0.0),
+                        probe_every=self.p.probe_every)
 
         def make() -> MCL:
             mcl = MCL(occ, cfg, rng=np.random.default_rng(self.p.seed))

@@ -26,6 +26,7 @@ CHANNELS: dict[str, tuple[str, str]] = {
     "drive": ("drive", "ackermann_msgs/msg/AckermannDriveStamped"),
     "safety": ("vesc/low_level/input/safety", "ackermann_msgs/msg/AckermannDriveStamped"),
     "clicked_goals": ("shell_points", "geometry_msgs/msg/PoseArray"),
+    "initialpose": ("initialpose", "geometry_msgs/msg/PoseWithCovarianceStamped"),  # RViz "2D Pose Estimate"
     "clock": ("clock", "rosgraph_msgs/msg/Clock"),
     "goals": ("racetree/goals", "json"),
     "status": ("racetree/status", "json"),

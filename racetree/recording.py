@@ -44,7 +44,7 @@ from racetree.profile import CHANNELS, Profile
 ROS_CHANNELS = tuple(c for c, (_, t) in CHANNELS.items() if "/msg/" in t)
 JSON_CHANNELS = ("goals", "status", "tree", "events")
 #: what a service reads: replayed with ``--keys inputs`` to run a recording through a tree again
-INPUTS = ("scan", "image", "odom", "pose", "clock", "clicked_goals", "goals")
+INPUTS = ("scan", "image", "odom", "pose", "clock", "clicked_goals", "initialpose", "goals")
 RECORDER_TOKEN = "racetree/recorder"  # + /<pid>: a liveliness token while recording
 
 JSON_SCHEMAS = {

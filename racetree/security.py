@@ -102,7 +102,7 @@ def access_control(keys: dict[str, str], operators: list[str], observers: list[s
         {"id": "deadman_deliver", "messages": DELIVER, "flows": ["egress"], "permission": "allow",
          "key_exprs": [k["drive"], f"{k['alive']}/**", k["safety"], k["events"]]},
         {"id": "operator_command", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
-         "key_exprs": [k["goals"], "racetree/mission/**", k["clicked_goals"]]},
+         "key_exprs": [k["goals"], "racetree/mission/**", k["clicked_goals"], k["initialpose"]]},
         {"id": "read_all", "messages": READ, "flows": ["ingress"], "permission": "allow", "key_exprs": ["**"]},
         {"id": "deliver_all", "messages": DELIVER, "flows": ["egress"], "permission": "allow", "key_exprs": ["**"]},
         {"id": "read_racetree", "messages": READ, "flows": ["ingress"], "permission": "allow",
@@ -161,7 +161,7 @@ def client_config(layout: Layout, identity: str, password: str, connect: list[st
     }
 
 
-ACL_CHANNELS = ("drive", "safety", "goals", "clicked_goals", "events", "alive")
+ACL_CHANNELS = ("drive", "safety", "goals", "clicked_goals", "initialpose", "events", "alive")
 
 
 def keys_mismatch(manifest: dict, keys: dict[str, str]) -> list[str]:

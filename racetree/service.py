@@ -34,7 +34,7 @@ from racetree.snapshot import TreeSnapshots
 
 log = logging.getLogger("racetree")
 
-SENSOR_CHANNELS = ("scan", "image", "odom", "pose")
+SENSOR_CHANNELS = ("scan", "image", "odom", "pose", "initialpose")  # initialpose: for Localize
 WAITING_HINT = {"clock": "the profile ticks on simulated time and no message came on the 'clock' key yet: start "
                          "the simulator (racetree sim), replay a recording (racetree replay), or run on wall "
                          "time with --profile local (or a car profile); goals wait until the first tick"}

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bridges.types import Image, Odometry, Scan
+from bridges.types import Image, Odometry, Pose, Scan
 from sim.camera import Billboard, Camera, CameraParams
 from sim.car import Car, CarParams, WheelOdometry
 from sim.lidar import Lidar, LidarParams
@@ -34,7 +34,8 @@ class SimConfig:
     pose_noise_xy: float = 0.02  # m, what a good MCL achieves on this map
     pose_noise_yaw: float = 0.01  # rad
     lidar_enabled: bool = True
-    pose_enabled: bool = True  # publish the localized pose (racetree sim --no-pose: not)
+    pose_enabled: bool = True  # publish the localized pose (racetree sim --no-pose: not, but an initialpose)
+    initial_pose_std: tuple[float, float] = (0.2, 0.1)  # m, rad: the initialpose's spread without the pose
     camera_enabled: bool = True
     goals: tuple[tuple[float, float], ...] = ()
     laps: int = 0
@@ -46,9 +47,9 @@ class Sample:
     """One sensor sample. A camera frame rendered on a worker (:meth:`Simulation.render_on`) holds a
     future until it is read: ``value`` waits for it."""
 
-    channel: str  # scan, image, odom, pose
+    channel: str  # scan, image, odom, pose, initialpose
     stamp: float  # when it was taken (its header stamp)
-    raw: Scan | Image | Odometry | Future
+    raw: Scan | Image | Odometry | Pose | Future
 
     @property
     def value(self) -> Scan | Image | Odometry:
@@ -106,10 +107,19 @@ class Simulation:
         self.car.command(self.t if at is None else at, speed, steering)
 
     def start(self) -> list[Sample]:
-        """The samples due at t = 0 (every sensor's first one)."""
+        """The samples due at t = 0 (every sensor's first one). Without the localized pose, first
+        an ``initialpose`` at the world's start, as a user gives the car's own filter with RViz's
+        "2D Pose Estimate" (covariance from ``initial_pose_std``; it draws no random number)."""
         self._started = True
         self._score()
-        return self._due()
+        first = []
+        if not self.cfg.pose_enabled:
+            xy, yaw = self.cfg.initial_pose_std
+            cov = np.zeros(36)
+            cov[0] = cov[7] = xy * xy
+            cov[35] = yaw * yaw
+            first.append(Sample("initialpose", 0.0, Pose(0.0, *self.world.start, "map", cov)))
+        return first + self._due()
 
     def advance(self, t_to: float, hold: bool = False) -> list[Sample]:
         """Step physics up to ``t_to``; returns the sensor samples that fell due on the way.

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from bridges.cdr import CLOCK, DRIVE, IMAGE, ODOMETRY, SCAN, DecodeError
+from bridges.cdr import CLOCK, DRIVE, IMAGE, ODOMETRY, POSE_COV, SCAN, DecodeError
 from bridges.keystyle import make_style
 from bridges.types import Drive
 from sim.engine import Sample, Simulation
@@ -50,6 +50,7 @@ TOPICS = {
     "image": ("zed/zed_node/rgb/image_rect_color", IMAGE),
     "odom": ("odom", ODOMETRY),
     "pose": ("pf/pose/odom", ODOMETRY),
+    "initialpose": ("initialpose", POSE_COV),  # with --no-pose, once at the start
     "clock": ("clock", CLOCK),
     "drive": ("drive", DRIVE),
     "safety": ("vesc/low_level/input/safety", DRIVE),

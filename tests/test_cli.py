@@ -67,7 +67,7 @@ def test_check_bad_profile(tmp_path):
     assert res.stderr.strip().splitlines() == [
         f"{bad}:3:9: 'mode' must be one of peer, client, router, got 'pear'",
         f"{bad}:5:3: unknown channel 'drve' (channels: scan, image, odom, pose, drive, safety, "
-        "clicked_goals, clock, goals, status, tree, events, alive)",
+        "clicked_goals, initialpose, clock, goals, status, tree, events, alive)",
         f"{bad}:6:18: 'tick_hz' must be positive, got -5.0",
     ]
 

@@ -125,7 +125,7 @@ def test_the_recording_opens_in_rosbags_and_its_scans_and_images_decode(recorded
 def test_bad_channels_and_files_are_refused_with_the_reason(tmp_path: Path):
     with pytest.raises(RecordingError, match="unknown channel 'lidar'; channels: scan"):
         select_channels(["lidar"])
-    assert select_channels(["inputs"]) == ["scan", "image", "odom", "pose", "clock", "clicked_goals", "goals"]
+    assert select_channels(["inputs"]) == ["scan", "image", "odom", "pose", "clock", "clicked_goals", "initialpose", "goals"]
     with pytest.raises(RecordingError, match="no such file"):
         replay(tmp_path / "missing.mcap", listen=[f"tcp/127.0.0.1:{free_port()}"])
     junk = tmp_path / "junk.mcap"

@@ -182,7 +182,7 @@ def test_only_the_sensors_the_tree_reads_are_subscribed(running_scan, client):
     time.sleep(0.2)  # each frame went out before a scan that has been counted
     st = status(client)
     assert "image" not in st["sensors"] and st["sensors"]["scan"]["received"] == 3
-    assert st["sensors_unused"] == ["image", "pose"]
+    assert st["sensors_unused"] == ["image", "pose", "initialpose"]
 
 
 def test_a_freshness_guard_subscribes_to_its_own_sensor_only(tmp_path):
@@ -194,7 +194,7 @@ def test_a_freshness_guard_subscribes_to_its_own_sensor_only(tmp_path):
     assert channels_read() == ("odom",)
 
 
-@pytest.mark.parametrize("tree,expected", [("city_driving", ("scan", "image", "odom", "pose")),
+@pytest.mark.parametrize("tree,expected", [("city_driving", ("scan", "image", "odom", "pose", "initialpose")),
                                            ("track_racing", ("scan", "image", "odom", "pose"))])
 def test_the_shipped_trees_read_these_sensors(tree, expected):
     py_trees.blackboard.Blackboard.clear()

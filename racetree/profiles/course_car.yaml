@@ -16,6 +16,7 @@ keys:
   drive: vesc/input/navigation                # ackermann_msgs/AckermannDriveStamped -> mux, navigation priority
   safety: vesc/low_level/input/safety         # ackermann_msgs/AckermannDriveStamped -> mux, safety priority
   clicked_goals: shell_points                 # geometry_msgs/PoseArray clicked in RViz
+  initialpose: initialpose                    # geometry_msgs/PoseWithCovarianceStamped: RViz "2D Pose Estimate"
 clock: wall
 rates:
   tick_hz: 40                       # the LiDAR rate: one decision per scan
