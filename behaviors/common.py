@@ -60,16 +60,29 @@ class Wait(RaceBehaviour):
     """RUNNING for ``duration`` seconds on the service clock, then SUCCESS.
 
     With ``hold`` it proposes a stop at mission priority while waiting (the course requires the car
-    to stand still at a goal).
+    to stand still at a goal). With ``resume``, a wait halted by a preemption (a red light, a
+    pedestrian, a safety stop) goes on with the time it had already waited when it runs again,
+    as long as ``/mission/reached`` (the arrival it waits at) is unchanged: interrupts resume,
+    never restart. The time under the preemption does not count.
     """
 
     PARAMS = {
         "duration": Param(float, doc="seconds", minimum=0.0),
         "hold": Param(bool, True, "propose a stop while waiting"),
+        "resume": Param(bool, False, "after a preemption, go on with the time already waited"),
     }
+    KEYS = {"occasion": Key("/mission/reached", doc="what the wait belongs to: a new value starts it afresh")}
+
+    def keys_used(self) -> dict[str, Key]:
+        return self.KEYS if self.p.resume else {}
 
     def initialise(self) -> None:
-        self.started = self.now()
+        occasion = self.read("occasion") if self.p.resume else None
+        paused = getattr(self, "paused", None)
+        waited = paused[1] if paused is not None and paused[0] == occasion else 0.0
+        self.paused = None
+        self.occasion = occasion
+        self.started = self.now() - waited
 
     def update(self) -> Status:
         elapsed = self.now() - self.started
@@ -80,6 +93,11 @@ class Wait(RaceBehaviour):
             self.propose(0.0, 0.0, Priority.MISSION, "waiting")
         self.feedback_message = f"{elapsed:.1f}/{self.p.duration:.1f} s"
         return Status.RUNNING
+
+    def terminate(self, new_status: Status) -> None:
+        super().terminate(new_status)
+        if self.p.resume and new_status == Status.INVALID and self.status == Status.RUNNING:  # halted mid-wait
+            self.paused = (self.occasion, self.now() - self.started)
 
 
 @register

@@ -1,15 +1,17 @@
-"""The service localizing itself (Localize, MCL on a worker) on a city run, against the simulator's pose.
+"""The service localizing itself (the default tree's Localize, `--no-pose`) against the simulator's pose.
 
     .venv/bin/python bench/localize_service.py [--world city] [--seeds 1 2 3] [--max-time 150]
 
-For each seed, two `racetree sim` runs side by side, alternating which goes first: ``sim pose`` (the
-city tree as shipped, reading the simulator's localized pose: truth + 2 cm noise) and ``Localize``
-(the same tree with a Localize leaf first, `--no-pose`: the service's own MCL, 2000 particles x
-100 beams, started at the world's start pose). The Localize leaf emits its pose every simulated
-second on racetree/events; this script listens there and compares each with the simulator's
-true path (`--trace`, every 0.1 s, interpolated). Prints per run: legs, infractions, realtime
-factor, service tick median / p99 / max and overruns (ticks longer than the 20 ms period), and for
-Localize the mean and max position error, MCL updates per simulated second and CPU ms per update.
+For each seed, two `racetree sim` runs of the default tree (trees/city_driving.yaml) side by side,
+alternating which goes first: ``sim pose`` (the simulator's localized pose, truth + 2 cm noise,
+which Localize passes through) and ``--no-pose`` (no pose: the simulator puts an initialpose at the
+world's start and Localize runs the service's MCL, 2000 particles x 100 beams, an update every
+0.2 simulated s applied 0.2 s after its scan). Localize emits its pose every simulated second on
+racetree/events; this script listens there and compares each with the simulator's true path
+(`--trace`, every 0.1 s, interpolated). Prints per run: legs, infractions, mission time, realtime
+factor, service tick median / p99 / max and overruns (ticks longer than the 20 ms period), and
+for `--no-pose` the mean and max position error, MCL updates per simulated second, CPU ms per
+update, and the ticks that waited for the worker (and how long, wall).
 """
 
 from __future__ import annotations
@@ -25,45 +27,19 @@ import time
 from pathlib import Path
 
 import numpy as np
-import yaml
 import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sim.node import client_config, free_port  # noqa: E402
-from sim.world import load_world, resolve_world  # noqa: E402
-
-LOCALIZE = """    - type: Localize
-      name: Localize
-      map: {map}
-      start: [{x}, {y}]
-      start_yaw: {yaw}
-      report_s: 1.0
-"""
 
 
-def localize_tree(world_spec: str, out: Path) -> Path:
-    """trees/city_driving.yaml with paths made absolute and a Localize leaf first under the root."""
-    world = load_world(resolve_world(world_spec))
-    text = (ROOT / "trees" / "city_driving.yaml").read_text().replace("../maps/", f"{ROOT}/maps/")
-    doc = yaml.safe_load(text)
-    assert doc["root"]["type"] == "Selector"
-    x, y, yaw = world.start
-    first = "  children:\n"
-    at = text.index(first, text.index("root:")) + len(first)
-    text = text[:at] + LOCALIZE.format(map=Path(world.map.source).resolve(), x=x, y=y, yaw=yaw) + text[at:]
-    out.write_text(text)
-    return out
-
-
-def run(world: str, tree: Path | None, seed: int, max_time: float, no_pose: bool, tmp: Path) -> dict:
+def run(world: str, seed: int, max_time: float, no_pose: bool, tmp: Path) -> dict:
     port = free_port()
     trace, report = tmp / f"trace-{seed}-{no_pose}.csv", tmp / f"report-{seed}-{no_pose}.json"
     cmd = [sys.executable, "-m", "racetree", "sim", "--world", world, "--seed", str(seed), "--max-time",
            str(max_time), "--port", str(port), "--quiet", "--trace", str(trace), "--report", str(report)]
-    if tree is not None:
-        cmd += ["--tree", str(tree)]
     if no_pose:
         cmd.append("--no-pose")
     events: list[dict] = []
@@ -102,7 +78,8 @@ def run(world: str, tree: Path | None, seed: int, max_time: float, no_pose: bool
         err_m = np.hypot(*(est - true).T)
         last = events[-1]
         out.update(loc_mean_m=float(err_m.mean()), loc_max_m=float(err_m.max()), loc_samples=len(err_m),
-                   updates_per_s=last["updates"] / max(last["t"], 1e-9), cpu_ms_per_update=last["cpu_ms_per_update"])
+                   updates_per_s=last["updates"] / max(last["t"], 1e-9), cpu_ms_per_update=last["cpu_ms_per_update"],
+                   waits=last["waits"], waited_ms=last["waited_ms"])
     return out
 
 
@@ -110,11 +87,12 @@ def line(name: str, seed: int, r: dict) -> str:
     rep = r["report"]
     inf = {k: v for k, v in rep["infractions"].items() if v}
     s = (f"{name:10s} seed {seed}: legs {rep['legs_completed']}/{rep['legs_total']} infractions {inf or 0} "
-         f"x{rep['realtime_factor']:.1f} tick median {r['median_ms']} p99 {r['p99_ms']} max {r['max_ms']} ms, "
+         f"mission {rep['sim_time_s']:.1f} s x{rep['realtime_factor']:.1f} tick median {r['median_ms']} p99 {r['p99_ms']} max {r['max_ms']} ms, "
          f"overruns {r['overruns']}/{r['ticks']}")
     if "loc_mean_m" in r:
         s += (f" | error mean {r['loc_mean_m']:.3f} m max {r['loc_max_m']:.3f} m ({r['loc_samples']} samples), "
-              f"{r['updates_per_s']:.1f} MCL updates per sim s, {r['cpu_ms_per_update']} CPU ms each")
+              f"{r['updates_per_s']:.1f} MCL updates per sim s, {r['cpu_ms_per_update']} CPU ms each, "
+              f"{r['waits']} ticks waited for the worker ({r['waited_ms'] / 1000:.1f} s)")
     return s
 
 
@@ -126,17 +104,16 @@ def main() -> None:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        tree = localize_tree(args.world, tmp / "tree.yaml")
         results = []
         for k, seed in enumerate(args.seeds):
             order = (False, True) if k % 2 == 0 else (True, False)
             for no_pose in order:
-                r = run(args.world, tree if no_pose else None, seed, args.max_time, no_pose, tmp)
+                r = run(args.world, seed, args.max_time, no_pose, tmp)
                 results.append((no_pose, seed, r))
-                print(line("Localize" if no_pose else "sim pose", seed, r), flush=True)
+                print(line("--no-pose" if no_pose else "sim pose", seed, r), flush=True)
         loc = [r for no_pose, _, r in results if no_pose and "loc_mean_m" in r]
         if loc:
-            print(f"Localize over {len(loc)} runs: mean error {np.mean([r['loc_mean_m'] for r in loc]):.3f} m, "
+            print(f"--no-pose over {len(loc)} runs: mean error {np.mean([r['loc_mean_m'] for r in loc]):.3f} m, "
                   f"overruns {sum(r['overruns'] or 0 for r in loc)}/{sum(r['ticks'] or 0 for r in loc)} ticks; "
                   f"sim pose: overruns {sum(r['overruns'] or 0 for p, _, r in results if not p)}/"
                   f"{sum(r['ticks'] or 0 for p, _, r in results if not p)}")

@@ -15,6 +15,7 @@ import py_trees
 import pytest
 from py_trees.common import Access, Status
 
+from behaviors.common import Wait
 from behaviors.navigation import (
     SIM_GOAL_TOLERANCE,
     FollowPath,
@@ -700,3 +701,42 @@ def test_an_unplannable_leg_fails_the_mission_with_its_reason_never_completes_it
     # new goals clear the failure and the mission goes on
     rig.goals([(6.0, 1.0 - LANE)], 2)
     rig.run_until(lambda d: d.reason == "following route", rig.t + 2.0)
+
+
+def test_a_preemption_in_the_goal_wait_resumes_it_with_the_time_already_waited(world, tmp_path):
+    """Issue 12: interrupts resume, never restart. A safety stop 1 s into a 2 s wait at the goal:
+    the wait ends about 1 s after the car is released, not 2 s."""
+    tree_file = tmp_path / "loop_city.yaml"
+    tree_file.write_text(CITY_LIKE.replace("{{type: Wait, duration: 1.0}}", "{{type: Wait, duration: 2.0, resume: true}}")
+                         .format(map=world[0], lane=world[1]))
+    plan_map = PlanPath("probe", map=str(world[0]), centerline=str(world[1]))
+    plan_map.setup()
+    rig = TreeRig(tree_file, plan_map.planner.map, (1.5, 1.0 - LANE, 0.0))
+    rig.goals([(9.0 + LANE, 4.0)], 1)
+    rig.run_until(lambda d: d.reason == "waiting", 40.0)
+    waiting_from = rig.t
+    while rig.t < waiting_from + 1.0:
+        assert rig.step().reason == "waiting"
+    for _ in range(25):
+        assert rig.step(obstacle=True).priority == Priority.SAFETY
+    released = rig.run_until(lambda d: d.priority != Priority.SAFETY, rig.t + 3.0) and rig.t
+    rig.run_until(lambda d: "goal_reached" in rig.event_types(), released + 3.0)
+    assert 0.85 <= rig.t - released <= 1.2, rig.t - released  # the 1 s left, not the whole 2 s again
+
+
+def test_a_resumed_wait_starts_afresh_for_another_arrival():
+    wait = Wait("wait", duration=2.0, resume=True)
+    rig = Rig(wait)
+    rig.bb.set("/mission/reached", (1, 0))
+    for k in range(50):  # 1 s of 2
+        rig.clock.set(0.02 * k)
+        assert rig.tick(wait) == Status.RUNNING
+    wait.stop(Status.INVALID)  # preempted
+    rig.clock.set(3.0)
+    rig.tick(wait)
+    assert wait.feedback_message == "1.0/2.0 s"  # the preemption's 2 s do not count, the 1 s waited does
+    wait.stop(Status.INVALID)
+    rig.bb.set("/mission/reached", (1, 1))  # the next goal
+    rig.clock.set(5.0)
+    rig.tick(wait)
+    assert wait.feedback_message == "0.0/2.0 s"

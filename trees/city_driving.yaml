@@ -116,6 +116,7 @@ root:
               name: Wait at goal
               duration: 5.0
               hold: true
+              resume: true                 # a stop for traffic or safety in the wait does not restart it
             - type: MarkGoalDone
               name: Goal done
     - type: Selector
