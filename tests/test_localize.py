@@ -257,3 +257,91 @@ def test_sim_cli_has_no_pose():
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     assert parser.parse_args(["--no-pose"]).no_pose and not parser.parse_args([]).no_pose
+
+
+def test_an_initialpose_over_zenoh_restarts_the_service_filter_there(room, tmp_path, router_endpoint, client):
+    """RViz's "2D Pose Estimate" as the ros2dds bridge puts it: geometry_msgs/PoseWithCovarianceStamped
+    CDR (written by rosbags, not by bridges.cdr) on the key ``initialpose``."""
+    import json
+
+    from bridges import cdr
+    from racetree.loader import load
+    from tests.test_cdr import T, _header, _pose, ros_bytes
+    from tests.test_service_zenoh import Collector, start_service, status, wait_for
+
+    _, path = room
+    tree = tmp_path / "tree.yaml"
+    tree.write_text(f"""
+root:
+  type: Selector
+  name: Root
+  memory: false
+  children:
+    - {{type: Localize, map: {path}, particles: 200}}
+    - {{type: Stop, priority: idle}}
+""")
+    py_trees.blackboard.Blackboard.clear()
+    events = Collector(client, "racetree/events", json.loads)
+    service, thread = start_service(load(tree), router_endpoint)
+    try:
+        assert "initialpose" in service.sensors
+        client.put("odom", cdr.ODOMETRY.encode(Odometry(0.0, 1.0, 0.5, 0.2)))
+        client.put("initialpose", b"\x00\x01\x00\x00garbage")  # dropped and counted, never a crash
+        cov = np.zeros(36)
+        cov[0] = cov[7] = 0.25  # RViz's defaults: 0.5 m, 0.26 rad
+        cov[35] = 0.06853892326654787
+        msg = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
+            header=_header("map"), pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose(3.0, 2.5, 1.0), covariance=cov))
+        client.put("initialpose", ros_bytes(msg, "geometry_msgs/msg/PoseWithCovarianceStamped"))
+        taken = wait_for(lambda: [e for e in events.items if e["type"] == "initial_pose"])[0]
+        assert (taken["x"], taken["y"], taken["yaw"]) == (3.0, 2.5, 1.0) and taken["std"] == [0.5, 0.5, 0.262]
+        pose = wait_for(lambda: py_trees.blackboard.Blackboard.get("/sensors/pose"))
+        assert (pose.x, pose.y, pose.yaw, pose.frame_id) == pytest.approx((3.0, 2.5, 1.0, "map"))
+        st = wait_for(lambda: (s := status(client))["sensors"].get("initialpose", {}).get("dropped") == 1 and s)
+        assert st["sensors"]["initialpose"]["received"] == 1
+        assert any(e["type"] == "sensor_dropped" and e["channel"] == "initialpose" for e in events.items)
+    finally:
+        service.stop()
+        thread.join(timeout=5)
+
+
+@pytest.mark.slow
+def test_two_no_pose_runs_of_one_seed_give_the_same_run(tmp_path):
+    """`racetree sim --no-pose`: the service localizes itself on a worker, yet the run is a function
+    of the seed (the filter's schedule is fixed in simulated time). Two runs side by side, so one
+    worker is slower than the other."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from sim.testing import box_world
+
+    root = Path(__file__).resolve().parents[1]
+    world = box_world(tmp_path / "room")  # 10 x 6 m, start (2, 3) facing +x
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        out.mkdir()
+        cmd = [sys.executable, "-m", "racetree", "sim", "--world", str(world), "--goals", "8.5,2.6825", "--no-pose",
+               "--seed", "3", "--max-time", "9", "--quiet", "--report", str(out / "report.json"),
+               "--trace", str(out / "trace.csv"), "--events", str(out / "events.jsonl")]
+        runs.append((out, subprocess.Popen(cmd, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)))
+    results = []
+    for out, proc in runs:
+        _, err = proc.communicate(timeout=180)
+        assert (out / "report.json").exists(), err[-3000:]
+        report = json.loads((out / "report.json").read_text())
+        for wall in ("wall_time_s", "realtime_factor"):
+            del report[wall]
+        # the poses and the filter's schedule; not its CPU time nor how long the tick waited for it (wall)
+        loc = [{k: v for k, v in e.items() if k not in ("wall", "waits", "waited_ms", "cpu_ms_per_update")}
+               for line in (out / "events.jsonl").read_text().splitlines()
+               if (e := json.loads(line))["type"] in ("localization", "localizing")]
+        results.append((report, (out / "trace.csv").read_text(), loc))
+    (report, trace, loc), (report2, trace2, loc2) = results
+    assert report["legs_completed"] >= 1 and loc[0]["type"] == "localizing" and loc[-1]["updates"] >= 35
+    assert report2 == report and trace2 == trace
+    # the service may tick a clock or two past the run's end before it is stopped
+    end = report["sim_time_s"]
+    assert [e for e in loc2 if e["t"] < end] == [e for e in loc if e["t"] < end]
