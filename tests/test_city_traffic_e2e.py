@@ -37,6 +37,29 @@ def _events(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+class StatusLog:
+    """The statuses the service publishes on racetree/status, from a client of the simulator's router."""
+
+    def __init__(self, port: int, proc: subprocess.Popen):
+        from tests.conftest import zenoh_session
+
+        deadline = time.monotonic() + 60
+        while True:  # the simulator opens its router before it starts the service
+            try:
+                self.session = zenoh_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+                break
+            except Exception:
+                assert time.monotonic() < deadline and proc.poll() is None, "the simulator did not come up"
+                time.sleep(0.1)
+        self.items: list[dict] = []
+        self.sub = self.session.declare_subscriber("racetree/status",
+                                                   lambda s: self.items.append(json.loads(s.payload.to_bytes())))
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
 @pytest.fixture(scope="module")
 def corridor_run(tmp_path_factory):
     """A 20 x 3 m corridor: a light at x = 8 (red for the first 8 s, then green), a stop sign at
@@ -48,16 +71,26 @@ def corridor_run(tmp_path_factory):
                                                  "green_s": 60.0, "phase_s": 0.0}],
                              "stop_signs": [{"x": SIGN_X, "y": 0.8, "yaw": math.pi}]})
     report, trace, events = d / "report.json", d / "trace.csv", d / "events.jsonl"
-    proc = _sim("--world", str(world), "--goals", f"19,{LANE_Y}", "--seed", "0", "--max-time", "20",
-                "--report", str(report), "--trace", str(trace), "--events", str(events))
-    assert report.exists(), proc.stderr[-3000:]
+    from tests.conftest import free_port
+
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "racetree", "sim", "--quiet", "--world", str(world), "--goals",
+                             f"19,{LANE_Y}", "--seed", "0", "--max-time", "20", "--report", str(report), "--trace",
+                             str(trace), "--events", str(events), "--port", str(port)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    statuses = StatusLog(port, proc)  # every status the service publishes, as any Zenoh client sees them
+    try:
+        _, err = proc.communicate(timeout=120)
+    finally:
+        statuses.close()
+    assert report.exists(), err[-3000:]
     tr = np.loadtxt(trace, delimiter=",", skiprows=1)
-    return json.loads(report.read_text()), tr, _events(events)
+    return json.loads(report.read_text()), tr, _events(events), statuses.items
 
 
 @pytest.mark.slow
 def test_a_red_light_stops_the_car_before_its_line_and_green_lets_it_go(corridor_run):
-    rep, tr, events = corridor_run
+    rep, tr, events, _ = corridor_run
     t, x = tr[:, 0], tr[:, 1]
     assert rep["infractions"]["red_light_violations"] == 0 and rep["infractions"]["collisions"] == 0
     red = t < 8.0
@@ -78,7 +111,7 @@ def test_a_red_light_stops_the_car_before_its_line_and_green_lets_it_go(corridor
 
 @pytest.mark.slow
 def test_a_stop_sign_gives_a_full_stop_in_the_window_held_3_s(corridor_run):
-    rep, tr, events = corridor_run
+    rep, tr, events, _ = corridor_run
     t, x = tr[:, 0], tr[:, 1]
     assert rep["infractions"]["stop_sign_violations"] == 0
     before = SIGN_X - x  # base_link to the sign's line, along the corridor
@@ -90,6 +123,24 @@ def test_a_stop_sign_gives_a_full_stop_in_the_window_held_3_s(corridor_run):
     stop = next(e for e in events if e["type"] == "stopped_for" and e["what"] == "stop sign")
     assert abs(stop["position"][0] - SIGN_X) < 0.5 and abs(stop["position"][1] - 0.8) < 0.5
     assert sum(1 for e in events if e["type"] == "stopped_for" and e["what"] == "stop sign") == 1  # then ignored
+
+
+@pytest.mark.slow
+def test_the_status_says_what_the_car_stopped_for_where_and_who_said_so(corridor_run):
+    *_, statuses = corridor_run
+    running = [s for s in statuses if s["state"] == "running" and s["clock"] == "sim"]
+    stops = [s["stopped_for"] for s in running if s["stopped_for"] is not None]
+    light = next(s for s in stops if s["what"] == "red light")
+    assert light["position"] == [LIGHT_X, 0.8] and light["source"] == "Stop for light" and light["t"] < 8.0
+    sign = next(s for s in stops if s["what"] == "stop sign")
+    assert sign["source"] == "Stop for sign" and abs(sign["position"][0] - SIGN_X) < 0.5 and 0.5 <= sign["distance"] <= 1.0
+    driving = [s for s in running if s["drive"]["speed"] > 0.5]
+    assert driving and all(s["stopped_for"] is None for s in driving)  # None while the car drives
+    # each stop's status came while that stop held the car: traffic priority, speed 0
+    for s in running:
+        if s["stopped_for"] is not None:
+            assert s["drive"]["speed"] == 0.0 and s["drive"]["priority"] >= 200 and s["drive"]["source"] == \
+                s["stopped_for"]["source"]
 
 
 # --- goals mid-run ---------------------------------------------------------------------------------
