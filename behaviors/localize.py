@@ -332,7 +332,7 @@ class Localize(RaceBehaviour):
                 self.emit("car_pose", reason="the car's own pose is back" if self.mode == "mcl" else "using the car's pose")
                 self.mode = "car"
         if self.mode == "car" and now - self.car_pose_at <= self.p.handover_s:
-            self.feedback_message = f"the car's pose ({(now - self.car_pose_at) * 1000:.0f} ms old)"
+            self.feedback_message = "the car's own pose"  # (its age would change the snapshot every tick)
             return True
         if self.mode == "car":
             self.anchor_new = True  # the car's last pose, moved on by the odometry

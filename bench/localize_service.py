@@ -70,13 +70,20 @@ def run(world: str, seed: int, max_time: float, no_pose: bool, tmp: Path) -> dic
            "p99_ms": float(m[3]) if m else None, "overruns": int(m[4]) if m else None}
     tick_max = re.findall(r"tick [\d.]+/([\d.]+) ms", err)
     out["max_ms"] = max((float(v) for v in tick_max), default=None)
+    path = np.loadtxt(trace, delimiter=",", skiprows=1)
+    steps = np.hypot(np.diff(path[:, 1]), np.diff(path[:, 2]))
+    out["driven_m"] = float(steps.sum())
+    # when the car last moved (a mission that fails stands still from there on)
+    out["moving_until_s"] = float(path[1:, 0][steps > 0.01].max()) if (steps > 0.01).any() else 0.0
     if no_pose and events:
-        path = np.loadtxt(trace, delimiter=",", skiprows=1)
         t = np.array([e["t"] for e in events])
         est = np.array([(e["x"], e["y"]) for e in events])
         true = np.column_stack([np.interp(t, path[:, 0], path[:, 1]), np.interp(t, path[:, 0], path[:, 2])])
         err_m = np.hypot(*(est - true).T)
         last = events[-1]
+        moving = t <= out["moving_until_s"]
+        if moving.any():
+            out.update(loc_moving_mean_m=float(err_m[moving].mean()))
         out.update(loc_mean_m=float(err_m.mean()), loc_max_m=float(err_m.max()), loc_samples=len(err_m),
                    updates_per_s=last["updates"] / max(last["t"], 1e-9), cpu_ms_per_update=last["cpu_ms_per_update"],
                    waits=last["waits"], waited_ms=last["waited_ms"])
@@ -87,10 +94,12 @@ def line(name: str, seed: int, r: dict) -> str:
     rep = r["report"]
     inf = {k: v for k, v in rep["infractions"].items() if v}
     s = (f"{name:10s} seed {seed}: legs {rep['legs_completed']}/{rep['legs_total']} infractions {inf or 0} "
-         f"mission {rep['sim_time_s']:.1f} s x{rep['realtime_factor']:.1f} tick median {r['median_ms']} p99 {r['p99_ms']} max {r['max_ms']} ms, "
+         f"mission {rep['sim_time_s']:.1f} s, driven {r['driven_m']:.0f} m (moving until {r['moving_until_s']:.0f} s) "
+         f"x{rep['realtime_factor']:.1f} tick median {r['median_ms']} p99 {r['p99_ms']} max {r['max_ms']} ms, "
          f"overruns {r['overruns']}/{r['ticks']}")
     if "loc_mean_m" in r:
-        s += (f" | error mean {r['loc_mean_m']:.3f} m max {r['loc_max_m']:.3f} m ({r['loc_samples']} samples), "
+        s += (f" | error mean {r['loc_mean_m']:.3f} m (until it stops {r.get('loc_moving_mean_m', float('nan')):.3f} m) "
+              f"max {r['loc_max_m']:.3f} m ({r['loc_samples']} samples), "
               f"{r['updates_per_s']:.1f} MCL updates per sim s, {r['cpu_ms_per_update']} CPU ms each, "
               f"{r['waits']} ticks waited for the worker ({r['waited_ms'] / 1000:.1f} s)")
     return s
