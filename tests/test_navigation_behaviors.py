@@ -472,11 +472,12 @@ def test_city_tree_checks_and_has_recovery_and_safety_first_and_idle_last():
     root = spec.root
     assert root.kind.name == "Selector" and root.params.get("memory") is False
     names = [c.name for c in root.children]
-    assert names[:2] == ["Recovery", "Safety"] and names[-1] == "Idle" and "Mission" in names
+    # Localize first (it never decides: the car's pose, or the service's own without one)
+    assert names[:3] == ["Localize", "Recovery", "Safety"] and names[-1] == "Idle" and "Mission" in names
     kinds = {n.kind.name: n for n in root.iterate()}
     for leaf in ("ObstacleAhead", "SelectGoal", "PlanPath", "FollowPath", "Wait", "MarkGoalDone"):
         assert leaf in kinds
-    assert kinds["Wait"].params["duration"] == 5.0
+    assert kinds["Wait"].params["duration"] == 5.0 and kinds["Wait"].params["resume"] is True
     assert Path(kinds["PlanPath"].params["map"]).name == "city.yaml"
     assert kinds["PlanPath"].params["lane_offset"] == pytest.approx(LANE)
 
