@@ -9,9 +9,7 @@ doc: >
   traffic priority: yield to a person in or entering the lane, stop before a red light's line and
   go on green, stop 0.5-1 m before a stop sign and hold 3 s; each slows the car smoothly while the
   mission steers. After any preemption the leg resumes where the car is. A leg that cannot be
-  planned fails the mission with its reason. The pose is the car's own while it publishes one;
-  without it (no particle filter, or it stopped) the service localizes with its own MCL, started
-  from initialpose (RViz "2D Pose Estimate") or the car's last pose.
+  planned fails the mission with its reason.
 args:                                   # bound at run time: racetree run --set map=FILE; racetree sim
   map: ../maps/city/city.yaml           # binds them to the world it simulates
   centerline: ../maps/city/lane.json
@@ -21,8 +19,11 @@ root:
   name: City driving
   memory: false
   children:
-    - type: Localize                    # the car's own pose (pf/pose/odom) while it has one; without
-      name: Localize                    # (racetree sim --no-pose) the service's MCL, from initialpose
+    # The pose: the car's own (pf/pose/odom) while it publishes one; without it (no particle filter,
+    # racetree sim --no-pose, or it stopped) the service's own MCL, started from initialpose (RViz
+    # "2D Pose Estimate") or the car's last pose. Never decides (always FAILURE). docs/trees.md
+    - type: Localize
+      name: Localize
       map: $map
       report_s: 1.0
     - type: Sequence
