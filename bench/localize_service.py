@@ -1,6 +1,6 @@
 """The service localizing itself (the default tree's Localize, `--no-pose`) against the simulator's pose.
 
-    .venv/bin/python bench/localize_service.py [--world city] [--seeds 1 2 3] [--max-time 150]
+    .venv/bin/python bench/localize_service.py [--world city] [--seeds 1 2 3] [--max-time 150] [--only no-pose]
 
 For each seed, two `racetree sim` runs of the default tree (trees/city_driving.yaml) side by side,
 alternating which goes first: ``sim pose`` (the simulator's localized pose, truth + 2 cm noise,
@@ -110,12 +110,15 @@ def main() -> None:
     ap.add_argument("--world", default="city")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--max-time", type=float, default=150.0)
+    ap.add_argument("--only", choices=("pose", "no-pose"), help="run one variant only")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         results = []
         for k, seed in enumerate(args.seeds):
             order = (False, True) if k % 2 == 0 else (True, False)
+            if args.only:
+                order = (args.only == "no-pose",)
             for no_pose in order:
                 r = run(args.world, seed, args.max_time, no_pose, tmp)
                 results.append((no_pose, seed, r))
