@@ -267,7 +267,7 @@ def test_an_initialpose_over_zenoh_restarts_the_service_filter_there(room, tmp_p
     from bridges import cdr
     from racetree.loader import load
     from tests.test_cdr import T, _header, _pose, ros_bytes
-    from tests.test_service_zenoh import Collector, start_service, status, wait_for
+    from tests.test_service_zenoh import Collector, start_service, wait_for
 
     _, path = room
     tree = tmp_path / "tree.yaml"
@@ -297,8 +297,8 @@ root:
         assert (taken["x"], taken["y"], taken["yaw"]) == (3.0, 2.5, 1.0) and taken["std"] == [0.5, 0.5, 0.262]
         pose = wait_for(lambda: py_trees.blackboard.Blackboard.get("/sensors/pose"))
         assert (pose.x, pose.y, pose.yaw, pose.frame_id) == pytest.approx((3.0, 2.5, 1.0, "map"))
-        st = wait_for(lambda: (s := status(client))["sensors"].get("initialpose", {}).get("dropped") == 1 and s)
-        assert st["sensors"]["initialpose"]["received"] == 1
+        counts = wait_for(lambda: (c := service.inbox.summary().get("initialpose", {})).get("dropped") == 1 and c)
+        assert counts["received"] == 1
         assert any(e["type"] == "sensor_dropped" and e["channel"] == "initialpose" for e in events.items)
     finally:
         service.stop()
