@@ -45,7 +45,7 @@ def run(world: str, seed: int, max_time: float, no_pose: bool, tmp: Path) -> dic
     events: list[dict] = []
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     session = None
-    for _ in range(100):  # waits for the simulator's router to listen
+    for _ in range(600):  # waits (up to 60 s: a loaded host) for the simulator's router to listen
         try:
             session = zenoh.open(client_config(port))
             break
