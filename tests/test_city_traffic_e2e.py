@@ -224,7 +224,7 @@ def test_goals_from_zenoh_cli_and_a_pose_array_replace_the_mission_and_a_bad_goa
         put = _zenoh(port, "put", "-k", "shell_points", "--encoder", "base64", "-v", base64.b64encode(cdr).decode())
         assert put.returncode == 0, put.stderr
         log.wait(lambda e: e["type"] == "goal_accepted" and e["goals"] == [c])
-        log.wait(lambda e: e["type"] == "goal_reached" and e["goal"] == c)
+        done = log.wait(lambda e: e["type"] == "goal_reached" and e["goal"] == c)
         assert not any(e["type"] == "fault" for e in log.events)
     finally:
         if log is not None:
@@ -233,7 +233,9 @@ def test_goals_from_zenoh_cli_and_a_pose_array_replace_the_mission_and_a_bad_goa
         _, err = sim.communicate(timeout=60)
     assert report.exists(), err[-3000:]
     tr = np.loadtxt(tmp_path / "trace.csv", delimiter=",", skiprows=1)
-    # the car was at both replacement goals and never headed up to the first one
+    # the car was at both replacement goals and never headed up to the first one; after the last
+    # goal it drives back to the start round the loop (north first), and on a loaded host the
+    # simulator runs a few simulated seconds of that before the SIGINT lands
     for gx, gy in ([24.0, -0.3175], [34.0, -0.3175]):
         assert np.hypot(tr[:, 1] - gx, tr[:, 2] - gy).min() < 0.5
-    assert tr[:, 2].max() < 2.0
+    assert tr[tr[:, 0] <= done["t"], 2].max() < 2.0
