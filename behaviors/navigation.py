@@ -32,15 +32,17 @@ import math
 
 import numpy as np
 from py_trees.common import Access, Status
+from scipy import ndimage
 
 from behaviors.base import Key, Param, RaceBehaviour
 from behaviors.proposals import Priority
 from behaviors.registry import register
-from skills.cornering import round_left_corners
-from skills.maps import MapError, load_centerline, load_map
+from skills.cornering import round_corners
+from skills.lane_clearance import give_way_to_walls
+from skills.maps import MapError, OccupancyMap, load_centerline, load_map
 from skills.planning import Planner, PlanningError
 from skills.pure_pursuit import PurePursuit
-from skills.three_part import three_part_path
+from skills.three_part import is_closed, three_part_path
 from skills.trajectory import (
     arc_lengths,
     clean_polyline,
@@ -276,9 +278,20 @@ class PlanPath(RaceBehaviour):
                                  "passes one lane point", minimum=0.0),
         "corner_radius": Param(float, 1.2, "m; left corners of the lane become arcs this wide (0: keep them "
                                "sharp). Above the car's 0.92 m turning radius", minimum=0.0, maximum=10.0),
+        "right_corner_radius": Param(float, 1.2, "m; right corners of the lane become fillets this wide (0: keep "
+                                     "them sharp: a car swings out of one across the centerline)", minimum=0.0,
+                                     maximum=10.0),
         "half_width": Param(float, 0.15, "half the car's width, m (kept right of the centerline)", minimum=0.0),
         "corner_margin": Param(float, 0.15, "m kept between the car and the centerline corner", minimum=0.0),
         "retry_s": Param(float, 1.0, "s between attempts when no route exists", minimum=0.0),
+        "run_out": Param(float, 1.5, "m a route that leaves the lane at the centerline's end drives on past it",
+                         minimum=0.0),
+        "turn_penalty": Param(float, 30.0, "m longer a route may be to reach a goal behind the car by driving "
+                              "round the centerline's end instead of turning across it", minimum=0.0),
+        "wall_clearance": Param(float, 0.32, "m the lane keeps from walls, moving towards the centerline "
+                                "where it cannot (0: a fixed offset)", minimum=0.0),
+        "min_lane_offset": Param(float, 0.2, "m right of the centerline the lane never moves nearer than",
+                                 minimum=0.0),
     }
     KEYS = {
         "pose": Key("/sensors/pose", doc="bridges.types.Odometry in the map frame"),
@@ -299,6 +312,7 @@ class PlanPath(RaceBehaviour):
         except MapError as exc:
             raise MapError(f"{self.name}: {exc}") from exc
         self.planner = Planner(occ, self.p.car_radius)
+        self.clearance = _clearance_at(occ)
         self.planned_for = None  # (version, leg, goal) of the route on the blackboard
         self.failed_for = None
         self.failed_at = -math.inf
@@ -326,18 +340,47 @@ class PlanPath(RaceBehaviour):
                 if exc.nearest_free is None:
                     raise
                 lead, start = start, (float(exc.nearest_free[0]), float(exc.nearest_free[1]))
-        parts = three_part_path(self.centerline, start, goal, self.planner.plan, offset=self.p.lane_offset,
-                                start_heading=yaw, min_lane_length=self.p.min_lane_length)
-        lane = parts.part_b
-        if self.p.corner_radius > 0 and len(lane) >= 3:
-            lane = round_left_corners(lane, self.p.lane_offset, self.p.corner_radius, self.p.half_width,
-                                      self.p.corner_margin)
-        route = np.vstack([p for p in (parts.part_a, lane[1:], parts.part_c[1:]) if len(p)])
+        route = self._assemble(self._parts(start, yaw, goal))
+        if _starts_behind(route, yaw) and not is_closed(self.centerline):
+            # The route turns back across the lane (a goal behind the car): a turn there crosses
+            # the centerline. Driving on along the lane past its end, where there is no centerline
+            # to cross, and planning from there is the clean way when it is not much longer.
+            ahead = _lane_direction(self.centerline, start) @ (math.cos(yaw), math.sin(yaw)) >= 0
+            try:
+                around = self._assemble(self._parts(start, yaw, goal, exit_arc=math.inf if ahead else 0.0,
+                                                     run_out=self.p.run_out))
+            except (PlanningError, ValueError):
+                around = None
+            if (around is not None and not _starts_behind(around, yaw)
+                    and arc_lengths(around)[-1] <= arc_lengths(route)[-1] + self.p.turn_penalty):
+                route = around
         if lead is not None:
             route = np.vstack([lead, route])
         if is_degenerate(route):  # already on the goal
             return np.array([start, goal], dtype=float)
         return clean_polyline(route)
+
+    def _parts(self, start, yaw: float, goal, **kwargs):
+        return three_part_path(self.centerline, start, goal, self.planner.plan, offset=self.p.lane_offset,
+                               start_heading=yaw, min_lane_length=self.p.min_lane_length, **kwargs)
+
+    def _assemble(self, parts) -> np.ndarray:
+        """The route of three parts: the lane with its corners rounded and given way to walls."""
+        lane = parts.part_b
+        if self.p.corner_radius > 0 and len(lane) >= 3:
+            lane = round_corners(lane, self.p.lane_offset, self.p.corner_radius, self.p.half_width,
+                                 self.p.corner_margin, right_radius=self.p.right_corner_radius)
+        part_a, part_c = parts.part_a, parts.part_c
+        if self.p.wall_clearance > 0 and not is_degenerate(lane):
+            lane = give_way_to_walls(lane, self.centerline, self.clearance, self.p.wall_clearance,
+                                     min(self.p.min_lane_offset, self.p.lane_offset))
+            # the grid plans end where the lane moved to (they are plans to and from its ends)
+            part_a, part_c = _ends_at(part_a, lane[0], -1), _ends_at(part_c, lane[-1], 0)
+        # A piece may be a single point or a joint of two equal ones (the car on the lane, a goal
+        # on it): stack only the steps that go somewhere, and never fail a leg for an empty piece.
+        route = np.vstack([p for p in (part_a, lane, part_c) if len(p)])
+        keep = np.concatenate([[True], np.hypot(*np.diff(route, axis=0).T) > 1e-9])
+        return route[keep] if keep.sum() >= 2 else route[[0, -1]]
 
     def update(self) -> Status:
         goal = self.read("goal")
@@ -380,6 +423,40 @@ class PlanPath(RaceBehaviour):
         self.emit("path_planned", goal=list(goal), length_m=round(self.length, 2), vertices=len(route),
                   replan=replan)
         return Status.SUCCESS
+
+
+def _starts_behind(route: np.ndarray, yaw: float, probe: float = 1.0) -> bool:
+    """Whether the first ``probe`` m of the route head more than 90 degrees away from ``yaw``."""
+    cum = arc_lengths(route)
+    way = slice_by_arc(route, 0.0, min(probe, float(cum[-1])), cum)[-1] - route[0]
+    return bool(way @ (math.cos(yaw), math.sin(yaw)) < 0)
+
+
+def _lane_direction(line: np.ndarray, p) -> np.ndarray:
+    """Unit direction, in point order, of the centerline segment nearest to ``p``."""
+    near = nearest_point(line, p)
+    seg = line[near.segment + 1] - line[near.segment]
+    return seg / np.hypot(*seg)
+
+
+def _clearance_at(occ: OccupancyMap):
+    """metres to the nearest wall at map points, bilinear between cell centres."""
+    grid = occ.clearance()
+
+    def at(points: np.ndarray) -> np.ndarray:
+        pts = np.asarray(points, dtype=float).reshape(-1, 2)
+        lx, ly = occ.world_to_local(pts[:, 0], pts[:, 1])
+        return ndimage.map_coordinates(grid, [ly / occ.resolution - 0.5, lx / occ.resolution - 0.5], order=1,
+                                       mode="constant", cval=0.0)
+    return at
+
+
+def _ends_at(piece: np.ndarray, point: np.ndarray, index: int) -> np.ndarray:
+    """``piece`` with its first (``index`` 0) or last (-1) point replaced by ``point``."""
+    out = np.array(piece, dtype=float, copy=True)
+    if len(out):
+        out[index] = point
+    return out
 
 
 @register

@@ -101,7 +101,8 @@ def _lane_point(line: np.ndarray, s: float, backwards: bool, offset: float) -> n
 
 def three_part_path(centerline: np.ndarray, start, goal, plan: PlanFn, offset: float = 0.0,
                     start_heading: float | None = None, min_lane_length: float = 0.0,
-                    closed: bool | None = None) -> ThreePartPath:
+                    closed: bool | None = None, exit_arc: float | None = None,
+                    run_out: float = 0.0) -> ThreePartPath:
     """Route from ``start`` to ``goal`` (map frame points) via the lane.
 
     ``plan(a, b)`` returns an (N, 2) path from a to b, e.g. ``Planner.plan``. ``offset`` is how
@@ -112,6 +113,11 @@ def three_part_path(centerline: np.ndarray, start, goal, plan: PlanFn, offset: f
     within ``LOOP_TOLERANCE`` of its first. A loop is driven in its point order only: a goal
     behind the car on it is reached by going round, but one that projects where the car does is
     not a lap (part B is then a single lane point).
+
+    ``exit_arc`` (open centerlines only) leaves the lane there instead of at the goal's projection,
+    e.g. at an end of the centerline the car faces, to reach a goal behind it without turning
+    across the centerline. A lane that leaves at an end of the centerline runs on straight for
+    ``run_out`` m, so the plan off it starts clear of the line's end.
     """
     line = clean_polyline(centerline)
     start = np.asarray(start, dtype=float)
@@ -124,6 +130,8 @@ def three_part_path(centerline: np.ndarray, start, goal, plan: PlanFn, offset: f
     total = float(arc_lengths(line)[-1])
     s_entry = nearest_point(line, start).arc_length
     s_exit = nearest_point(line, goal).arc_length
+    if exit_arc is not None and not loop:
+        s_exit = min(max(float(exit_arc), 0.0), total)
     if loop:
         # unroll the loop once, so that the lane from the entry on is one stretch of arc length
         s_entry %= total
@@ -143,6 +151,9 @@ def three_part_path(centerline: np.ndarray, start, goal, plan: PlanFn, offset: f
         lane = slice_by_arc(line, s_entry, s_exit)
         if offset:
             lane = offset_polyline(lane, offset)
+        if run_out > 0 and not loop and s_exit in (0.0, total):
+            way = lane[-1] - lane[-2]
+            lane = np.vstack([lane, lane[-1] + run_out * way / np.hypot(*way)])
     part_a = np.asarray(plan(tuple(start), tuple(lane[0])), dtype=float)
     part_c = np.asarray(plan(tuple(lane[-1]), tuple(goal)), dtype=float)
     length = float(abs(s_exit - s_entry))

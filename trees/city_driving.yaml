@@ -41,7 +41,7 @@ root:
         - type: ObstacleAhead
           name: Obstacle ahead
           distance: 0.75
-          half_width: 0.3
+          half_width: 0.2
           margin: 0.4
           lidar_x: 0.27
           arc: path
