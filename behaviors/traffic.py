@@ -33,6 +33,7 @@ from skills.homography import Homography
 from skills.maps import MapError, load_map
 from skills.pedestrians import scan_points
 from skills.stoplight import (
+    AMBER,
     GREEN,
     NONE,
     RED,
@@ -193,23 +194,24 @@ class _TrafficStop(RaceBehaviour):
 
 @register
 class StopForLight(_TrafficStop):
-    """Stop before a red light's line, smoothly, and go on green.
+    """Stop before a red or amber light's line, smoothly, and go on green.
 
     The map gate (skills.stoplight.light_ahead) picks the mapped light in front of the car, within
     ``reach`` and the camera's field of view and facing the car; only then is each new frame read
     (skills.stoplight.read_light) and its verdict fed to the hysteresis (``frames`` frames in a row
-    change the state). Held red: slow with a speed limit sqrt(2 ``decel`` room) to a stop with the
-    front bumper ``stop_gap`` before the light's line, then stand (RUNNING) until the light is
-    seen green (or the lamp has been out of sight ``max_red_s``); a light that turned red too late
-    to stop before its line (``latency`` plus braking at ``max_decel``) is driven through.
-    A light that is not red is passed at no more than ``pass_speed`` over the last ``pass_zone``
-    metres: there is no amber, and the slower the car, the later a red it can still stop for.
+    change the state). Held red or amber, when the car can still stop before the line (``latency``
+    plus braking at ``max_decel``): slow with a speed limit sqrt(2 ``decel`` room) to a stop with
+    the front bumper ``stop_gap`` before the light's line, then stand (RUNNING) until the light is
+    seen green (or the lamp has been out of sight ``max_red_s``). An amber it cannot stop for is
+    driven on through (``amber_passed``), as amber means; so is a red (``light_too_late``: seen
+    late, or a light without amber), but a red after an amber passed is judged again. A green
+    light is passed at no more than ``pass_speed`` over the last ``pass_zone`` metres.
 
     Reads ``/sensors/image`` and ``/sensors/image_received``, ``/sensors/pose`` and
     ``/sensors/pose_received``, ``/sensors/odom``; writes ``/traffic/light``: ``{"x", "y",
     "state", "distance"}`` of the light ahead, or None. Emits ``stopped_for`` (what: red light,
-    position) once per stop, ``light_green`` when it lets the car go, ``light_too_late`` and
-    ``light_lost`` for the two exceptions.
+    position) once per stop (what: red light or amber light), ``light_green`` when it lets the car
+    go, ``amber_passed``, ``light_too_late`` and ``light_lost`` for the exceptions.
     """
 
     PARAMS = {
@@ -219,8 +221,8 @@ class StopForLight(_TrafficStop):
         "front": Param(float, FRONT_OVERHANG, "m from the car's origin to its front bumper", minimum=0.0),
         "max_decel": Param(float, 5.5, "m/s^2; a red light that needs harder braking is driven through",
                            minimum=0.5),
-        "pass_speed": Param(float, 2.0, "m/s the car passes a light at that is not red (it may turn red as "
-                            "the car arrives: a slower car can still stop later)", minimum=0.1),
+        "pass_speed": Param(float, 2.0, "m/s the car passes a green light at (it may turn amber as the car "
+                            "arrives: a slower car can still stop later)", minimum=0.1),
         "pass_zone": Param(float, 2.5, "m before the light's line where pass_speed holds", minimum=0.0),
         "latency": Param(float, 0.15, "s from a lamp turning red to the wheels braking (frames, delivery, "
                          "actuation)", minimum=0.0),
@@ -233,8 +235,8 @@ class StopForLight(_TrafficStop):
         super().setup(**kwargs)
         self.state = LightState(self.p.frames)
         self.light = None  # the mapped light the state belongs to
-        self.holding = False  # stopped (or stopping) for this light's red
-        self.through = None  # a light that turned red too late: driven through
+        self.holding = False  # "red light" / "amber light" while stopped (or stopping) for it, else False
+        self.through = None  # (light, state) it was too late to stop for: driven through
         self.unseen_since = None  # clock time since the held light's lamp has not been seen
         self.write("light", None)
 
@@ -260,8 +262,9 @@ class StopForLight(_TrafficStop):
         to_line = d - self.p.front
         self.write("light", {"x": light.x, "y": light.y, "state": self.state.state, "distance": round(d, 3)})
         where = f"light at {_fmt(light)}"
+        state = self.state.state
         if self.holding:
-            if self.state.state == GREEN:
+            if state == GREEN:
                 self.holding = False
                 self.emit("light_green", position=[round(light.x, 2), round(light.y, 2)])
             elif to_line < 0.0:
@@ -270,16 +273,19 @@ class StopForLight(_TrafficStop):
                 self.holding = False  # stopped where the camera cannot see the lamp: do not wait forever
                 self.emit("light_lost", position=[round(light.x, 2), round(light.y, 2)], waited_s=self.p.max_red_s)
             else:
-                return self.approach(to_line - self.p.stop_gap, speed, "red light", light, distance=round(d, 2))
-        elif self.state.state == RED and self.through is not light and to_line > 0.0:
+                return self.approach(to_line - self.p.stop_gap, speed, self.holding, light, distance=round(d, 2))
+        elif state in (RED, AMBER) and self.through != (light, state) and to_line > 0.0:
             stopping = abs(speed) * self.p.latency + speed * speed / (2.0 * self.p.max_decel)
             if stopping > to_line - 0.05:
-                self.through = light  # turned red too late to stop before the line: go on through
-                self.emit("light_too_late", position=[round(light.x, 2), round(light.y, 2)],
-                          distance=round(to_line, 2), speed=round(speed, 2))
+                # Too late to stop before the line: on amber that is what amber is for, go on; on
+                # red (a light seen late, or that skipped its amber) drive through, and say so.
+                self.through = (light, state)
+                self.emit("light_too_late" if state == RED else "amber_passed",
+                          position=[round(light.x, 2), round(light.y, 2)], distance=round(to_line, 2),
+                          speed=round(speed, 2))
             else:
-                self.holding = True
-                return self.approach(to_line - self.p.stop_gap, speed, "red light", light, distance=round(d, 2))
+                self.holding = f"{state} light"
+                return self.approach(to_line - self.p.stop_gap, speed, self.holding, light, distance=round(d, 2))
         status = self.release(f"{where} {self.state.state}, {to_line:.1f} m to its line")
         if 0.0 < to_line < self.p.pass_zone:
             self.arbiter.limit(self.limit_source, self.p.pass_speed, Priority.TRAFFIC, f"passing {where}")

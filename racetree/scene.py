@@ -4,7 +4,8 @@ The service answers ``racetree/scene`` with what its tree's leaves load (a ``map
 ``centerline`` parameter, as PlanPath has), so a viewer on a laptop needs no copy of the car's files.
 ``racetree view --world FILE`` adds a world file's traffic lights, stop signs and goals (the
 documented world format, docs/sim.md); a light's colour at a clock time follows from its
-``red_s``/``green_s``/``phase_s`` cycle, so the viewer colours it from the snapshot's time.
+``red_s``/``green_s``/``amber_s``/``phase_s`` cycle (red, green, amber), so the viewer colours it
+from the snapshot's time.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from skills.maps import FREE, OCCUPIED, MapError, load_centerline, load_map
 #: the service's scene queryable (namespaced like every racetree key; not a profile channel: static,
 #: asked for once, never remapped)
 SCENE_KEY = "racetree/scene"
+
+WORLD_AMBER_S = 3.0  # a world light's amber when its file gives none (docs/sim.md; sim.world.AMBER_S)
 
 
 def map_picture(map_yaml: str | Path) -> dict[str, Any]:
@@ -72,7 +75,8 @@ def scene_from_world(world_yaml: str | Path) -> dict[str, Any]:
     if not isinstance(data, dict) or "map" not in data:
         raise MapError(f"{path}: a world file is a mapping with at least 'map'")
     scene = scene_from_files(path.parent / data["map"], path.parent / data["lane"] if data.get("lane") else None)
-    scene["lights"] = [{k: float(light[k]) for k in ("x", "y", "yaw", "red_s", "green_s", "phase_s") if k in light}
+    scene["lights"] = [{"amber_s": WORLD_AMBER_S} | {k: float(light[k]) for k in
+                                                      ("x", "y", "yaw", "red_s", "green_s", "amber_s", "phase_s") if k in light}
                        for light in data.get("traffic_lights") or []]
     scene["signs"] = [{"x": float(s["x"]), "y": float(s["y"]), "yaw": float(s.get("yaw", 0.0))}
                       for s in data.get("stop_signs") or []]

@@ -58,7 +58,7 @@ class CameraParams:
 
 @dataclass(frozen=True)
 class Billboard:
-    """An upright object in the map frame. ``kind``: light_red, light_green, stop_sign, pedestrian;
+    """An upright object in the map frame. ``kind``: light_red, light_amber, light_green, stop_sign, pedestrian;
     ``yaw`` the way its face points (signs and lights show their back from behind)."""
 
     kind: str
@@ -414,17 +414,22 @@ def _disc(img, u, v, r, color):
 
 
 def _light(img, u, v, ppm, kind, facing):
-    """The course light: a black housing with two lamps on a short post with a round foot."""
+    """The light: a black housing with red, amber and green lamps, top to bottom, on a short post
+    with a round foot (the course's two-lamp light, its red lamp where it was, grown by the amber
+    lamp a real light has below the red)."""
     _rect(img, u - 0.06 * ppm, v - 0.02 * ppm, u + 0.06 * ppm, v, (25, 25, 25))
-    _rect(img, u - 0.012 * ppm, v - 0.25 * ppm, u + 0.012 * ppm, v, (30, 30, 30))
-    _rect(img, u - 0.07 * ppm, v - 0.52 * ppm, u + 0.07 * ppm, v - 0.25 * ppm, (20, 20, 22))
+    _rect(img, u - 0.012 * ppm, v - 0.12 * ppm, u + 0.012 * ppm, v, (30, 30, 30))
+    _rect(img, u - 0.07 * ppm, v - 0.52 * ppm, u + 0.07 * ppm, v - 0.12 * ppm, (20, 20, 22))
     if not facing:
         return
-    red_on, green_on = kind == "light_red", kind == "light_green"
-    _disc(img, u, v - 0.45 * ppm, 0.045 * ppm, (40, 40, 255) if red_on else (20, 20, 60))
-    _disc(img, u, v - 0.32 * ppm, 0.045 * ppm, (80, 255, 60) if green_on else (20, 55, 20))
-    if red_on:
+    lamps = (("light_red", 0.45, (40, 40, 255), (20, 20, 60)), ("light_amber", 0.32, (20, 170, 255), (15, 45, 65)),
+             ("light_green", 0.19, (80, 255, 60), (20, 55, 20)))
+    for lamp, height, lit, dark in lamps:
+        _disc(img, u, v - height * ppm, 0.045 * ppm, lit if kind == lamp else dark)
+    if kind == "light_red":
         _disc(img, u, v - 0.45 * ppm, 0.02 * ppm, (200, 210, 255))
+    elif kind == "light_amber":  # a lit lamp's white-hot centre, as the red one has
+        _disc(img, u, v - 0.32 * ppm, 0.02 * ppm, (190, 235, 255))
 
 
 def _stop(img, u, v, ppm, kind, facing):

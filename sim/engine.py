@@ -146,7 +146,7 @@ class Simulation:
         return [lt.is_red(self.t) for lt in self.world.traffic_lights]
 
     def billboards(self) -> list[Billboard]:
-        out = [Billboard("light_red" if lt.is_red(self.t) else "light_green", lt.x, lt.y, lt.yaw)
+        out = [Billboard(f"light_{lt.state(self.t)}", lt.x, lt.y, lt.yaw)
                for lt in self.world.traffic_lights]
         out += [Billboard("stop_sign", s.x, s.y, s.yaw) for s in self.world.stop_signs]
         out += [Billboard("pedestrian", x, y) for x, y, _ in self.pedestrians()]

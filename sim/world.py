@@ -34,9 +34,13 @@ class WorldError(ValueError):
 
 # --- the things in a world ----------------------------------------------------------------------
 
+AMBER_S = 3.0  # s of amber between green and red: a realistic amber for a car at these speeds
+
+
 @dataclass(frozen=True)
 class TrafficLight:
-    """A light at (x, y) facing ``yaw`` (towards the cars it controls); red first in each cycle."""
+    """A light at (x, y) facing ``yaw`` (towards the cars it controls). Each cycle is red for
+    ``red_s``, green for ``green_s``, then amber for ``amber_s``, as a real light goes."""
 
     x: float
     y: float
@@ -44,9 +48,19 @@ class TrafficLight:
     red_s: float
     green_s: float
     phase_s: float = 0.0
+    amber_s: float = AMBER_S
+
+    @property
+    def cycle_s(self) -> float:
+        return self.red_s + self.green_s + self.amber_s
+
+    def state(self, t: float) -> str:
+        """'red', 'green' or 'amber' at sim time ``t``."""
+        p = (t + self.phase_s) % self.cycle_s
+        return "red" if p < self.red_s else "green" if p < self.red_s + self.green_s else "amber"
 
     def is_red(self, t: float) -> bool:
-        return ((t + self.phase_s) % (self.red_s + self.green_s)) < self.red_s
+        return self.state(t) == "red"
 
 
 @dataclass(frozen=True)
@@ -151,7 +165,7 @@ def vary_traffic(world: World, seed: int) -> World:
     if seed == 0:
         return world
     rng = np.random.default_rng([seed, 0x7AFF1C])
-    lights = [replace(lt, phase_s=round(lt.phase_s + float(rng.uniform(0.0, lt.red_s + lt.green_s)), 3))
+    lights = [replace(lt, phase_s=round(lt.phase_s + float(rng.uniform(0.0, lt.cycle_s)), 3))
               for lt in world.traffic_lights]
     peds = [replace(p, phase_s=round(p.phase_s + float(rng.uniform(0.0, p.period_s)), 3)) for p in world.pedestrians]
     return replace(world, traffic_lights=lights, pedestrians=peds)
@@ -319,17 +333,18 @@ def load_world(path: str | Path) -> World:
 
     lights: list[TrafficLight] = []
     for i, n in enumerate(c.seq(top["traffic_lights"], "traffic_lights") or [] if "traffic_lights" in top else []):
-        got = c.pose(n, f"traffic_lights[{i}]", ("red_s", "green_s"), ("phase_s",))
+        got = c.pose(n, f"traffic_lights[{i}]", ("red_s", "green_s"), ("phase_s", "amber_s"))
         if got is None:
             continue
         vals, m = got
         red = c.number(m["red_s"], "red_s", nonneg=True)
         green = c.number(m["green_s"], "green_s", nonneg=True)
         phase = c.number(m["phase_s"], "phase_s") if "phase_s" in m else 0.0
-        if red is not None and green is not None and red + green <= 0:
-            c.at(n, f"traffic_lights[{i}]: red_s + green_s must be > 0")
-        elif None not in (red, green, phase):
-            lights.append(TrafficLight(vals["x"], vals["y"], vals["yaw"], red, green, phase))
+        amber = c.number(m["amber_s"], "amber_s", nonneg=True) if "amber_s" in m else AMBER_S
+        if None not in (red, green, amber) and red + green + amber <= 0:
+            c.at(n, f"traffic_lights[{i}]: red_s + green_s + amber_s must be > 0")
+        elif None not in (red, green, phase, amber):
+            lights.append(TrafficLight(vals["x"], vals["y"], vals["yaw"], red, green, phase, amber))
 
     signs: list[StopSign] = []
     for i, n in enumerate(c.seq(top["stop_signs"], "stop_signs") or [] if "stop_signs" in top else []):

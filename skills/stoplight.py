@@ -16,12 +16,12 @@ lamp is more than a colour, and each test below removes one kind of impostor:
    blob's own edge meets dark pixels, not a light rim. This is the test the red floor, the
    banners on the track walls and a sign on its white board fail.
 
-The green lamp is found the same way with the green band, and :func:`read_light` reports the
-stronger of the two. :class:`LightState` makes one odd frame irrelevant, and the map gate
+The amber and green lamps are found the same way with their hue bands, and :func:`read_light`
+reports the strongest of the three. :class:`LightState` makes one odd frame irrelevant, and the map gate
 (:func:`light_ahead`) makes a detection count only where a mapped light can be. Per camera frame,
 a behaviour does::
 
-    reading = read_light(frame)                                   # red / green / none, score, box
+    reading = read_light(frame)                                   # red / amber / green / none, score, box
     if light_ahead((x, y, yaw), speed, lights, fov) is None:      # no mapped light to stand for
         reading = LightReading(NONE, 0.0, None)
     state = tracker.update(reading.state)                         # tracker = LightState(frames=3)
@@ -44,8 +44,8 @@ import numpy as np
 from skills.colour import Box, check_bgr, hue_mask
 from skills.maps import MapError
 
-RED, GREEN, NONE = "red", "green", "none"
-STATES = (RED, GREEN, NONE)
+RED, AMBER, GREEN, NONE = "red", "amber", "green", "none"
+STATES = (RED, AMBER, GREEN, NONE)
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,9 @@ class LightParams:
 
     band: tuple[float, float] = (0.0, 0.7)  # rows searched, as fractions of the image height
     red_hue: tuple[int, int] = (165, 10)  # OpenCV hue (0-179); lo > hi wraps through 0
+    amber_hue: tuple[int, int] = (14, 32)
+    amber_lit_v: int = 200  # lit_v of an amber lamp: brighter than amber paint (a sign on the course's track
+    # walls, 9 px in a dark box, reaches 181)
     green_hue: tuple[int, int] = (40, 95)
     s_min: int = 90  # a lamp's coloured rim is saturated ...
     v_min: int = 120  # ... and not dark (the glow a lamp throws on its housing is dimmer)
@@ -79,7 +82,7 @@ class LightParams:
 
 @dataclass(frozen=True)
 class LightReading:
-    """One frame's verdict: ``state`` in (red, green, none), ``score`` in [0, 1] (0 with none), and
+    """One frame's verdict: ``state`` in (red, amber, green, none), ``score`` in [0, 1] (0 with none), and
     the lamp's box in image pixels (None with none)."""
 
     state: str
@@ -98,9 +101,10 @@ def read_light(image_bgr: np.ndarray, params: LightParams | None = None) -> Ligh
     hsv = cv2.cvtColor(img[r0:r1], cv2.COLOR_BGR2HSV)
     max_px = max(p.min_px, int(p.max_px_frac * h))
     best = LightReading(NONE, 0.0, None)
-    for state, hue in ((RED, p.red_hue), (GREEN, p.green_hue)):
+    for state, hue, lit_v in ((RED, p.red_hue, p.lit_v), (AMBER, p.amber_hue, p.amber_lit_v),
+                              (GREEN, p.green_hue, p.lit_v)):
         mask = hue_mask(hsv, hue, p.s_min, p.v_min)
-        found = _best_lamp(mask, hsv, max_px, p)
+        found = _best_lamp(mask, hsv, max_px, p, lit_v)
         if found is not None and found[0] > best.score:
             score, (x0, y0, x1, y1) = found
             best = LightReading(state, score, Box(x0, y0 + r0, x1, y1 + r0))
@@ -113,7 +117,7 @@ def find_red_light(image_bgr: np.ndarray, params: LightParams | None = None) -> 
     return reading.box if reading.state == RED else None
 
 
-def _best_lamp(mask: np.ndarray, hsv: np.ndarray, max_px: int, p: LightParams):
+def _best_lamp(mask: np.ndarray, hsv: np.ndarray, max_px: int, p: LightParams, lit_v: int):
     """(score, (x0, y0, x1, y1)) of the best lamp-like blob of ``mask``, or None."""
     value = hsv[..., 2]
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -123,7 +127,7 @@ def _best_lamp(mask: np.ndarray, hsv: np.ndarray, max_px: int, p: LightParams):
         if min(w, h) < p.min_px or max(w, h) > max_px or not (p.aspect[0] <= w / h <= p.aspect[1]):
             continue
         box = _lamp_square(value, x, y, w, h)
-        found = _judge_lamp(mask, value, box, p)
+        found = _judge_lamp(mask, value, box, p, lit_v)
         if found is not None and (best is None or found > best[0]) and not _painted(c, hsv, x, y, w, h, p):
             best = (found, box)
     return best
@@ -173,7 +177,8 @@ def _lamp_square(value: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[int
     return x0, y0, x0 + s, y0 + s
 
 
-def _judge_lamp(mask: np.ndarray, value: np.ndarray, box: tuple[int, int, int, int], p: LightParams) -> float | None:
+def _judge_lamp(mask: np.ndarray, value: np.ndarray, box: tuple[int, int, int, int], p: LightParams,
+                lit_v: int) -> float | None:
     """The lamp score of ``box`` (fill times housing darkness), None when a test fails."""
     x0, y0, x1, y1 = box
     rows, cols = mask.shape
@@ -194,7 +199,7 @@ def _judge_lamp(mask: np.ndarray, value: np.ndarray, box: tuple[int, int, int, i
     around[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = 0  # the lamp's own white-hot centre may outshine it
     # A lamp is the brightest thing around it; a painted red (a stop sign, clothing) is darker
     # than the white beside it, however the exposure scales both.
-    need = p.lit_v if size > p.small_px else p.small_lit_v
+    need = lit_v if size > p.small_px else p.small_lit_v
     if lit < need or lit < p.brightest * float(around.max()):
         return None
     n_ring = outer.size - v_box.size
@@ -226,7 +231,7 @@ class LightState:
         return self._state
 
     def update(self, observed: str) -> str:
-        """Feed one frame's state (red, green or none); returns the held state."""
+        """Feed one frame's state (red, amber, green or none); returns the held state."""
         if observed not in STATES:
             raise ValueError(f"LightState.update: unknown state {observed!r} (one of {STATES})")
         if observed == self._state:

@@ -157,8 +157,14 @@ def test_corrupt_lane_file_is_named(tmp_path):
 def test_traffic_light_cycle_and_pedestrian_timetable():
     from sim.world import Pedestrian, TrafficLight
 
-    light = TrafficLight(0, 0, 0, red_s=3.0, green_s=2.0, phase_s=1.0)
+    light = TrafficLight(0, 0, 0, red_s=3.0, green_s=2.0, phase_s=1.0, amber_s=0.0)
     assert [light.is_red(t) for t in (0.0, 1.9, 2.1, 3.9, 4.1)] == [True, True, False, False, True]
+    # red, green, then amber (3 s by default) before the next red; amber is not red
+    light = TrafficLight(0, 0, 0, red_s=3.0, green_s=2.0, phase_s=1.0)
+    assert light.cycle_s == 8.0
+    assert [light.state(t) for t in (0.0, 1.9, 2.1, 3.9, 4.1, 6.9, 7.1)] == \
+        ["red", "red", "green", "green", "amber", "amber", "red"]
+    assert not light.is_red(5.0)
     ped = Pedestrian(np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 1.0]]), speed=1.0, period_s=8.0)
     assert ped.length == pytest.approx(3.0)
     assert ped.position(0.0) == pytest.approx((0.0, 0.0))

@@ -57,13 +57,13 @@ def test_no_light_on_any_track_frame_nor_on_the_stop_sign():
 
 
 @pytest.mark.parametrize("floor", [None, TRACK_FLOOR_BGR], ids=["grey", "red"])
-def test_simulated_lights_1_to_8_m_in_the_right_state_and_none_without(tmp_path, floor):
+def test_simulated_lights_1_to_8_m_in_the_right_state_amber_too_and_none_without(tmp_path, floor):
     maker = SceneMaker(tmp_path, floor_bgr=floor, seed=2)
     rng = np.random.default_rng(7)
     n = 30
     right = 0
     for i in range(n):
-        kind = ("light_red", "light_green")[i % 2]
+        kind = ("light_red", "light_amber", "light_green")[i % 3]
         right += read_light(maker.scene(rng, kind, rng.uniform(1.0, 8.0)).image).state == kind[6:]
     assert right >= 0.9 * n
     distractors = [(), ("stop_sign",), ("pedestrian",), ("light_red_back",)]
@@ -94,7 +94,7 @@ def test_light_state_needs_n_consistent_frames():
     assert s.state == GREEN and s.update(RED) == GREEN
     assert LightState(frames=1).update(RED) == RED
     with pytest.raises(ValueError, match="unknown state"):
-        s.update("amber")
+        s.update("blue")
     with pytest.raises(ValueError, match="frames"):
         LightState(frames=0)
 

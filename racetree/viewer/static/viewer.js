@@ -213,7 +213,13 @@ $("services").addEventListener("click", (ev) => {
 });
 
 // --- the map --------------------------------------------------------------------------------------
-function lightIsRed(l, t) { const cycle = l.red_s + l.green_s; return (((t + (l.phase_s || 0)) % cycle) + cycle) % cycle < l.red_s; }
+// red for red_s, green for green_s, then amber for amber_s (sim/world.py TrafficLight)
+function lightState(l, t) {
+  const amber = l.amber_s === undefined ? 3.0 : l.amber_s, cycle = l.red_s + l.green_s + amber;
+  const p = (((t + (l.phase_s || 0)) % cycle) + cycle) % cycle;
+  return p < l.red_s ? "red" : p < l.red_s + l.green_s ? "green" : "amber";
+}
+const LIGHT_FILL = { red: "#e0302a", amber: "#f0a020", green: "#27b04b" };
 
 function mapBounds(scene, f) {
   if (scene && scene.map) {
@@ -257,8 +263,8 @@ function drawMap() {
   });
   const lights = (f && f.status && Array.isArray(f.status.lights) ? f.status.lights : null) || scene.lights || [];
   for (const l of lights) {
-    const red = "colour" in l ? l.colour === "red" : "state" in l ? l.state === "red" : lightIsRed(l, t);
-    g.beginPath(); g.fillStyle = red ? "#e0302a" : "#27b04b"; g.strokeStyle = "#111"; g.lineWidth = 1.5;
+    const state = "colour" in l ? l.colour : "state" in l ? l.state : lightState(l, t);
+    g.beginPath(); g.fillStyle = LIGHT_FILL[state] || LIGHT_FILL.green; g.strokeStyle = "#111"; g.lineWidth = 1.5;
     g.arc(X(l.x), Y(l.y), 6, 0, 2 * Math.PI); g.fill(); g.stroke();
   }
   for (const sgn of (f && f.status && Array.isArray(f.status.signs) ? f.status.signs : null) || scene.signs || []) {
