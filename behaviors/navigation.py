@@ -32,16 +32,17 @@ import math
 
 import numpy as np
 from py_trees.common import Access, Status
-from scipy import ndimage
 
 from behaviors.base import Key, Param, RaceBehaviour
 from behaviors.proposals import Priority
 from behaviors.registry import register
 from skills.cornering import round_corners
-from skills.lane_clearance import give_way_to_walls
-from skills.maps import MapError, OccupancyMap, load_centerline, load_map
+from skills.departure import Body, drivable, plan_departure
+from skills.lane_clearance import clearance_lookup, give_way_to_walls
+from skills.maps import MapError, load_centerline, load_map
 from skills.planning import Planner, PlanningError
 from skills.pure_pursuit import PurePursuit
+from skills.safety import rear_intrusions
 from skills.three_part import is_closed, three_part_path
 from skills.trajectory import (
     arc_lengths,
@@ -252,8 +253,19 @@ class PlanPath(RaceBehaviour):
     from the localized pose to the lane, part B follows the centerline ``lane_offset`` metres to the
     right of travel, part C plans from the lane to the goal (skills.three_part). The lane's left
     corners become arcs of ``corner_radius`` that keep the car's body right of the centerline
-    (skills.cornering; a sharp corner cannot be driven without cutting across it). A closed
+    (skills.cornering; a sharp corner cannot be driven without cutting across it), and its right
+    corners fillets of ``right_corner_radius`` (a car swings out of a sharp one across the
+    centerline). Where the lane runs nearer than ``wall_clearance`` to a wall it moves towards the
+    centerline, never nearer than ``min_lane_offset`` (skills.lane_clearance). A closed
     centerline is driven the way it is drawn, across its seam; an open one either way.
+
+    A goal behind the car is reached without turning across the centerline where it can be: on an
+    open centerline, by driving on along the lane past its end (``run_out``) and planning from
+    there, when that is at most ``turn_penalty`` m longer. A route the car cannot drive forwards
+    from where it stands (a full-lock turn would meet a wall) begins with a planned reverse arc
+    (skills.departure, at most ``max_reverse`` m) after which the route planned from the arc's
+    end can be driven, and ``/mission/path_reverse_m`` says how much of the route that is
+    (FollowPath drives it backwards).
 
     The map is loaded, inflated and prepared for search in ``setup()``; a tick plans only when the
     goal, its leg or the goals version changed since the last route, and is otherwise a look-up.
@@ -263,10 +275,13 @@ class PlanPath(RaceBehaviour):
 
     Reads ``/sensors/pose`` (bridges.types.Odometry), ``/mission/goal``, ``/mission/leg``,
     ``/mission/goals_version`` and ``/mission/replan``; writes ``/mission/path`` (N x 2 float array,
-    metres, map frame; None when planning failed), ``/mission/failed`` (``no_path: <why>`` while no
+    metres, map frame; None when planning failed), ``/mission/path_reverse_m`` (and
+    ``/mission/reversing`` True with it, so the forward safety corridor lets the car back out),
+    ``/mission/failed`` (``no_path: <why>`` while no
     route exists; cleared when one is found) and, on failure, ``/mission/state``. FAILURE, with the planner's
     reason as feedback and a ``no_path`` event, when no route exists (retried every ``retry_s``)
-    or there is no goal or no pose yet. Emits ``path_planned`` with the route's length.
+    or there is no goal or no pose yet. Emits ``path_planned`` with the route's length and
+    ``departure_planned`` for a reverse arc.
     """
 
     PARAMS = {
@@ -288,6 +303,10 @@ class PlanPath(RaceBehaviour):
                          minimum=0.0),
         "turn_penalty": Param(float, 30.0, "m longer a route may be to reach a goal behind the car by driving "
                               "round the centerline's end instead of turning across it", minimum=0.0),
+        "max_reverse": Param(float, 2.5, "m the car may back out on an arc to leave a goal whose route starts "
+                             "behind it (0: never)", minimum=0.0, maximum=5.0),
+        "wheelbase": Param(float, 0.325, "m", minimum=0.05),
+        "max_steering": Param(float, 0.34, "rad", minimum=0.01, maximum=1.0),
         "wall_clearance": Param(float, 0.32, "m the lane keeps from walls, moving towards the centerline "
                                 "where it cannot (0: a fixed offset)", minimum=0.0),
         "min_lane_offset": Param(float, 0.2, "m right of the centerline the lane never moves nearer than",
@@ -300,6 +319,8 @@ class PlanPath(RaceBehaviour):
         "goals_version": Key("/mission/goals_version"),
         "replan": Key("/mission/replan", doc="count of replan requests (behaviors.recovery.RequestReplan)"),
         "path": Key("/mission/path", Access.WRITE, "route to the goal, N x 2 array (m, map frame)"),
+        "reverse_m": Key("/mission/path_reverse_m", Access.WRITE, "m of the route, from its start, driven in reverse"),
+        "reversing": Key("/mission/reversing", Access.WRITE, "whether the car is backing out along its route"),
         "state": Key("/mission/state", Access.WRITE),
         "failed": Key("/mission/failed", Access.WRITE),
     }
@@ -312,24 +333,29 @@ class PlanPath(RaceBehaviour):
         except MapError as exc:
             raise MapError(f"{self.name}: {exc}") from exc
         self.planner = Planner(occ, self.p.car_radius)
-        self.clearance = _clearance_at(occ)
+        self.clearance = clearance_lookup(occ)
         self.planned_for = None  # (version, leg, goal) of the route on the blackboard
         self.failed_for = None
         self.failed_at = -math.inf
         self.failure = ""
         self.plans = 0
         self.write("path", None)
+        self.write("reverse_m", 0.0)
 
     def _free(self, xy) -> bool:
         m = self.planner.map
         r, c = m.world_to_cell(float(xy[0]), float(xy[1]))
         return bool(m.in_bounds(r, c) and self.planner.free[r, c])
 
-    def route(self, start, yaw: float, goal) -> np.ndarray:
-        """The three-part route from ``start`` (heading ``yaw``) to ``goal``; raises PlanningError.
+    def route(self, start, yaw: float, goal) -> tuple[np.ndarray, float]:
+        """The three-part route from ``start`` (heading ``yaw``) to ``goal`` and how many metres
+        of it, from its start, are driven in reverse (0: none); raises PlanningError.
 
         A start inside the inflated margin (after a stop close to a wall) is planned from the
-        nearest free point, with the car's own position kept as the first vertex.
+        nearest free point, with the car's own position kept as the first vertex. A route the car
+        cannot drive forwards from where it stands (skills.departure.drivable: a goal behind a car
+        facing a dead end) begins with a planned reverse arc (skills.departure) when one clears
+        the walls and the route planned from the arc's end is drivable.
         """
         start = (float(start[0]), float(start[1]))
         lead = None
@@ -354,11 +380,35 @@ class PlanPath(RaceBehaviour):
             if (around is not None and not _starts_behind(around, yaw)
                     and arc_lengths(around)[-1] <= arc_lengths(route)[-1] + self.p.turn_penalty):
                 route = around
+        reverse = 0.0
+        if self.p.max_reverse > 0 and lead is None and not drivable(route, (start[0], start[1], yaw),
+                                                                    self.clearance, self._body()):
+            route, reverse = self._depart(route, start, yaw, goal)
         if lead is not None:
             route = np.vstack([lead, route])
         if is_degenerate(route):  # already on the goal
-            return np.array([start, goal], dtype=float)
-        return clean_polyline(route)
+            return np.array([start, goal], dtype=float), 0.0
+        return clean_polyline(route), reverse
+
+    def _depart(self, route: np.ndarray, start, yaw: float, goal) -> tuple[np.ndarray, float]:
+        """``route`` led by a reverse arc that turns the car towards it, or as it is with 0.0."""
+        body = self._body()
+        out = plan_departure((start[0], start[1], yaw), route, self.clearance, body, self.p.max_reverse)
+        if out is None:
+            return route, 0.0
+        x, y, heading = out.end
+        try:
+            onward = self._assemble(self._parts((x, y), heading, goal))
+        except (PlanningError, ValueError):
+            return route, 0.0
+        if not drivable(onward, out.end, self.clearance, body):
+            return route, 0.0
+        self.emit("departure_planned", reverse_m=round(out.length, 2), curvature=round(out.curvature, 3),
+                  to=[round(x, 2), round(y, 2), round(heading, 3)])
+        return np.vstack([out.path, onward[1:]]), out.length
+
+    def _body(self) -> Body:
+        return Body(self.p.wheelbase, self.p.max_steering, half_width=self.p.half_width)
 
     def _parts(self, start, yaw: float, goal, **kwargs):
         return three_part_path(self.centerline, start, goal, self.planner.plan, offset=self.p.lane_offset,
@@ -402,7 +452,7 @@ class PlanPath(RaceBehaviour):
             self.feedback_message = "no localized pose yet"
             return Status.FAILURE
         try:
-            route = self.route((pose.x, pose.y), pose.yaw, goal)
+            route, reverse = self.route((pose.x, pose.y), pose.yaw, goal)
         except (PlanningError, ValueError) as exc:
             self.write("path", None)
             self.planned_for = None
@@ -416,20 +466,23 @@ class PlanPath(RaceBehaviour):
         self.plans += 1
         self.length = float(arc_lengths(route)[-1])
         self.write("path", route)
+        self.write("reverse_m", reverse)
+        self.write("reversing", reverse > 0)  # from the next tick on, before FollowPath has begun
         if str(self.read("failed") or "").startswith("no_path"):
             self.write("failed", None)  # (a recovery's give-up is not this leaf's to clear)
         self.planned_for, self.failed_for = token, None
         self.feedback_message = f"route {self.length:.1f} m to {_fmt(goal)}"
         self.emit("path_planned", goal=list(goal), length_m=round(self.length, 2), vertices=len(route),
-                  replan=replan)
+                  replan=replan, reverse_m=round(reverse, 2))
         return Status.SUCCESS
 
 
 def _starts_behind(route: np.ndarray, yaw: float, probe: float = 1.0) -> bool:
-    """Whether the first ``probe`` m of the route head more than 90 degrees away from ``yaw``."""
+    """Whether the first ``probe`` m of the route head 90 degrees or more away from ``yaw``."""
     cum = arc_lengths(route)
     way = slice_by_arc(route, 0.0, min(probe, float(cum[-1])), cum)[-1] - route[0]
-    return bool(way @ (math.cos(yaw), math.sin(yaw)) < 0)
+    norm = float(np.hypot(*way))
+    return norm > 0 and bool(way @ (math.cos(yaw), math.sin(yaw)) <= 1e-9 * norm)
 
 
 def _lane_direction(line: np.ndarray, p) -> np.ndarray:
@@ -437,18 +490,6 @@ def _lane_direction(line: np.ndarray, p) -> np.ndarray:
     near = nearest_point(line, p)
     seg = line[near.segment + 1] - line[near.segment]
     return seg / np.hypot(*seg)
-
-
-def _clearance_at(occ: OccupancyMap):
-    """metres to the nearest wall at map points, bilinear between cell centres."""
-    grid = occ.clearance()
-
-    def at(points: np.ndarray) -> np.ndarray:
-        pts = np.asarray(points, dtype=float).reshape(-1, 2)
-        lx, ly = occ.world_to_local(pts[:, 0], pts[:, 1])
-        return ndimage.map_coordinates(grid, [ly / occ.resolution - 0.5, lx / occ.resolution - 0.5], order=1,
-                                       mode="constant", cval=0.0)
-    return at
 
 
 def _ends_at(piece: np.ndarray, point: np.ndarray, index: int) -> np.ndarray:
@@ -486,9 +527,18 @@ class FollowPath(RaceBehaviour):
     ``rejoin_distance`` from the route (it backed up, or was pushed off) asks for a new one
     (increments ``/mission/replan``) and holds until it comes.
 
-    Reads ``/mission/path``, ``/sensors/pose`` and ``/sensors/pose_received``, ``/mission/leg`` and
-    ``/mission/leg_version``; writes ``/mission/reached`` = (version, leg) on arrival and
-    ``/mission/replan`` when resuming off the route. Proposes at
+    The first ``/mission/path_reverse_m`` metres of a route (PlanPath's departure from a goal
+    whose route starts behind the car) are driven backwards first, at up to ``reverse_speed``:
+    pure pursuit on the mirrored car (heading + pi, steering negated), the original team's
+    bidirectional follower. Meanwhile ``/mission/reversing`` is True (ObstacleAhead's forward
+    corridor does not hold a car backing away from what is ahead), and the quarters behind the
+    car that the LiDAR sees are watched as BackUp watches them: someone stepping in holds the
+    car. Within ``cusp_tolerance`` of the arc's end it drives the rest forwards.
+
+    Reads ``/mission/path``, ``/mission/path_reverse_m``, ``/sensors/pose`` and
+    ``/sensors/pose_received``, ``/sensors/scan``, ``/mission/leg`` and
+    ``/mission/leg_version``; writes ``/mission/reached`` = (version, leg) on arrival,
+    ``/mission/reversing`` and ``/mission/replan`` when resuming off the route. Proposes at
     MISSION priority: the pursuit command, or a stop while the pose is missing or older than
     ``max_age`` (then RUNNING: the route is still valid). FAILURE without a path.
     """
@@ -508,9 +558,21 @@ class FollowPath(RaceBehaviour):
         "max_age": Param(float, 0.5, "s after which the pose is stale", minimum=0.0),
         "rejoin_distance": Param(float, 0.6, "m from the route beyond which a resumed leg is planned again",
                                  minimum=0.05),
+        "reverse_speed": Param(float, 0.4, "m/s backing out along a departure arc", minimum=0.05, maximum=1.0),
+        "cusp_tolerance": Param(float, 0.08, "m from a departure arc's end where the car drives on forwards",
+                                minimum=0.01),
+        "watch_width": Param(float, 0.5, "m either side of the car's axis watched behind while reversing",
+                             minimum=0.05),
+        "rear_clearance": Param(float, 0.8, "m behind the car's back that must be clear while reversing",
+                                minimum=0.0),
+        "rear_x": Param(float, -0.0875, "m from the car's origin to its back (negative: behind)"),
+        "lidar_x": Param(float, 0.27, "LiDAR position ahead of the car's origin, m"),
     }
     KEYS = {
         "path": Key("/mission/path"),
+        "reverse_m": Key("/mission/path_reverse_m"),
+        "reversing": Key("/mission/reversing", Access.WRITE, "whether the car is backing out along its route"),
+        "scan": Key("/sensors/scan"),
         "replan": Key("/mission/replan", Access.WRITE),
         "pose": Key("/sensors/pose"),
         "pose_received": Key("/sensors/pose_received"),
@@ -528,6 +590,13 @@ class FollowPath(RaceBehaviour):
         self.progress = 0.0
         self.speed_cmd = 0.0
         self.resumed = False
+        self.source = None  # the blackboard route the pieces below were cut from
+        self.backwards = None  # its reverse piece while still to be driven
+        self.forwards = None  # the rest
+        self.before = None  # the scan when reversing began
+        self.reverse_pursuit = PurePursuit(self.p.wheelbase, self.p.lookahead, 0.0, self.p.lookahead,
+                                           self.p.max_steering, self.p.cusp_tolerance)
+        self.write("reversing", False)
         # Load (or compile) the numba kernels now, not in the first tick: a lockstep simulator waits
         # for that tick's drive command only so long.
         warm = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 1.0]])
@@ -540,9 +609,51 @@ class FollowPath(RaceBehaviour):
 
     def _off_route(self, path: np.ndarray, x: float, y: float) -> float:
         """Distance from the car to the route (0 for a route it has not started on)."""
-        if path is not self.path:
+        if path is not self.source or self.path is None:
             return 0.0
-        return float(nearest_point(clean_polyline(path), (x, y)).distance)
+        piece = self.backwards if self.backwards is not None else self.path
+        return float(nearest_point(clean_polyline(piece), (x, y)).distance)
+
+    def _cut(self, path: np.ndarray) -> None:
+        """Split a new route into the piece driven backwards (if any) and the rest."""
+        self.source = path
+        cum = arc_lengths(path)
+        reverse = float(self.read("reverse_m", 0.0) or 0.0)
+        if 0.0 < reverse < float(cum[-1]) - 1e-6:
+            self.backwards = clean_polyline(slice_by_arc(path, 0.0, reverse, cum))
+            self.forwards = clean_polyline(slice_by_arc(path, reverse, float(cum[-1]), cum))
+        else:
+            self.backwards, self.forwards = None, path
+        self.before = None
+
+    def _reverse(self, pose) -> Status | None:
+        """Drive the reverse piece: RUNNING while on it, None once at its end (drive on forwards)."""
+        piece = self.backwards
+        remaining = float(arc_lengths(piece)[-1]) - nearest_point(piece, (pose.x, pose.y)).arc_length
+        to_end = math.hypot(piece[-1][0] - pose.x, piece[-1][1] - pose.y)
+        if min(remaining, to_end) <= self.p.cusp_tolerance:
+            self.backwards = None
+            self.write("reversing", False)
+            self.emit("departure_done", at=[round(pose.x, 2), round(pose.y, 2)])
+            return None
+        self.write("reversing", True)
+        scan = self.read("scan")
+        if scan is not None:
+            if self.before is None or self.before[1].shape != scan.ranges.shape:
+                self.before = ((pose.x, pose.y), scan.ranges.copy())
+            done = math.dist((pose.x, pose.y), self.before[0])
+            behind = rear_intrusions(scan.ranges, self.before[1], scan.angles, self.p.watch_width,
+                                     self.p.rear_clearance, self.p.lidar_x - self.p.rear_x, done,
+                                     range_min=scan.range_min)
+            if len(behind) >= 3:
+                self.feedback_message = f"something behind the car ({behind.min():.2f} m): holding"
+                self.propose(0.0, 0.0, Priority.MISSION, "holding: something behind the car")
+                return Status.RUNNING
+        cmd = self.reverse_pursuit.step(piece, pose.x, pose.y, pose.yaw + math.pi, abs(pose.speed))
+        speed = max(min(self.p.reverse_speed, math.sqrt(2.0 * self.p.decel * remaining)), 0.1)
+        self.feedback_message = f"backing out: {remaining:.2f} m to go, steer {-cmd.steering:+.2f}"
+        self.propose(-speed, -cmd.steering, Priority.MISSION, "backing out of the goal")
+        return Status.RUNNING
 
     def _track(self, path: np.ndarray, x: float, y: float) -> float:
         """Arc position of the car on ``path``, searched near the last one."""
@@ -575,6 +686,8 @@ class FollowPath(RaceBehaviour):
         if path is None or len(path) < 2:
             self.feedback_message = "no path"
             return Status.FAILURE
+        if path is not self.source:
+            self._cut(path)
         pose = self.read("pose")
         received = self.read("pose_received")
         if pose is None or received is None or self.now() - received > self.p.max_age:
@@ -591,6 +704,11 @@ class FollowPath(RaceBehaviour):
                 self.propose(0.0, 0.0, Priority.MISSION, "replanning")
                 self.path = None  # the new route starts afresh
                 return Status.RUNNING
+        if self.backwards is not None:
+            status = self._reverse(pose)
+            if status is not None:
+                return status
+        path = self.forwards
         s = self._track(path, pose.x, pose.y)
         remaining = float(self.cum[-1]) - s
         to_end = float(np.hypot(path[-1][0] - pose.x, path[-1][1] - pose.y))

@@ -49,8 +49,12 @@ class ObstacleAhead(RaceBehaviour):
     stop zone slowly, rather than braking hard at its edge. The leaf still returns FAILURE there,
     so the mission keeps steering. The limit is held ``clear_s`` after the last such return.
 
+    With ``arc: path``, while ``/mission/reversing`` (the car backing out of a goal along a
+    planned arc, behaviors.navigation.FollowPath) it is clear: the corridor is ahead and the car
+    moves away from it.
+
     Reads ``/sensors/scan``, ``/sensors/scan_received`` and ``/sensors/odom`` (speed); with
-    ``arc: path`` also ``/mission/path`` and ``/sensors/pose``. Writes ``/safety/obstacle``:
+    ``arc: path`` also ``/mission/path``, ``/sensors/pose`` and ``/mission/reversing``. Writes ``/safety/obstacle``:
     (the nearest return's distance along the corridor, inf when clear; the corridor's curvature;
     whether this leaf holds the car), for behaviors.recovery.Stuck.
     """
@@ -80,13 +84,14 @@ class ObstacleAhead(RaceBehaviour):
         "odom": Key("/sensors/odom"),
         "path": Key("/mission/path"),
         "pose": Key("/sensors/pose"),
+        "reversing": Key("/mission/reversing", doc="the car is backing out along its route (FollowPath)"),
         "obstacle": Key("/safety/obstacle", Access.WRITE, "(distance along the corridor, curvature, blocked)"),
     }
 
     def keys_used(self) -> dict[str, Key]:
         if self.p.arc == "path":
             return self.KEYS
-        return {k: v for k, v in self.KEYS.items() if k not in ("path", "pose")}
+        return {k: v for k, v in self.KEYS.items() if k not in ("path", "pose", "reversing")}
 
     def setup(self, **kwargs) -> None:
         super().setup(**kwargs)
@@ -117,6 +122,15 @@ class ObstacleAhead(RaceBehaviour):
 
     def update(self) -> Status:
         now = self.now()
+        if self.p.arc == "path" and self.read("reversing", False):
+            # backing out along the route (a planned departure): the car moves away from what is
+            # ahead, and FollowPath watches what the LiDAR sees behind
+            self.blocked_until = -math.inf
+            self.write("obstacle", (math.inf, 0.0, False))
+            if self.p.slow_zone > 0:
+                self.arbiter.withdraw_limit(self.slow_source)
+            self.feedback_message = "backing out: the corridor ahead does not apply"
+            return Status.FAILURE
         scan = self.read("scan")
         received = self.read("scan_received")
         if scan is None or received is None or now - received > self.p.max_age:

@@ -18,10 +18,24 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
+from skills.maps import OccupancyMap
 from skills.trajectory import arc_lengths, clean_polyline, nearest_point
 
 ClearanceFn = Callable[[np.ndarray], np.ndarray]  # (N, 2) map points -> (N,) metres to the nearest wall
+
+
+def clearance_lookup(occ: OccupancyMap) -> ClearanceFn:
+    """Metres to the nearest blocking cell at map points, bilinear between cell centres (0 off the map)."""
+    grid = occ.clearance()
+
+    def at(points: np.ndarray) -> np.ndarray:
+        pts = np.asarray(points, dtype=float).reshape(-1, 2)
+        lx, ly = occ.world_to_local(pts[:, 0], pts[:, 1])
+        return ndimage.map_coordinates(grid, [ly / occ.resolution - 0.5, lx / occ.resolution - 0.5], order=1,
+                                       mode="constant", cval=0.0)
+    return at
 
 
 def _resample(line: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:

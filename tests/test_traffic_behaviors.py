@@ -13,7 +13,7 @@ import py_trees
 import pytest
 from py_trees.common import Access, Status
 
-from behaviors.proposals import Priority
+from behaviors.proposals import Priority, Proposal
 from behaviors.traffic import OnCrosswalk, StopForCrosswalk, line_distance, load_world_traffic
 from bridges.types import Odometry, Scan
 from racetree.arbiter import Arbiter
@@ -170,3 +170,81 @@ def test_a_person_standing_aside_lets_a_waiting_car_go_and_one_walking_towards_i
     for k in range(40):
         status, _ = rig2.tick(2.0 + 0.05 * k, at_line, speed=0.0, person=(10.0, 2.1))
     assert status == Status.RUNNING
+
+
+# --- StopForLight and the amber phase, on the simulator's own frames --------------------------------
+LIGHT = (10.0, 2.2, math.pi)  # in a 14 x 4 m room, facing a car that drives along y = 3 towards +x
+
+
+class LightRig:
+    """StopForLight with a light in a room the simulator's camera renders, the car driven by hand."""
+
+    def __init__(self, tmp_path):
+        from behaviors.traffic import StopForLight
+        from sim.camera import Camera, CameraParams
+        from sim.testing import box_world
+        from sim.world import load_world
+
+        light = {"x": LIGHT[0], "y": LIGHT[1], "yaw": LIGHT[2], "red_s": 5.0, "green_s": 5.0}
+        path = box_world(tmp_path, size=(14.0, 4.0), start=(1.0, 3.0, 0.0), extra={"traffic_lights": [light]})
+        self.camera = Camera(load_world(path), CameraParams(noise_std=0.0, gain_std=0.0, bias_std=0.0))
+        self.leaf = StopForLight("light", traffic=str(path))
+        self.clock = SimClock()
+        self.clock.set(0.0)
+        self.arbiter = Arbiter(self.clock)
+        self.events = Events(None, self.clock)
+        self.bb = py_trees.blackboard.Client(name="rig")
+        for key in ("/sensors/pose", "/sensors/pose_received", "/sensors/odom", "/sensors/image",
+                    "/sensors/image_received"):
+            self.bb.register_key(key=key, access=Access.WRITE)
+        self.leaf.setup(clock=self.clock, arbiter=self.arbiter, events=self.events, profile=None)
+        self.t = 0.0
+
+    def tick(self, x, speed, lamp):
+        from bridges.types import Image
+        from sim.camera import Billboard
+
+        self.t = round(self.t + 1 / 30, 6)
+        self.clock.set(self.t)
+        pose = Odometry(self.t, x, 3.0, 0.0, speed)
+        for key in ("/sensors/pose", "/sensors/odom"):
+            self.bb.set(key, pose)
+        self.bb.set("/sensors/pose_received", self.t)
+        frame = self.camera.render(x, 3.0, 0.0, [Billboard(f"light_{lamp}", *LIGHT)])
+        self.bb.set("/sensors/image", Image(self.t, frame))
+        self.bb.set("/sensors/image_received", self.t)
+        self.arbiter.propose(Proposal(speed, 0.0, Priority.MISSION, "following route", "mission"))
+        self.leaf.tick_once()
+        return self.leaf.status, self.arbiter.decide()
+
+    def kinds(self):
+        return [e["type"] for e in self.events.recent]
+
+
+def test_amber_stops_a_car_that_can_stop_before_the_line_and_it_waits_through_red_for_green(tmp_path):
+    rig = LightRig(tmp_path)
+    line = LIGHT[0] - rig.leaf.p.front  # base_link where the bumper is on the line
+    for _ in range(3):
+        status, d = rig.tick(line - 1.8, 2.0, "amber")  # 1.8 m to go at 2 m/s: it can stop (0.66 m)
+    assert status == Status.FAILURE and rig.leaf.holding == "amber light"
+    assert d.speed < 2.0 and "slowing for amber light" in d.reason
+    for lamp in ("amber", "red", "red"):  # stood at the stop: amber turns red, the car waits
+        status, d = rig.tick(line - rig.leaf.p.stop_gap, 0.0, lamp)
+        assert status == Status.RUNNING and d.speed == 0.0 and d.priority == Priority.TRAFFIC
+    assert [e["what"] for e in rig.events.recent if e["type"] == "stopped_for"] == ["amber light"]
+    for _ in range(3):
+        status, d = rig.tick(line - rig.leaf.p.stop_gap, 0.0, "green")
+    assert status == Status.FAILURE and "light_green" in rig.kinds()
+
+
+def test_an_amber_too_close_to_stop_for_is_driven_through_and_a_red_seen_late_is_too(tmp_path):
+    rig = LightRig(tmp_path)
+    line = LIGHT[0] - rig.leaf.p.front
+    for k in range(3):  # 0.45 m short of the line at 2 m/s: stopping needs about 0.66 m
+        status, d = rig.tick(line - 0.45 + 0.01 * k, 2.0, "amber")
+    assert status == Status.FAILURE and not rig.leaf.holding and d.speed > 0.0
+    passed = [e for e in rig.events.recent if e["type"] == "amber_passed"]
+    assert len(passed) == 1 and passed[0]["distance"] < 0.66
+    status, d = rig.tick(line - 0.41, 2.0, "red")  # it turns red before the bumper is over: still too late
+    status, d = rig.tick(line - 0.40, 2.0, "red")
+    assert status == Status.FAILURE and "light_too_late" in rig.kinds() and not rig.leaf.holding
