@@ -9,6 +9,8 @@ decisions).
 
     python bench/city_campaign.py                       # city and basement, seeds 1-10
     python bench/city_campaign.py --worlds city --seeds 1-3 --out out/campaign
+
+Each run's driven path is kept beside its report (`<world>_<seed>.csv`, for bench/crosswalk_gap.py).
 """
 
 from __future__ import annotations
@@ -50,7 +52,8 @@ def run_one(world: str, seed: int, out: Path, max_time: float) -> dict:
     report, events = out / f"{world}_{seed}.json", out / f"{world}_{seed}.events.jsonl"
     t0 = time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "racetree", "sim", "--world", world, "--seed", str(seed),
-                           "--report", str(report), "--events", str(events), "--quiet", "--max-time", str(max_time)],
+                           "--report", str(report), "--events", str(events), "--trace", str(out / f"{world}_{seed}.csv"),
+                           "--quiet", "--max-time", str(max_time)],
                           cwd=ROOT, capture_output=True, text=True)
     wall = time.monotonic() - t0
     if not report.exists():

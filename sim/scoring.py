@@ -7,7 +7,8 @@ Rules (docs/sim.md explains them for users):
   ``REARM_S`` before another counts, so riding a line is one breach, not hundreds.
 * collision: the body touches a blocking map cell (counted the same way).
 * red-light violation: the front bumper crosses a light's line (through the light, across the road,
-  within ``GATE`` metres of it) while driving towards its face and the light is red.
+  within ``GATE`` metres of it) while driving towards its face and the light is red (not amber:
+  a car too close to stop when the light turns amber crosses legally, as on the road).
 * stop-sign violation: the front bumper crosses a sign's line without a full stop (speed at most
   ``STOP_SPEED``) while base_link was 0.5-1.0 m before that line, measured along the sign's facing
   direction, since the car last approached it.

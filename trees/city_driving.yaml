@@ -5,9 +5,10 @@ doc: >
   right, plan off it), stand still 5 s at each goal, drive back to the start, then hold the car.
   Stuck for 3 s in front of something that stays, the car backs up 0.6 m, replans and goes on, and
   gives up with mission_failed after 4 tries in one leg. An obstacle in the corridor along the arc
-  the car will drive preempts everything else with a safety stop. Traffic rules come next, at
-  traffic priority: yield to a person in or entering the lane, stop before a red light's line and
-  go on green, stop 0.5-1 m before a stop sign and hold 3 s; each slows the car smoothly while the
+  the car will drive (0.2 m either side: the basement's narrowest passage leaves the car 0.23 m)
+  preempts everything else with a safety stop. Traffic rules come next, at traffic priority:
+  yield to a person in or entering the lane, stop before a red light's line (and an amber one's
+  when it can) and go on green, stop 0.5-1 m before a stop sign and hold 3 s; each slows the car smoothly while the
   mission steers. After any preemption the leg resumes where the car is. A leg that cannot be
   planned fails the mission with its reason.
 args:                                   # bound at run time: racetree run --set map=FILE; racetree sim
