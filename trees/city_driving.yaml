@@ -2,14 +2,17 @@ name: city_driving
 doc: >
   Drive the city mission: record where it starts, visit the goals in order on the right-hand lane
   (the original team's three-part route: plan to the lane, follow the centerline 0.3175 m to its
-  right, plan off it), stand still 5 s at each goal, drive back to the start, then hold the car.
+  right, plan off it; it gives way to walls, never onto the centerline, and its corners are
+  drivable arcs), stand still 5 s at each goal, drive back to the start, then hold the car. A goal
+  behind the car is reached round the centerline's end where there is one, or after a planned
+  reverse arc out of a dead end.
   Stuck for 3 s in front of something that stays, the car backs up 0.6 m, replans and goes on, and
   gives up with mission_failed after 4 tries in one leg. An obstacle in the corridor along the arc
   the car will drive (0.2 m either side: the basement's narrowest passage leaves the car 0.23 m)
   preempts everything else with a safety stop. Traffic rules come next, at traffic priority:
   yield to a person in or entering the lane, stop before a red light's line (and an amber one's
-  when it can) and go on green, stop 0.5-1 m before a stop sign and hold 3 s; each slows the car smoothly while the
-  mission steers. After any preemption the leg resumes where the car is. A leg that cannot be
+  when it can) and go on green, stop 0.5-1 m before a stop sign and hold 3 s; each slows the car
+  smoothly while the mission steers. After any preemption the leg resumes where the car is. A leg that cannot be
   planned fails the mission with its reason.
 args:                                   # bound at run time: racetree run --set map=FILE; racetree sim
   map: ../maps/city/city.yaml           # binds them to the world it simulates
