@@ -6,8 +6,8 @@ behind it cannot turn on the spot, and a full-lock forward turn runs it into the
 answer was to drive at the wall until the safety stop held it and let recovery back it up, one
 three-point turn at a time. Here the car first checks the route can be driven forwards from
 where it stands (:func:`drivable`: a kinematic roll-out of pure pursuit along the route, the
-swept body clear of every wall by the map's distance transform, ending on the route). When it
-cannot, the reverse is planned: among reverse arcs of the car's curvatures (up to
+swept body clear of every wall by the map's distance transform). When it cannot, the reverse is
+planned: among reverse arcs of the car's curvatures (up to
 ``max_reverse`` m long), the shortest whose swept body keeps ``margin`` from every wall and
 from whose end the route is drivable. The original team's bidirectional pure pursuit then drives
 that arc backwards (skills.pure_pursuit on the mirrored car: heading + pi, steering negated).
@@ -113,19 +113,23 @@ def rollout(route: np.ndarray, pose, body: Body, distance: float = 3.0, lookahea
 
 
 def drivable(route: np.ndarray, pose, clearance: ClearanceFn, body: Body = Body(), margin: float = 0.03,
-             distance: float = 3.0, on_route: float = 0.3) -> bool:
+             distance: float = 3.0, on_route: float | None = None) -> bool:
     """Whether the car at ``pose`` can drive the start of ``route`` forwards: the roll-out's swept
-    body keeps ``margin`` from the walls and ends within ``on_route`` m of the route."""
+    body keeps ``margin`` from the walls (and, with ``on_route``, ends within that of the route).
+
+    Without ``on_route`` this is the question of a dead end only: a car in the open that
+    overshoots a sharp corner or turns a full circle onto a route behind it still drives it."""
     poses = rollout(route, pose, body, distance)
     if swept_clearance(poses, body, clearance) < margin:
         return False
-    return nearest_point(route, poses[-1, :2]).distance <= on_route
+    return on_route is None or nearest_point(route, poses[-1, :2]).distance <= on_route
 
 
 def plan_departure(pose, route: np.ndarray, clearance: ClearanceFn, body: Body = Body(),
                    max_reverse: float = 2.5, margin: float = 0.05, curvatures: int = 7,
                    step: float = 0.2) -> Departure | None:
-    """The shortest reverse arc from whose end ``route`` is :func:`drivable`, or None.
+    """The shortest reverse arc from whose end ``route`` is :func:`drivable` (onto it: the roll-out
+    ends within 0.3 m of the route), or None.
 
     Arcs of ``curvatures`` evenly spaced curvatures up to 90 % of the car's tightest, in ``step``
     m lengths up to ``max_reverse``, whose swept body keeps ``margin`` from the walls. Of the
@@ -142,6 +146,6 @@ def plan_departure(pose, route: np.ndarray, clearance: ClearanceFn, body: Body =
             if swept_clearance(poses, body, clearance) < margin:
                 clear[float(k)] = False
                 continue
-            if drivable(route, poses[-1], clearance, body):
+            if drivable(route, poses[-1], clearance, body, on_route=0.3):
                 return Departure(poses, float(k))
     return None

@@ -316,6 +316,23 @@ def test_a_leg_without_lane_keeps_to_the_lane_side_and_a_car_on_its_goal_is_ther
     assert rig.bb.get("/mission/reached") == (1, 0)
 
 
+def test_a_route_of_single_point_pieces_never_fails_the_leg(world):
+    """A car on the lane, a goal on the lane point where the car joins it, a lane of a few
+    micrometres: pieces that are single points or joints of two equal points must make a route
+    (the basement's leg 4 once failed with 'a polyline needs at least 2 distinct points')."""
+    plan = _planner(world)
+    plan.setup()
+    on_lane = (2.0, 1.0 - LANE)
+    cases = [(on_lane, 0.0, on_lane), (on_lane, 0.0, (2.0 + 1e-7, 1.0 - LANE)), (on_lane, 0.0, (2.0, 1.0 - LANE + 1e-7)),
+             (on_lane, math.pi, on_lane), ((9.0 + LANE, 4.0), math.pi / 2, (9.0 + LANE, 4.0 + 1e-6))]
+    rng = np.random.default_rng(3)
+    cases += [(on_lane, float(rng.uniform(-0.5, 0.5)), (2.0 + float(d), 1.0 - LANE)) for d in rng.uniform(0, 1e-3, 20)]
+    for start, yaw, goal in cases:
+        route, reverse = plan.route(start, yaw, goal)
+        assert route.ndim == 2 and len(route) >= 2 and np.isfinite(route).all(), (start, yaw, goal)
+        assert np.allclose(route[-1], goal, atol=1e-6) and reverse >= 0.0
+
+
 def test_setup_names_a_broken_map(tmp_path, world):
     bad = tmp_path / "bad.yaml"
     bad.write_text("image: missing.png\nresolution: 0.05\norigin: [0, 0, 0]\n")
