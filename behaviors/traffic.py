@@ -409,10 +409,11 @@ class StopForCrosswalk(_TrafficStop):
 
     In a narrow corridor the person waiting at the near kerb is within ``block_lateral`` of the
     car's line (the basement's crosswalk spans a 2.6 m corridor: both ends are), and would hold
-    the car for ever. So once the car is standing at the line, a person who has stood still
-    (their returns' centre moving less than ``still_speed`` over ``still_s``) with no return
-    within ``body_lateral`` of the car's line lets it go, and on across while they stand there:
-    waiting at the kerb, not crossing.
+    the car for ever. So once the car is standing at the line, a person who has just crossed
+    (seen walking up to ``arrived_s`` before) and stands still (their returns' centre moving less
+    than ``still_speed`` over ``still_s``) with no return within ``body_lateral`` of the car's
+    line lets it go, and on across while they stand there. One already standing at the kerb when
+    the car came is waited for: they may set off any moment, as the car does.
 
     Reads ``/sensors/scan``, ``/sensors/scan_received``, ``/sensors/pose``,
     ``/sensors/pose_received`` and ``/sensors/odom``. Emits ``stopped_for`` (what: pedestrian on
@@ -438,6 +439,8 @@ class StopForCrosswalk(_TrafficStop):
                          minimum=0.0),
         "still_speed": Param(float, 0.15, "m/s of the returns' centre below which a person stands still",
                              minimum=0.0),
+        "arrived_s": Param(float, 1.0, "s since a person aside was last seen walking within which their "
+                           "standing still lets a stopped car go (they have just crossed)", minimum=0.0),
         "clear_s": Param(float, 0.8, "s the crosswalk must be clear before the car goes", minimum=0.0),
         "lidar_x": Param(float, 0.27, "LiDAR position ahead of the car's origin, m"),
     }
@@ -461,6 +464,7 @@ class StopForCrosswalk(_TrafficStop):
         self.people = None  # the returns on the crosswalk ahead, last scan
         self.seen = []  # (t, mean offset across the road from the car's line) of those returns, last still_s
         self.waved = False  # the car stood at the line and the person aside stands still: it may go
+        self.moved_at = None  # when the returns on the crosswalk were last seen moving
 
     def _ahead(self, pose):
         """(crosswalk, metres from base_link to its near stripes, the car's offset along it) or None."""
@@ -501,7 +505,7 @@ class StopForCrosswalk(_TrafficStop):
                 if not self._standing_aside(across, speed):
                     self.blocked_until = self.now() + self.p.clear_s
             else:
-                self.seen = []
+                self.seen, self.moved_at = [], None
         if self.now() >= self.blocked_until or self.people is None:
             return self._clear(f"crosswalk at {_fmt(cw)} clear, {along:.1f} m")
         near = self.people[np.argmin(np.hypot(self.people[:, 0] - pose.x, self.people[:, 1] - pose.y))]
@@ -517,7 +521,15 @@ class StopForCrosswalk(_TrafficStop):
             return False
         (t0, a0), (t1, a1) = self.seen[0], self.seen[-1]
         long_enough = t1 - t0 >= 0.8 * self.p.still_s
-        self.waved = long_enough and abs(a1 - a0) <= self.p.still_speed * (t1 - t0)
+        still = long_enough and abs(a1 - a0) <= self.p.still_speed * (t1 - t0)
+        if long_enough and not still:
+            self.moved_at = now
+        # Only someone seen to have just arrived at the kerb: one who has stood there for who knows
+        # how long may set off any moment, e.g. as the car does (bench/crosswalk_gap.py measured
+        # 0.03 m from a person who set off 0.6 s after such a release).
+        if not self.waved:
+            still = still and self.moved_at is not None and now - self.moved_at <= self.p.arrived_s
+        self.waved = still
         return self.waved
 
     def _clear(self, message: str) -> Status:

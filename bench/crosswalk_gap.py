@@ -53,6 +53,13 @@ def gaps(trace: np.ndarray, people, car: CarParams) -> np.ndarray:
     return out
 
 
+def _starts_walking(person, t: float, horizon: float = 15.0) -> float:
+    """Seconds from ``t`` until ``person`` next sets off (0 if walking at ``t``)."""
+    moving = [math.dist(person.position(t + k * 0.05), person.position(t + k * 0.05 + 0.05)) > 1e-4
+              for k in range(int(horizon / 0.05))]
+    return 0.05 * moving.index(True) if True in moving else math.inf
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--world", default="basement")
@@ -82,16 +89,16 @@ def main(argv: list[str] | None = None) -> int:
                 if e.get("type") == "crosswalk_clear":
                     window = (trace[:, 0] >= e["t"]) & (trace[:, 0] <= e["t"] + AFTER_S)
                     if window.any():
-                        set_off.append(float(g[window].min()))
+                        set_off.append((float(g[window].min()), _starts_walking(ped, e["t"])))
         rows.append((seed, float(g[k]), float(trace[k, 0]), float(speed[min(k, len(speed) - 1)]), walking, set_off))
     print("| seed | least gap (m) | at t (s) | car speed there (m/s) | person | least gap in the 4 s after each crosswalk "
-          "release (m) |")
+          "release (m), the person setting off that many s after it |")
     print("|---|---|---|---|---|---|")
     for seed, gap, t, v, walking, set_off in sorted(rows):
-        after = ", ".join(f"{s:.2f}" for s in set_off) or "-"
+        after = ", ".join(f"{s:.2f} ({w:.1f} s)" for s, w in set_off) or "-"
         print(f"| {seed} | {gap:.2f} | {t:.1f} | {v:.2f} | {'walking' if walking else 'standing'} | {after} |")
     least = min(r[1] for r in rows)
-    releases = [s for r in rows for s in r[5]]
+    releases = [s for r in rows for s, _ in r[5]]
     print(f"\nleast gap over {len(rows)} runs: {least:.2f} m; after a crosswalk release: "
           f"{min(releases):.2f} m over {len(releases)} releases" if releases else f"\nleast gap: {least:.2f} m")
     return 0

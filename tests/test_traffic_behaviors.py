@@ -170,6 +170,15 @@ def test_a_person_standing_aside_lets_a_waiting_car_go_and_one_walking_towards_i
     for k in range(40):
         status, _ = rig2.tick(2.0 + 0.05 * k, at_line, speed=0.0, person=(10.0, 2.1))
     assert status == Status.RUNNING
+    # one already standing aside when the car came (never seen walking) may set off as the car does:
+    # the waiting car stays; once they have walked and stopped again, it goes
+    rig3 = Rig(StopForCrosswalk("late", traffic=str(world), map=str(room.parent / "room.yaml")), tmp_path)
+    for k in range(80):
+        status, _ = rig3.tick(0.05 * k, at_line, speed=0.0, person=(10.0, 1.7 + 0.9))
+    assert status == Status.RUNNING
+    statuses = [rig3.tick(4.0 + 0.05 * k, at_line, speed=0.0, person=(10.0, 1.7 + 0.9 - 0.015 * min(k, 10)))[0]
+                for k in range(60)]
+    assert statuses[10] == Status.RUNNING and statuses[-1] == Status.FAILURE
 
 
 # --- StopForLight and the amber phase, on the simulator's own frames --------------------------------
