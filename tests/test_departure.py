@@ -103,57 +103,38 @@ root:
 def test_the_tree_backs_out_of_a_dead_end_and_drives_to_a_goal_behind_it(tmp_path: Path):
     import py_trees
 
-    from bridges.types import Odometry, Scan
-    from racetree.arbiter import Arbiter
-    from racetree.bus import Events
-    from racetree.clock import SimClock
-    from racetree.loader import load
+    from tests.test_navigation_behaviors import TreeRig
 
-    car_mod = pytest.importorskip("sim.car")
     lidar_mod = pytest.importorskip("sim.lidar")
+
+    class LidarRig(TreeRig):
+        """The simulator's car and LiDAR on the dead-end map."""
+
+        def __init__(self, *args):
+            super().__init__(*args)
+            self.lidar, self.hit = lidar_mod.Lidar(args[1]), False
+
+        def ranges(self, s, obstacle):
+            return self.lidar.scan(s.x, s.y, s.yaw)
+
+        def step(self, obstacle=False):
+            d = super().step(obstacle)
+            self.hit |= self.car.colliding
+            return d
+
     occ = _dead_end()
     map_file = save_map(occ, tmp_path / "dead_end.yaml")
     lane_file = save_centerline(np.array([[0.5, 0.0], [5.5, 0.0]]), tmp_path / "lane.json")
     tree_file = tmp_path / "tree.yaml"
     tree_file.write_text(DEAD_END_TREE.format(map=map_file, lane=lane_file))
     py_trees.blackboard.Blackboard.clear()
-    clock = SimClock()
-    clock.set(0.0)
-    arbiter, events = Arbiter(clock), Events(None, clock)
-    tree = py_trees.trees.BehaviourTree(load(tree_file).build())
-    tree.setup(timeout=5.0, clock=clock, arbiter=arbiter, events=events, profile=None)
-    bb = py_trees.blackboard.Client(name="rig")
-    for key in ("/sensors/pose", "/sensors/pose_received", "/sensors/scan", "/sensors/scan_received",
-                "/sensors/odom", "/mission/goals", "/mission/goals_version"):
-        bb.register_key(key=key, access=py_trees.common.Access.WRITE)
-    bb.set("/mission/goals", [GOAL])
-    bb.set("/mission/goals_version", 1)
-    car = car_mod.Car(car_mod.CarParams(), *START, occ)
-    lidar = lidar_mod.Lidar(occ)
-    lp = lidar.p
-    t, speeds, hit = 0.0, [], False
-    while t < 30.0 and not any(e["type"] == "goal_reached" for e in events.recent):
-        clock.set(t)
-        s = car.state
-        bb.set("/sensors/pose", Odometry(t, s.x, s.y, s.yaw, s.speed, 0.0, "map"))
-        bb.set("/sensors/pose_received", t)
-        bb.set("/sensors/scan", Scan(t, lp.angle_min, lp.angle_increment, lp.min_range, lp.max_range,
-                                     lidar.scan(s.x, s.y, s.yaw)))
-        bb.set("/sensors/scan_received", t)
-        bb.set("/sensors/odom", Odometry(t, s.x, s.y, s.yaw, s.speed))
-        tree.tick()
-        d = arbiter.decide()
-        speeds.append(s.speed)
-        car.command(t, d.speed, d.steering_angle)
-        for _ in range(4):
-            car.step(t, 0.005)
-            hit |= car.colliding
-            t = round(t + 0.005, 6)
-    kinds = [e["type"] for e in events.recent]
+    rig = LidarRig(tree_file, occ, START)
+    rig.goals([GOAL], 1)
+    rig.run_until(lambda d: "goal_reached" in rig.event_types(), 30.0)
+    kinds = rig.event_types()
     py_trees.blackboard.Blackboard.clear()
-    assert "goal_reached" in kinds, kinds
     assert "departure_planned" in kinds and "departure_done" in kinds
     assert kinds.index("departure_planned") < kinds.index("departure_done") < kinds.index("goal_reached")
-    assert "recovery" not in kinds and not hit  # planned, not patched by a safety stop and a back-up
-    assert min(speeds) < -0.2  # it did reverse
-    assert math.hypot(car.state.x - GOAL[0], car.state.y - GOAL[1]) < 0.5
+    assert "recovery" not in kinds and not rig.hit  # planned, not patched by a safety stop and a back-up
+    assert min(d.speed for _, d in rig.decisions) < -0.2  # it did reverse
+    assert math.hypot(rig.car.state.x - GOAL[0], rig.car.state.y - GOAL[1]) < 0.5

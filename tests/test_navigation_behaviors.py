@@ -549,10 +549,8 @@ class TreeRig(Rig):
         s = self.car.state
         self.clock.set(self.t)
         self.pose(s.x, s.y, s.yaw, s.speed, self.t)
-        ranges = np.full(1081, np.inf, np.float32)
-        if obstacle:
-            ranges[530:550] = 0.4
-        self.bb.set("/sensors/scan", Scan(self.t, -math.radians(135), math.radians(270) / 1080, 0.06, 10.0, ranges))
+        self.bb.set("/sensors/scan", Scan(self.t, -math.radians(135), math.radians(270) / 1080, 0.06, 10.0,
+                                          self.ranges(s, obstacle)))
         self.bb.set("/sensors/scan_received", self.t)
         self.bb.set("/sensors/odom", Odometry(self.t, 0.0, 0.0, 0.0, s.speed))
         self.tree.tick()
@@ -563,6 +561,13 @@ class TreeRig(Rig):
             self.car.step(self.t, 0.005)
             self.t = round(self.t + 0.005, 6)
         return d
+
+    def ranges(self, s, obstacle: bool) -> np.ndarray:
+        """The LiDAR's 1081 ranges: nothing, or a wall 0.4 m straight ahead."""
+        ranges = np.full(1081, np.inf, np.float32)
+        if obstacle:
+            ranges[530:550] = 0.4
+        return ranges
 
     def run_until(self, cond, tmax, **kw):
         while self.t < tmax:

@@ -61,14 +61,13 @@ def test_the_line_is_across_the_objects_facing_or_the_cars_heading():
 
 
 class Rig:
-    def __init__(self, leaf, tmp_path):
+    def __init__(self, leaf, tmp_path, keys=("/sensors/scan", "/sensors/scan_received")):
         self.clock = SimClock()
         self.clock.set(0.0)
         self.arbiter = Arbiter(self.clock)
         self.events = Events(None, self.clock)
         self.bb = py_trees.blackboard.Client(name="rig")
-        for key in ("/sensors/pose", "/sensors/pose_received", "/sensors/scan", "/sensors/scan_received",
-                    "/sensors/odom"):
+        for key in ("/sensors/pose", "/sensors/pose_received", "/sensors/odom", *keys):
             self.bb.register_key(key=key, access=Access.WRITE)
         self.leaf = leaf
         leaf.setup(clock=self.clock, arbiter=self.arbiter, events=self.events, profile=None)
@@ -185,7 +184,7 @@ def test_a_person_standing_aside_lets_a_waiting_car_go_and_one_walking_towards_i
 LIGHT = (10.0, 2.2, math.pi)  # in a 14 x 4 m room, facing a car that drives along y = 3 towards +x
 
 
-class LightRig:
+class LightRig(Rig):
     """StopForLight with a light in a room the simulator's camera renders, the car driven by hand."""
 
     def __init__(self, tmp_path):
@@ -197,16 +196,7 @@ class LightRig:
         light = {"x": LIGHT[0], "y": LIGHT[1], "yaw": LIGHT[2], "red_s": 5.0, "green_s": 5.0}
         path = box_world(tmp_path, size=(14.0, 4.0), start=(1.0, 3.0, 0.0), extra={"traffic_lights": [light]})
         self.camera = Camera(load_world(path), CameraParams(noise_std=0.0, gain_std=0.0, bias_std=0.0))
-        self.leaf = StopForLight("light", traffic=str(path))
-        self.clock = SimClock()
-        self.clock.set(0.0)
-        self.arbiter = Arbiter(self.clock)
-        self.events = Events(None, self.clock)
-        self.bb = py_trees.blackboard.Client(name="rig")
-        for key in ("/sensors/pose", "/sensors/pose_received", "/sensors/odom", "/sensors/image",
-                    "/sensors/image_received"):
-            self.bb.register_key(key=key, access=Access.WRITE)
-        self.leaf.setup(clock=self.clock, arbiter=self.arbiter, events=self.events, profile=None)
+        super().__init__(StopForLight("light", traffic=str(path)), tmp_path, ("/sensors/image", "/sensors/image_received"))
         self.t = 0.0
 
     def tick(self, x, speed, lamp):
