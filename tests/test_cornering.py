@@ -77,3 +77,21 @@ def test_a_radius_the_body_does_not_fit_is_refused():
     lane = offset_polyline(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]), D)
     with pytest.raises(ValueError, match="corner radius"):
         round_left_corners(lane, D, 0.2, HALF, MARGIN)
+
+
+def test_a_right_corner_becomes_a_fillet_inside_it_and_a_short_jog_one_corner():
+    from skills.cornering import round_corners
+
+    centre = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, -10.0]])  # a right turn: the lane on its inside
+    lane = offset_polyline(centre, D)
+    out = round_corners(lane, D, 1.2, HALF, MARGIN, right_radius=1.2)
+    assert np.allclose(out[0], lane[0]) and np.allclose(out[-1], lane[-1])
+    assert _turning_radius(out) >= 1.2 - 1e-6  # drivable, where the sharp corner was not
+    # inside the sharp lane corner, so never nearer the centerline than the lane itself
+    assert min(nearest_point(centre, p).distance for p in _dense(out)) >= D - 1e-9
+    assert np.hypot(*(_dense(out) - lane[1]).T).min() > 0.4  # the fillet's middle: 1.2 (sqrt 2 - 1) = 0.5 m in
+    # the course's 0.8 m jog (two right turns of about 45 degrees) is one corner, rounded as one
+    jog = np.array([[0.0, 0.0], [10.0, 0.0], [10.57, -0.57], [10.57, -10.0]])
+    out = round_corners(offset_polyline(jog, D), D, 1.2, HALF, MARGIN, right_radius=1.2)
+    assert _turning_radius(out) >= 1.2 - 1e-6
+    assert min(nearest_point(jog, p).distance for p in _dense(out)) >= D - 1e-3
