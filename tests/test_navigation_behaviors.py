@@ -15,6 +15,7 @@ import py_trees
 import pytest
 from py_trees.common import Access, Status
 
+from behaviors.common import Wait
 from behaviors.navigation import (
     SIM_GOAL_TOLERANCE,
     FollowPath,
@@ -316,6 +317,23 @@ def test_a_leg_without_lane_keeps_to_the_lane_side_and_a_car_on_its_goal_is_ther
     assert rig.bb.get("/mission/reached") == (1, 0)
 
 
+def test_a_route_of_single_point_pieces_never_fails_the_leg(world):
+    """A car on the lane, a goal on the lane point where the car joins it, a lane of a few
+    micrometres: pieces that are single points or joints of two equal points must make a route
+    (the basement's leg 4 once failed with 'a polyline needs at least 2 distinct points')."""
+    plan = _planner(world)
+    plan.setup()
+    on_lane = (2.0, 1.0 - LANE)
+    cases = [(on_lane, 0.0, on_lane), (on_lane, 0.0, (2.0 + 1e-7, 1.0 - LANE)), (on_lane, 0.0, (2.0, 1.0 - LANE + 1e-7)),
+             (on_lane, math.pi, on_lane), ((9.0 + LANE, 4.0), math.pi / 2, (9.0 + LANE, 4.0 + 1e-6))]
+    rng = np.random.default_rng(3)
+    cases += [(on_lane, float(rng.uniform(-0.5, 0.5)), (2.0 + float(d), 1.0 - LANE)) for d in rng.uniform(0, 1e-3, 20)]
+    for start, yaw, goal in cases:
+        route, reverse = plan.route(start, yaw, goal)
+        assert route.ndim == 2 and len(route) >= 2 and np.isfinite(route).all(), (start, yaw, goal)
+        assert np.allclose(route[-1], goal, atol=1e-6) and reverse >= 0.0
+
+
 def test_setup_names_a_broken_map(tmp_path, world):
     bad = tmp_path / "bad.yaml"
     bad.write_text("image: missing.png\nresolution: 0.05\norigin: [0, 0, 0]\n")
@@ -471,11 +489,12 @@ def test_city_tree_checks_and_has_recovery_and_safety_first_and_idle_last():
     root = spec.root
     assert root.kind.name == "Selector" and root.params.get("memory") is False
     names = [c.name for c in root.children]
-    assert names[:2] == ["Recovery", "Safety"] and names[-1] == "Idle" and "Mission" in names
+    # Localize first (it never decides: the car's pose, or the service's own without one)
+    assert names[:3] == ["Localize", "Recovery", "Safety"] and names[-1] == "Idle" and "Mission" in names
     kinds = {n.kind.name: n for n in root.iterate()}
     for leaf in ("ObstacleAhead", "SelectGoal", "PlanPath", "FollowPath", "Wait", "MarkGoalDone"):
         assert leaf in kinds
-    assert kinds["Wait"].params["duration"] == 5.0
+    assert kinds["Wait"].params["duration"] == 5.0 and kinds["Wait"].params["resume"] is True
     assert Path(kinds["PlanPath"].params["map"]).name == "city.yaml"
     assert kinds["PlanPath"].params["lane_offset"] == pytest.approx(LANE)
 
@@ -532,10 +551,8 @@ class TreeRig(Rig):
         s = self.car.state
         self.clock.set(self.t)
         self.pose(s.x, s.y, s.yaw, s.speed, self.t)
-        ranges = np.full(1081, np.inf, np.float32)
-        if obstacle:
-            ranges[530:550] = 0.4
-        self.bb.set("/sensors/scan", Scan(self.t, -math.radians(135), math.radians(270) / 1080, 0.06, 10.0, ranges))
+        self.bb.set("/sensors/scan", Scan(self.t, -math.radians(135), math.radians(270) / 1080, 0.06, 10.0,
+                                          self.ranges(s, obstacle)))
         self.bb.set("/sensors/scan_received", self.t)
         self.bb.set("/sensors/odom", Odometry(self.t, 0.0, 0.0, 0.0, s.speed))
         self.tree.tick()
@@ -546,6 +563,13 @@ class TreeRig(Rig):
             self.car.step(self.t, 0.005)
             self.t = round(self.t + 0.005, 6)
         return d
+
+    def ranges(self, s, obstacle: bool) -> np.ndarray:
+        """The LiDAR's 1081 ranges: nothing, or a wall 0.4 m straight ahead."""
+        ranges = np.full(1081, np.inf, np.float32)
+        if obstacle:
+            ranges[530:550] = 0.4
+        return ranges
 
     def run_until(self, cond, tmax, **kw):
         while self.t < tmax:
@@ -700,3 +724,42 @@ def test_an_unplannable_leg_fails_the_mission_with_its_reason_never_completes_it
     # new goals clear the failure and the mission goes on
     rig.goals([(6.0, 1.0 - LANE)], 2)
     rig.run_until(lambda d: d.reason == "following route", rig.t + 2.0)
+
+
+def test_a_preemption_in_the_goal_wait_resumes_it_with_the_time_already_waited(world, tmp_path):
+    """Issue 12: interrupts resume, never restart. A safety stop 1 s into a 2 s wait at the goal:
+    the wait ends about 1 s after the car is released, not 2 s."""
+    tree_file = tmp_path / "loop_city.yaml"
+    tree_file.write_text(CITY_LIKE.replace("{{type: Wait, duration: 1.0}}", "{{type: Wait, duration: 2.0, resume: true}}")
+                         .format(map=world[0], lane=world[1]))
+    plan_map = PlanPath("probe", map=str(world[0]), centerline=str(world[1]))
+    plan_map.setup()
+    rig = TreeRig(tree_file, plan_map.planner.map, (1.5, 1.0 - LANE, 0.0))
+    rig.goals([(9.0 + LANE, 4.0)], 1)
+    rig.run_until(lambda d: d.reason == "waiting", 40.0)
+    waiting_from = rig.t
+    while rig.t < waiting_from + 1.0:
+        assert rig.step().reason == "waiting"
+    for _ in range(25):
+        assert rig.step(obstacle=True).priority == Priority.SAFETY
+    released = rig.run_until(lambda d: d.priority != Priority.SAFETY, rig.t + 3.0) and rig.t
+    rig.run_until(lambda d: "goal_reached" in rig.event_types(), released + 3.0)
+    assert 0.85 <= rig.t - released <= 1.2, rig.t - released  # the 1 s left, not the whole 2 s again
+
+
+def test_a_resumed_wait_starts_afresh_for_another_arrival():
+    wait = Wait("wait", duration=2.0, resume=True)
+    rig = Rig(wait)
+    rig.bb.set("/mission/reached", (1, 0))
+    for k in range(50):  # 1 s of 2
+        rig.clock.set(0.02 * k)
+        assert rig.tick(wait) == Status.RUNNING
+    wait.stop(Status.INVALID)  # preempted
+    rig.clock.set(3.0)
+    rig.tick(wait)
+    assert wait.feedback_message == "1.0/2.0 s"  # the preemption's 2 s do not count, the 1 s waited does
+    wait.stop(Status.INVALID)
+    rig.bb.set("/mission/reached", (1, 1))  # the next goal
+    rig.clock.set(5.0)
+    rig.tick(wait)
+    assert wait.feedback_message == "0.0/2.0 s"
