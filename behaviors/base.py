@@ -239,6 +239,17 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         self.status = new_status
         yield self
 
+    def stop(self, new_status: py_trees.common.Status) -> None:
+        """py_trees' ``Behaviour.stop`` (terminate, set the status, reset the iterator) without
+        formatting its debug line when py_trees does not log at debug level: the city tree stops
+        a few hundred leaves a second, and the line's two enum formats were most of the cost."""
+        if py_trees.logging.level < py_trees.logging.Level.INFO:
+            super().stop(new_status)
+            return
+        self.terminate(new_status)
+        self.status = new_status
+        self.iterator = self.tick()
+
     def fault(self, exc: Exception) -> py_trees.common.Status:
         """FAILURE, with the error as the feedback message; the leaf's proposals and speed limit
         are withdrawn and a stop at :data:`FAULT_PRIORITY` holds the car (until the leaf updates

@@ -12,6 +12,7 @@ from behaviors.proposals import Priority
 from behaviors.registry import register
 from skills.maps import MapError, load_map
 from skills.pedestrians import Tracker, clusters, in_the_way, pose_at, scan_points, to_map
+from skills.safety import BeamDirections
 from skills.trajectory import arc_lengths, is_degenerate, nearest_point, slice_by_arc
 
 REASON = "yielding to pedestrian"
@@ -77,6 +78,7 @@ class YieldToPedestrian(RaceBehaviour):
     def setup(self, **kwargs) -> None:
         super().setup(**kwargs)
         self.tracker = Tracker(min_travel=self.p.min_travel)
+        self.directions = BeamDirections()  # the beams' cos and sin, kept between scans
         self.floor = self.open_floor = None
         if self.p.map is not None:
             try:
@@ -110,7 +112,8 @@ class YieldToPedestrian(RaceBehaviour):
         if scan.stamp == self.scan_stamp:
             return  # one tracker step per scan, not per tick
         self.scan_stamp = scan.stamp
-        pts = scan_points(scan.ranges, scan.angles, scan.range_min, self.p.look_ahead + 3.0, self.p.lidar_x)
+        pts = scan_points(scan.ranges, scan.angles, scan.range_min, self.p.look_ahead + 3.0, self.p.lidar_x,
+                          self.directions.of(scan.angles))
         odom = self.read("odom") or pose
         skew = min(max(scan.stamp - pose.stamp, -self.p.max_age), self.p.max_age)
         pts = to_map(pts, *pose_at(pose.x, pose.y, pose.yaw, odom.speed, odom.yaw_rate, skew))

@@ -33,6 +33,7 @@ from skills.colour import ColourTable, FrameColours
 from skills.homography import Homography
 from skills.maps import MapError, load_map
 from skills.pedestrians import scan_points
+from skills.safety import BeamDirections
 from skills.stoplight import (
     GREEN,
     NONE,
@@ -482,6 +483,7 @@ class StopForCrosswalk(_TrafficStop):
         except MapError as exc:
             raise MapError(f"{self.name}: {exc}") from exc
         self.open_floor = self.floor.inflated_free(self.p.wall_clearance)  # where a return can only be a person
+        self.directions = BeamDirections()  # the beams' cos and sin, kept between scans
         self.blocked_until = -math.inf
         self.scan_stamp = None
         self.people = None  # the returns on the crosswalk ahead, last scan
@@ -495,7 +497,8 @@ class StopForCrosswalk(_TrafficStop):
     def _on_it(self, scan, pose, cw: MappedCrosswalk, offset: float):
         """The returns on ``cw`` in the car's way (map frame, N x 2) and their offsets across the
         road from the car's line (N)."""
-        pts = scan_points(scan.ranges, scan.angles, scan.range_min, self.p.reach + 4.0, self.p.lidar_x)
+        pts = scan_points(scan.ranges, scan.angles, scan.range_min, self.p.reach + 4.0, self.p.lidar_x,
+                          self.directions.of(scan.angles))
         c, s = math.cos(pose.yaw), math.sin(pose.yaw)
         mx, my = pose.x + c * pts[:, 0] - s * pts[:, 1], pose.y + s * pts[:, 0] + c * pts[:, 1]
         wc, ws = math.cos(cw.yaw), math.sin(cw.yaw)

@@ -37,12 +37,18 @@ class Cluster:
 
 
 def scan_points(ranges: np.ndarray, angles: np.ndarray, range_min: float = 0.0, max_range: float = math.inf,
-                x_offset: float = 0.0) -> np.ndarray:
-    """The finite returns in [range_min, max_range) as (N, 2) points in the car frame, in beam order."""
+                x_offset: float = 0.0, directions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """The finite returns in [range_min, max_range) as (N, 2) points in the car frame, in beam order.
+
+    ``directions``: cos and sin of ``angles`` (skills.safety.BeamDirections), for a caller that
+    reads every scan of one LiDAR; numpy's cos and sin give each beam the same value over all
+    beams as over the kept ones, so the points are bit for bit the same."""
     r = np.asarray(ranges, dtype=np.float64)
-    a = np.asarray(angles, dtype=np.float64)
     ok = np.isfinite(r) & (r >= range_min) & (r < max_range)
-    r, a = r[ok], a[ok]
+    r = r[ok]
+    if directions is not None and directions[0].shape == ok.shape and directions[0].dtype == np.float64:
+        return np.column_stack([r * directions[0][ok] + x_offset, r * directions[1][ok]])
+    a = np.asarray(angles, dtype=np.float64)[ok]
     return np.column_stack([r * np.cos(a) + x_offset, r * np.sin(a)])
 
 
@@ -54,14 +60,16 @@ def clusters(points: np.ndarray, gap: float = 0.2, min_points: int = 3, max_widt
         return []
     step = np.hypot(*np.diff(pts, axis=0).T)
     cuts = np.flatnonzero(step > gap) + 1
+    # The runs' bounds and widths at once, and a mean only for those that pass: a scan has a
+    # hundred runs or so, nearly all walls or single returns.
+    starts = np.concatenate(([0], cuts))
+    ends = np.concatenate((cuts, [len(pts)]))
+    width = np.hypot(*(pts[ends - 1] - pts[starts]).T)
+    keep = np.flatnonzero((ends - starts >= min_points) & (width <= max_width))
     out = []
-    for run in np.split(pts, cuts):
-        if len(run) < min_points:
-            continue
-        width = float(np.hypot(*(run[-1] - run[0])))
-        if width <= max_width:
-            c = run.mean(axis=0)
-            out.append(Cluster(float(c[0]), float(c[1]), width, len(run)))
+    for k in keep:
+        c = pts[starts[k]:ends[k]].mean(axis=0)
+        out.append(Cluster(float(c[0]), float(c[1]), float(width[k]), int(ends[k] - starts[k])))
     return out
 
 
