@@ -23,6 +23,7 @@ import cv2
 import yaml
 import zenoh
 
+from sim import faults as faultlib
 from sim import imperfections, track_lanes
 from sim.camera import CameraParams
 from sim.car import CarParams
@@ -71,6 +72,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--startup-timeout", type=float, default=60.0,
                         help="wall seconds to wait for the service's liveliness token")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                        help="inject a fault (repeatable): CHANNEL-KIND@START:DURATION[,PARAM], e.g. "
+                             f"scan-dropout@20:0.5; kinds: {', '.join(faultlib.KINDS)} (docs/sim.md)")
+    parser.add_argument("--max-age", action="append", default=[], metavar="CHANNEL=S",
+                        help="the input deadline the fault report judges staleness by (default: the profile's "
+                             "per-input maximum age; the clock's: the car's 0.25 s command expiry)")
+    parser.add_argument("--stale-reaction", type=float, default=0.1, metavar="S",
+                        help="reaction allowed after an input's deadline before the car must brake (0.1 s)")
     parser.add_argument("--record", metavar="FILE.mcap",
                         help="record the run's Zenoh traffic to this MCAP file (racetree record)")
 
@@ -99,6 +108,24 @@ def _tick_hz(profile: str) -> float:
         return float(yaml.safe_load(path.read_text())["rates"]["tick_hz"])
     except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
         return 50.0
+
+
+def profile_max_ages(profile: str) -> dict[str, float]:
+    """Each input's maximum age from the car profile (read as YAML: the simulator never imports
+    racetree): ``limits.max_age_s: {scan: S, ...}``, else ``limits.sensor_timeout_s`` for every
+    sensor; the clock's is the car's command expiry (the mux stops a car whose commands stop)."""
+    path = Path(profile)
+    if not path.is_file():
+        path = ROOT / "racetree" / "profiles" / f"{profile}.yaml"
+    try:
+        limits = (yaml.safe_load(path.read_text()) or {}).get("limits") or {}
+    except (OSError, AttributeError, yaml.YAMLError):
+        limits = {}
+    default = float(limits.get("sensor_timeout_s", 0.5))
+    ages = {ch: default for ch in faultlib.SENSORS}
+    ages.update({k: float(v) for k, v in (limits.get("max_age_s") or {}).items() if k in faultlib.CHANNELS})
+    ages.setdefault("clock", SimNode.COMMAND_TIMEOUT_S)
+    return ages
 
 
 def mission_goals(world, goals: list[tuple[float, float]], tolerance: float) -> list[tuple[float, float]]:
@@ -173,6 +200,13 @@ def run(args: argparse.Namespace) -> int:
         for k, (gx, gy) in enumerate(goals):
             if not world.map.is_free_world(gx, gy):
                 return _bad(f"--goals: goal {k + 1} ({gx:g}, {gy:g}) is not on a free cell of {world.map.source}")
+    try:
+        faults = faultlib.parse_faults(args.fault)
+        max_ages = {**profile_max_ages(args.profile), **faultlib.parse_max_ages(args.max_age)}
+    except faultlib.FaultError as exc:
+        return _bad(str(exc))
+    if not (math.isfinite(args.stale_reaction) and args.stale_reaction >= 0):
+        return _bad(f"--stale-reaction must be a number >= 0, got {args.stale_reaction}")
     for name in ("camera_noise", "camera_exposure", "camera_blur", "camera_latency"):
         value = getattr(args, name)
         if not (math.isfinite(value) and value >= 0):
@@ -227,7 +261,12 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(f"sim: router on tcp/127.0.0.1:{port}; waiting for racetree/alive/*", file=sys.stderr)
         sim = Simulation(world, config)
-        node = SimNode(sim, session, tick_s=tick_s, realtime=args.realtime,
+        injector = None
+        if faults:
+            periods = {"scan": 1.0 / config.lidar.rate_hz, "pose": 1.0 / config.lidar.rate_hz,
+                       "image": 1.0 / config.camera.rate_hz, "odom": 1.0 / config.odom_rate_hz, "clock": tick_s}
+            injector = faultlib.FaultInjector(faults, tick_s, {"image": config.camera.latency_s}, periods)
+        node = SimNode(sim, session, tick_s=tick_s, realtime=args.realtime, faults=injector,
                        peer_alive=(lambda: proc.poll() is None) if proc is not None else None)
         alive = _wait_alive(session, proc, args.startup_timeout)
         if alive is None:
@@ -256,6 +295,10 @@ def run(args: argparse.Namespace) -> int:
             _progress(node)
             print(file=sys.stderr)
         report = sim.report(wall)
+        if injector is not None:
+            car = config.car
+            report["faults"] = injector.report(max_ages, args.stale_reaction, car.latency_s, car.max_accel,
+                                               car.max_decel)
         text = json.dumps(report, indent=2)
         print(text)
         if args.report:

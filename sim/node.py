@@ -43,6 +43,7 @@ from bridges.cdr import CLOCK, DRIVE, IMAGE, ODOMETRY, SCAN, DecodeError
 from bridges.keystyle import make_style
 from bridges.types import Drive
 from sim.engine import Sample, Simulation
+from sim.faults import Delivery, FaultInjector
 
 #: channel -> (ROS topic, codec); the defaults of racetree's sim profile (docs/keys.md)
 TOPICS = {
@@ -86,16 +87,20 @@ class NodeStats:
     drives: int = 0
     safety: int = 0
     dropped: int = 0  # payloads that failed to decode
+    withheld_clocks: int = 0  # clocks a fault withheld or spoiled: no drive is waited for
     last_error: str = ""
     published: dict[str, int] = field(default_factory=dict)
 
 
 class SimNode:
+    COMMAND_TIMEOUT_S = 0.25  # the car's mux: a command older than this stops the car
+
     def __init__(self, sim: Simulation, session: zenoh.Session, tick_s: float = 0.02, key_style: str = "ros2dds",
-                 drive_timeout_s: float = 30.0, command_timeout_s: float = 0.25, safety_fresh_s: float = 0.25,
+                 drive_timeout_s: float = 30.0, command_timeout_s: float = COMMAND_TIMEOUT_S, safety_fresh_s: float = 0.25,
                  realtime: bool = False, topics: dict | None = None, overlap: bool | None = None,
-                 peer_alive: Callable[[], bool] | None = None):
+                 peer_alive: Callable[[], bool] | None = None, faults: FaultInjector | None = None):
         self.sim = sim
+        self.faults = faults
         self.session = session
         self.tick_s = tick_s
         # Generous: a slow answer (numba compiling on a cold cache, a loaded machine) must not
@@ -118,7 +123,8 @@ class SimNode:
         self._clocks = 0  # clocks published so far (ticks 0 .. _clocks - 1)
         self._backlog: deque[tuple[str, zenoh.ZBytes | Future]] = deque()  # puts behind a frame, in order
         # Samples waiting for their delivery tick (camera frames: capture + latency), by tick.
-        self._due: dict[int, list[tuple[Sample, Future | None]]] = {}
+        self._due: dict[int, list[tuple[Delivery, Future | None]]] = {}
+        self._no_clock: set[int] = set()  # ticks whose clock a fault withheld or spoiled
         self._camera_latency = sim.cfg.camera.latency_s
         self.stats = NodeStats()
         self.topics = dict(TOPICS, **(topics or {}))
@@ -129,6 +135,8 @@ class SimNode:
         self._pubs = {ch: session.declare_publisher(style.key(topic, codec.typename),
                                                     congestion_control=zenoh.CongestionControl.BLOCK)
                       for ch, (topic, codec) in self.topics.items() if ch not in ("drive", "safety")}
+        if faults is not None:
+            faults.matching = lambda channel: self._pubs[channel].matching_status.matching
         self._cond = threading.Condition()
         self._drives: dict[int, Drive] = {}  # stamp in ns -> command, for ticks not yet consumed
         self._safety: list[Drive] = []  # safety commands by stamp, the newest last
@@ -164,6 +172,8 @@ class SimNode:
             key = round(d.stamp * 1e9)
             if key >= round(self._t * 1e9) - 1:  # late answers to past ticks are of no use
                 self._drives[key] = d
+            if self.faults is not None:
+                self.faults.drive_came(round(d.stamp / self.tick_s), time.perf_counter())
             self._cond.notify_all()
 
     def _on_safety(self, payload: bytes) -> None:
@@ -193,7 +203,8 @@ class SimNode:
         n = self.stats.ticks
         t = self._t
         want = round(t * 1e9)
-        deadline = time.perf_counter() + self.drive_timeout_s
+        # A tick whose clock a fault withheld gets no answer: the car's mux goes on without one.
+        deadline = time.perf_counter() + (0.0 if n in self._no_clock else self.drive_timeout_s)
         while True:  # the frames encoded meanwhile (they wake this wait) go out from here
             self.flush()
             with self._cond:
@@ -210,7 +221,11 @@ class SimNode:
             safety = next((c for c in reversed(self._safety) if c.stamp <= t + 1e-9), None)
             del self._safety[:sum(1 for c in self._safety if c.stamp < t - self.safety_fresh_s)]
         if drive is None:
-            self.stats.missed_ticks += 1
+            if n in self._no_clock:
+                self._no_clock.discard(n)
+                self.stats.withheld_clocks += 1
+            else:
+                self.stats.missed_ticks += 1
         else:
             self._last_cmd = (t, drive.speed, drive.steering_angle)
         if safety is not None and t - safety.stamp <= self.safety_fresh_s:
@@ -225,6 +240,10 @@ class SimNode:
         self._fill(n + 1 + self.lookahead)
         t_next = round((n + 1) * self.tick_s, 9)
         self.sim.commit(t_next)
+        if self.faults is not None:
+            s = self.sim.scored_state
+            self.faults.commanded(t, speed)
+            self.faults.observe(self.sim.scored_t, s.x, s.y, s.speed)
         with self._cond:
             self._t = t_next
 
@@ -239,10 +258,24 @@ class SimNode:
                 delay = self._wall0 + t_k - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
-            for smp, encoded in self._due.pop(k, ()):
-                self._publish(smp, encoded)
-            self._put("clock", zenoh.ZBytes(CLOCK.encode(t_k)))
+            for delivery, encoded in self._due.pop(k, ()):
+                self._publish(delivery, encoded, t_k)
+            self._put_clock(k, t_k)
             self._clocks += 1
+
+    def _put_clock(self, k: int, t_k: float) -> None:
+        payload = CLOCK.encode(t_k)
+        if self.faults is not None:
+            send, mangle = self.faults.clock(t_k)
+            if not send or mangle is not None:
+                self._no_clock.add(k)
+                if not send:
+                    return
+                payload = mangle(payload)
+            else:
+                self.faults.clock_put(k, time.perf_counter())
+            self.faults.arrived("clock", t_k, 0.0 if mangle is None else math.inf)
+        self._put("clock", zenoh.ZBytes(payload))
 
     def _schedule(self, smp: Sample, k: int) -> None:
         """Queue a sample of tick k for the clock it must precede: its own, or for a camera frame
@@ -252,18 +285,23 @@ class SimNode:
         due = k
         if smp.channel == "image":
             due = max(k, math.ceil(round((smp.stamp + self._camera_latency) / self.tick_s, 6)))
-        encoded = None
-        if smp.pending:
-            encoded = self._worker.submit(self._encode, smp)
-            encoded.add_done_callback(self._wake)  # a wait for a drive puts it out
-        self._due.setdefault(due, []).append((smp, encoded))
+        deliveries = [Delivery(due, smp)] if self.faults is None else self.faults.route(smp, due)
+        for d in deliveries:
+            encoded = None
+            if smp.pending:
+                encoded = self._worker.submit(self._encode, smp, d)
+                encoded.add_done_callback(self._wake)  # a wait for a drive puts it out
+            self._due.setdefault(max(d.tick, k), []).append((d, encoded))
 
     def _wake(self, _: Future) -> None:
         with self._cond:
             self._cond.notify_all()
 
-    def _publish(self, smp: Sample, encoded: Future | None) -> None:
-        self._put(smp.channel, encoded if encoded is not None else self._encode(smp))
+    def _publish(self, d: Delivery, encoded: Future | None, t_k: float) -> None:
+        channel = d.sample.channel
+        if self.faults is not None:
+            self.faults.arrived(channel, t_k, d.excess_s)
+        self._put(channel, encoded if encoded is not None else self._encode(d.sample, d))
 
     def _put(self, channel: str, payload: zenoh.ZBytes | Future) -> None:
         """Put now, or, behind a frame still encoding, as soon as it is: every put keeps its
@@ -286,9 +324,15 @@ class SimNode:
             backlog.popleft()
             self._pubs[channel].put(payload)
 
-    def _encode(self, smp: Sample) -> zenoh.ZBytes:
+    def _encode(self, smp: Sample, d: Delivery | None = None) -> zenoh.ZBytes:
+        value = smp.value
+        if d is not None and d.transform is not None:
+            value = d.transform(value)
+        payload = self._codecs[smp.channel].encode(value)
+        if d is not None and d.mangle is not None:
+            payload = d.mangle(payload)
         # Wrapped in ZBytes: put(ZBytes) of a 760 kB frame takes 0.09 ms, put(bytes) 0.23 ms.
-        return zenoh.ZBytes(self._codecs[smp.channel].encode(smp.value))
+        return zenoh.ZBytes(payload)
 
     def wall_elapsed(self) -> float:
         return 0.0 if self._wall0 is None else time.perf_counter() - self._wall0
