@@ -67,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", default="sim", help="car profile the service runs with (default: sim)")
     parser.add_argument("--tick-hz", type=float, help="service tick rate (default: the profile's rates.tick_hz)")
     parser.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
+    parser.add_argument("--connect", metavar="ENDPOINT",
+                        help="use this Zenoh router (e.g. zenohd on tcp/127.0.0.1:7447) instead of being one; "
+                             "the service connects to it too")
     parser.add_argument("--no-service", action="store_true",
                         help="do not start the service; wait for one started by hand (prints the port)")
     parser.add_argument("--startup-timeout", type=float, default=60.0,
@@ -168,6 +171,31 @@ def _wait_alive(session: zenoh.Session, proc: subprocess.Popen | None, timeout: 
     return None
 
 
+class ServiceWatch:
+    """Whether the service is there: its process runs (when the simulator started it) and its
+    liveliness token is up. While it is not (it died, or the router or link is down) the node
+    waits for no drive command: the car's mux runs out its last command and stops it, and the
+    world goes on at the wall clock's pace until the service is back."""
+
+    def __init__(self, session: zenoh.Session, proc: subprocess.Popen | None):
+        self.proc = proc
+        self.tokens: set[str] = set()
+        self.lost = 0  # times the last token went away
+        self._sub = session.liveliness().declare_subscriber("racetree/alive/*", self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.tokens.add(key)
+        elif key in self.tokens:
+            self.tokens.discard(key)
+            if not self.tokens:
+                self.lost += 1
+
+    def alive(self) -> bool:
+        return bool(self.tokens) and (self.proc is None or self.proc.poll() is None)
+
+
 def _stop(proc: subprocess.Popen | None, timeout: float = 5.0) -> None:
     if proc is None or proc.poll() is not None:
         return
@@ -238,7 +266,8 @@ def run(args: argparse.Namespace) -> int:
     # more per simulated second and no faster a run.
     cv2.setNumThreads(1)
     port = args.port or free_port()
-    session = zenoh.open(router_config(port))
+    endpoint = args.connect or f"tcp/127.0.0.1:{port}"
+    session = zenoh.open(client_config(args.connect) if args.connect else router_config(port))
     proc = None
     node = None
     recorder = None
@@ -248,7 +277,7 @@ def run(args: argparse.Namespace) -> int:
     scratch = None
     try:
         if args.record:
-            recorder = _start_recorder(args.record, port, args.startup_timeout)
+            recorder = _start_recorder(args.record, endpoint, args.startup_timeout)
             if recorder is None:
                 return 1
         if tree is not None:
@@ -256,18 +285,19 @@ def run(args: argparse.Namespace) -> int:
                 scratch = tempfile.TemporaryDirectory(prefix="racetree-sim-")
                 tree = _clockwise_tree(tree, Path(scratch.name))
             cmd = [sys.executable, "-m", "racetree", "run", str(tree), "--profile", args.profile,
-                   "--connect", f"tcp/127.0.0.1:{port}", *world_arguments(world, tree)]
+                   "--connect", endpoint, *world_arguments(world, tree)]
             proc = subprocess.Popen(cmd, stdout=sys.stderr, cwd=str(ROOT))
         else:
-            print(f"sim: router on tcp/127.0.0.1:{port}; waiting for racetree/alive/*", file=sys.stderr)
+            print(f"sim: {'connected to' if args.connect else 'router on'} {endpoint}; waiting for racetree/alive/*",
+                  file=sys.stderr)
         sim = Simulation(world, config)
         injector = None
         if faults:
             periods = {"scan": 1.0 / config.lidar.rate_hz, "pose": 1.0 / config.lidar.rate_hz,
                        "image": 1.0 / config.camera.rate_hz, "odom": 1.0 / config.odom_rate_hz, "clock": tick_s}
             injector = faultlib.FaultInjector(faults, tick_s, {"image": config.camera.latency_s}, periods)
-        node = SimNode(sim, session, tick_s=tick_s, realtime=args.realtime, faults=injector,
-                       peer_alive=(lambda: proc.poll() is None) if proc is not None else None)
+        watch = ServiceWatch(session, proc)
+        node = SimNode(sim, session, tick_s=tick_s, realtime=args.realtime, faults=injector, peer_alive=watch.alive)
         alive = _wait_alive(session, proc, args.startup_timeout)
         if alive is None:
             why = f"exited with code {proc.returncode}" if proc is not None and proc.poll() is not None else \
@@ -284,6 +314,8 @@ def run(args: argparse.Namespace) -> int:
                     print(f"\nsim: the service exited with code {proc.returncode} at t = {node.t:.2f} s",
                           file=sys.stderr)
                     break
+                if not watch.alive():
+                    time.sleep(tick_s)  # no service: the world goes on at the wall clock's pace
                 node.tick()
                 if not args.quiet and node.wall_elapsed() - last_line >= 1.0:
                     last_line = node.wall_elapsed()
@@ -368,13 +400,13 @@ def _clockwise_tree(tree: Path, out_dir: Path) -> Path:
     return tree_with(tree, out_dir / tree.name, "FollowLane", side="right")
 
 
-def _start_recorder(path: str, port: int, timeout: float) -> subprocess.Popen | None:
+def _start_recorder(path: str, endpoint: str, timeout: float) -> subprocess.Popen | None:
     """``racetree record`` as a process of its own (the simulator never imports racetree), started
     before the service and waited for (its liveliness token), so the file holds the whole run."""
-    cmd = [sys.executable, "-m", "racetree", "record", path, "--connect", f"tcp/127.0.0.1:{port}"]
+    cmd = [sys.executable, "-m", "racetree", "record", path, "--connect", endpoint]
     proc = subprocess.Popen(cmd, stdout=sys.stderr, cwd=str(ROOT))
     deadline = time.monotonic() + timeout
-    with zenoh.open(client_config(port)) as probe:
+    with zenoh.open(client_config(endpoint)) as probe:
         while time.monotonic() < deadline and proc.poll() is None:
             if any(r.ok is not None for r in probe.liveliness().get("racetree/recorder/*", timeout=0.5)):
                 return proc

@@ -72,10 +72,12 @@ def router_config(port: int) -> zenoh.Config:
     return conf
 
 
-def client_config(port: int) -> zenoh.Config:
+def client_config(port: int | str) -> zenoh.Config:
+    """A client of the router on 127.0.0.1:``port``, or at the endpoint ``port`` names."""
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    endpoint = port if isinstance(port, str) else f"tcp/127.0.0.1:{port}"
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
 
@@ -124,7 +126,9 @@ class SimNode:
         self._backlog: deque[tuple[str, zenoh.ZBytes | Future]] = deque()  # puts behind a frame, in order
         # Samples waiting for their delivery tick (camera frames: capture + latency), by tick.
         self._due: dict[int, list[tuple[Delivery, Future | None]]] = {}
-        self._no_clock: set[int] = set()  # ticks whose clock a fault withheld or spoiled
+        # Ticks whose drive is not waited for: their clock was withheld or spoiled by a fault
+        # (False), or put while the service was away (True: a missed tick).
+        self._no_clock: dict[int, bool] = {}
         self._camera_latency = sim.cfg.camera.latency_s
         self.stats = NodeStats()
         self.topics = dict(TOPICS, **(topics or {}))
@@ -203,14 +207,19 @@ class SimNode:
         n = self.stats.ticks
         t = self._t
         want = round(t * 1e9)
-        # A tick whose clock a fault withheld gets no answer: the car's mux goes on without one.
+        # A tick whose clock a fault withheld, or that went out while the service was away, gets
+        # no answer: the car's mux goes on without one.
         deadline = time.perf_counter() + (0.0 if n in self._no_clock else self.drive_timeout_s)
         while True:  # the frames encoded meanwhile (they wake this wait) go out from here
             self.flush()
             with self._cond:
                 match = next((k for k in self._drives if abs(k - want) <= 1), None)
                 remaining = deadline - time.perf_counter()
-                if match is not None or remaining <= 0 or (self.peer_alive is not None and not self.peer_alive()):
+                # The service answers its clocks in order: an answer to a later one means this
+                # clock never reached it (lost while the link was down).
+                answered_later = any(k > want + 1 for k in self._drives)
+                if match is not None or remaining <= 0 or answered_later or (
+                        self.peer_alive is not None and not self.peer_alive()):
                     break
                 if not (self._backlog and self._backlog[0][1].done()):
                     self._cond.wait(min(remaining, 0.5))
@@ -220,12 +229,12 @@ class SimNode:
             # The service sends a tick's safety command before its drive, so it is here too.
             safety = next((c for c in reversed(self._safety) if c.stamp <= t + 1e-9), None)
             del self._safety[:sum(1 for c in self._safety if c.stamp < t - self.safety_fresh_s)]
+        counts_as_missed = self._no_clock.pop(n, True)
         if drive is None:
-            if n in self._no_clock:
-                self._no_clock.discard(n)
-                self.stats.withheld_clocks += 1
-            else:
+            if counts_as_missed:
                 self.stats.missed_ticks += 1
+            else:
+                self.stats.withheld_clocks += 1
         else:
             self._last_cmd = (t, drive.speed, drive.steering_angle)
         if safety is not None and t - safety.stamp <= self.safety_fresh_s:
@@ -265,10 +274,12 @@ class SimNode:
 
     def _put_clock(self, k: int, t_k: float) -> None:
         payload = CLOCK.encode(t_k)
+        if self.peer_alive is not None and not self.peer_alive():
+            self._no_clock[k] = True  # put into a void: nobody will answer it
         if self.faults is not None:
             send, mangle = self.faults.clock(t_k)
             if not send or mangle is not None:
-                self._no_clock.add(k)
+                self._no_clock[k] = False
                 if not send:
                     return
                 payload = mangle(payload)
