@@ -1,0 +1,43 @@
+"""A leaf that raises, and the Zenoh router restarted under a running mission."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.faults.conftest import CRASH, ROUTER_DOWN, ROUTER_END, ZENOHD
+from tests.faults.harness import braking_s, halted
+
+pytestmark = pytest.mark.slow
+
+REACTION_S = 0.1 + 0.04  # the reaction allowed after the fault, plus the car's actuation latency
+
+
+def test_crashed_leaf_stops_the_car_and_the_service_keeps_ticking(fault_runs):
+    run = fault_runs["track"].wait()
+    t0, t1 = CRASH[0], CRASH[0] + CRASH[1]
+    said = [e for e in run.events if "injected crash" in json.dumps(e)]
+    assert said and t0 <= said[0]["t"] <= t0 + 0.05, "no event names the crash"
+    speed = run.distance(t0 - 0.5, t0) / 0.5
+    assert halted(run, t0 + REACTION_S + braking_s(speed) + 0.1, t1), run.distance(t0, t1)
+    assert run.missed_ticks() == 0  # the service answered every tick through the crash
+    assert run.distance(t1, t1 + 2.0) > 1.0  # and drives on once the leaf stops raising
+
+
+def test_router_restart_the_service_reconnects_and_the_mission_resumes(fault_runs):
+    if "router" not in fault_runs:
+        pytest.skip(f"zenohd not built at {ZENOHD} (make test builds it: scripts/build_zenoh_bridge.sh)")
+    run = fault_runs["router"].wait()
+    router = run.router
+    assert router.killed_at is not None and router.killed_at >= ROUTER_DOWN[0], "the router was never restarted"
+    assert run.report["infractions"] == dict.fromkeys(run.report["infractions"], 0), run.report
+    assert run.report["sim_time_s"] >= ROUTER_END - 0.05
+    assert run.missed_ticks() > 0  # the outage was seen: no drive commands while the router was down
+    t = router.killed_at
+    speed = run.distance(t - 0.5, t) / 0.5
+    # The car's mux ran out the last command (0.25 s) and braked: the car stood while cut off...
+    stood = t + 0.25 + REACTION_S + braking_s(speed) + 0.1
+    assert halted(run, stood, stood + 0.3), run.distance(t, stood + 0.3)
+    # ...and the mission resumed once the service was back.
+    assert run.distance(stood + 0.3, ROUTER_END) > 5.0
