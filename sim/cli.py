@@ -9,6 +9,7 @@ that drives the car.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import re
@@ -79,8 +80,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="inject a fault (repeatable): CHANNEL-KIND@START:DURATION[,PARAM], e.g. "
                              f"scan-dropout@20:0.5; kinds: {', '.join(faultlib.KINDS)} (docs/sim.md)")
     parser.add_argument("--max-age", action="append", default=[], metavar="CHANNEL=S",
-                        help="the input deadline the fault report judges staleness by (default: the profile's "
-                             "per-input maximum age; the clock's: the car's 0.25 s command expiry)")
+                        help="the input deadline the fault report judges staleness by (default: the service's "
+                             "own, limits.max_age of its profile, read from racetree/status)")
     parser.add_argument("--stale-reaction", type=float, default=0.1, metavar="S",
                         help="reaction allowed after an input's deadline before the car must brake (0.1 s)")
     parser.add_argument("--record", metavar="FILE.mcap",
@@ -113,22 +114,22 @@ def _tick_hz(profile: str) -> float:
         return 50.0
 
 
-def profile_max_ages(profile: str) -> dict[str, float]:
-    """Each input's maximum age from the car profile (read as YAML: the simulator never imports
-    racetree): ``limits.max_age_s: {scan: S, ...}``, else ``limits.sensor_timeout_s`` for every
-    sensor; the clock's is the car's command expiry (the mux stops a car whose commands stop)."""
+def service_max_ages(session: zenoh.Session, profile: str) -> dict[str, float]:
+    """Each input's maximum age as the running service has it (``watchdog.max_age`` of
+    ``racetree/status``: the simulator never imports racetree); from a service without one, the
+    profile's ``limits.sensor_timeout_s`` for every sensor and the car's command expiry for the clock."""
+    for reply in session.get("racetree/status", timeout=5.0):
+        with contextlib.suppress(AttributeError, TypeError, ValueError):
+            ages = json.loads(reply.ok.payload.to_bytes())["watchdog"]["max_age"]
+            return {ch: float(ages[ch]) for ch in faultlib.CHANNELS if ch in ages}
     path = Path(profile)
     if not path.is_file():
         path = ROOT / "racetree" / "profiles" / f"{profile}.yaml"
     try:
-        limits = (yaml.safe_load(path.read_text()) or {}).get("limits") or {}
-    except (OSError, AttributeError, yaml.YAMLError):
-        limits = {}
-    default = float(limits.get("sensor_timeout_s", 0.5))
-    ages = {ch: default for ch in faultlib.SENSORS}
-    ages.update({k: float(v) for k, v in (limits.get("max_age_s") or {}).items() if k in faultlib.CHANNELS})
-    ages.setdefault("clock", SimNode.COMMAND_TIMEOUT_S)
-    return ages
+        default = float(((yaml.safe_load(path.read_text()) or {}).get("limits") or {}).get("sensor_timeout_s", 0.5))
+    except (OSError, AttributeError, TypeError, ValueError, yaml.YAMLError):
+        default = 0.5
+    return {**dict.fromkeys(faultlib.SENSORS, default), "clock": SimNode.COMMAND_TIMEOUT_S}
 
 
 def mission_goals(world, goals: list[tuple[float, float]], tolerance: float) -> list[tuple[float, float]]:
@@ -230,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
                 return _bad(f"--goals: goal {k + 1} ({gx:g}, {gy:g}) is not on a free cell of {world.map.source}")
     try:
         faults = faultlib.parse_faults(args.fault)
-        max_ages = {**profile_max_ages(args.profile), **faultlib.parse_max_ages(args.max_age)}
+        max_ages = faultlib.parse_max_ages(args.max_age)
     except faultlib.FaultError as exc:
         return _bad(str(exc))
     if not (math.isfinite(args.stale_reaction) and args.stale_reaction >= 0):
@@ -304,6 +305,8 @@ def run(args: argparse.Namespace) -> int:
                 f"no racetree/alive/* token within {args.startup_timeout:g} s"
             print(f"sim: the service {why}", file=sys.stderr)
             return 1
+        if faults:
+            max_ages = {**service_max_ages(session, args.profile), **max_ages}
         if goals:
             session.put("racetree/goals", json.dumps({"goals": [list(g) for g in goals], "mode": "replace"}))
             time.sleep(0.2)  # let the goal intake take them before the first tick
