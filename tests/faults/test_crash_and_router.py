@@ -17,8 +17,9 @@ REACTION_S = 0.1 + 0.04  # the reaction allowed after the fault, plus the car's 
 def test_crashed_leaf_stops_the_car_and_the_service_keeps_ticking(fault_runs):
     run = fault_runs["track"].wait()
     t0, t1 = CRASH[0], CRASH[0] + CRASH[1]
-    said = [e for e in run.events if "injected crash" in json.dumps(e)]
-    assert said and t0 <= said[0]["t"] <= t0 + 0.05, "no event names the crash"
+    # The leaf fails alone, with its error as the reason (not the whole tick, caught around it).
+    said = [e for e in run.events if e["type"] == "leaf_fault" and "injected crash" in e.get("error", "")]
+    assert said and t0 <= said[0]["t"] <= t0 + 0.05, [e for e in run.events if "crash" in json.dumps(e)][:3]
     speed = run.distance(t0 - 0.5, t0) / 0.5
     assert halted(run, t0 + REACTION_S + braking_s(speed) + 0.1, t1), run.distance(t0, t1)
     assert run.missed_ticks() == 0  # the service answered every tick through the crash
