@@ -311,14 +311,20 @@ def run(args: argparse.Namespace) -> int:
             session.put("racetree/goals", json.dumps({"goals": [list(g) for g in goals], "mode": "replace"}))
             time.sleep(0.2)  # let the goal intake take them before the first tick
         last_line = 0.0
+        away = None  # (sim time, wall time) when the service went away
         try:
             while not sim.scorer.done and node.t < args.max_time - 1e-9:
                 if proc is not None and proc.poll() is not None:
                     print(f"\nsim: the service exited with code {proc.returncode} at t = {node.t:.2f} s",
                           file=sys.stderr)
                     break
-                if not watch.alive():
-                    time.sleep(tick_s)  # no service: the world goes on at the wall clock's pace
+                if watch.alive():
+                    away = None
+                else:  # no service: the world goes on at the wall clock's pace
+                    away = away or (node.t, time.perf_counter())
+                    ahead = (node.t - away[0]) - (time.perf_counter() - away[1])
+                    if ahead > 0:
+                        time.sleep(ahead)
                 node.tick()
                 if not args.quiet and node.wall_elapsed() - last_line >= 1.0:
                     last_line = node.wall_elapsed()

@@ -78,6 +78,11 @@ def client_config(port: int | str) -> zenoh.Config:
     conf.insert_json5("mode", '"client"')
     endpoint = port if isinstance(port, str) else f"tcp/127.0.0.1:{port}"
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    if isinstance(port, str):
+        # A router of its own (zenohd, as on a car) may restart: the car side is back within
+        # 0.1-0.5 s of it, as the service is (racetree.profile.RECONNECT_RETRY; Zenoh's default
+        # retries after 1 s, then 2 s, then 4 s).
+        conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
     conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
 

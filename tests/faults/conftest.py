@@ -53,8 +53,8 @@ CITY_FAULTS = [
 ]
 CITY_END = 24.0
 
-ROUTER_DOWN = (4.0, 1.0)  # zenohd killed at sim time 4 s, back 1 wall second later
-ROUTER_END = 14.0
+ROUTER_DOWN = (8.0, 1.0)  # zenohd killed at sim time 8 s (on the first curve), back 1 wall second later
+ROUTER_END = 16.0
 
 
 class RouterRestart:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from tests.faults.conftest import CRASH, ROUTER_DOWN, ROUTER_END, ZENOHD
@@ -40,5 +41,9 @@ def test_router_restart_the_service_reconnects_and_the_mission_resumes(fault_run
     # The car's mux ran out the last command (0.25 s) and braked: the car stood while cut off...
     stood = t + 0.25 + REACTION_S + braking_s(speed) + 0.1
     assert halted(run, stood, stood + 0.3), run.distance(t, stood + 0.3)
-    # ...and the mission resumed once the service was back.
-    assert run.distance(stood + 0.3, ROUTER_END) > 5.0
+    # ...and the mission resumed once the service was back, within 1 s of the router's return.
+    t_, x, y = run.trace.T
+    moving = (t_ > stood) & (np.hypot(np.diff(x, prepend=x[0]), np.diff(y, prepend=y[0])) > 0.001)
+    assert moving.any() and run.distance(stood, ROUTER_END) > 5.0, run.distance(stood, ROUTER_END)
+    resumed = float(t_[moving][0]) - t
+    assert resumed <= ROUTER_DOWN[1] + 1.0, f"the car drove again {resumed:.2f} s after the router went down"
