@@ -51,6 +51,10 @@ def _fraction(v: float) -> str | None:
     return None if 0 < v <= 1 else "must be in (0, 1]"
 
 
+def _nonzero(v: float) -> str | None:
+    return None if v != 0 else "must not be 0"
+
+
 def _copies(v: float) -> str | None:
     return None if v == int(v) and 2 <= v <= 100 else "must be a whole number in [2, 100]"
 
@@ -68,6 +72,8 @@ KINDS: dict[str, Kind] = {
     "freeze": Kind(("scan", "image"), "the first sample of the window is sent again and again, with new stamps"),
     "flood": Kind(("scan", "image"), "each sample is sent PARAM times over its period (PARAM x the rate)",
                   "rate factor", 10, _copies),
+    "jump": Kind(("clock",), "the clock reads PARAM s off (negative: time runs back, as at a simulator reset), "
+                             "and right again after the window", "seconds", -5.0, _nonzero),
 }
 
 _SPEC = re.compile(r"^(?P<channel>[a-z]+)-(?P<kind>[a-z]+)@(?P<start>[^:,]+):(?P<duration>[^,]+)(?:,(?P<param>.*))?$")
@@ -244,6 +250,7 @@ class FaultInjector:
         self.arrivals: dict[str, list[tuple[float, float]]] = {}  # channel -> (arrival, news time)
         self.commands: list[tuple[float, float]] = []  # (tick time, commanded speed)
         self.track: list[tuple[float, float, float, float]] = []  # (t, x, y, true speed)
+        self.missed_ticks: list[float] = []
         self.latency: dict[int, list[float]] = {}  # tick -> [clock put, drive came] (perf_counter)
         # Whether anyone subscribes to a channel (the service subscribes only to what its leaves
         # read: the tree depends on it); the node binds it to its publishers' matching status.
@@ -307,15 +314,21 @@ class FaultInjector:
         w.held.clear()
         return out
 
-    def clock(self, t: float) -> tuple[bool, Callable[[bytes], bytes] | None]:
-        """(put the clock of time t at all, how to spoil its bytes)."""
+    def clock(self, t: float) -> tuple[bool, Callable[[bytes], bytes] | None, float]:
+        """(put the clock of time t at all, how to spoil its bytes, how far off it reads)."""
         w = self._window("clock", t)
         if w is None:
-            return True, None
+            return True, None, 0.0
         w.samples += 1
         if w.fault.kind == "dropout":
-            return False, None
-        return True, truncate if w.fault.param == "truncate" else garble
+            return False, None, 0.0
+        if w.fault.kind == "jump":
+            return True, None, float(w.fault.param)
+        return True, truncate if w.fault.param == "truncate" else garble, 0.0
+
+    def missed(self, t: float) -> None:
+        """No drive command answered the clock of tick time t."""
+        self.missed_ticks.append(t)
 
     # --- observations ----------------------------------------------------------------------------
     def arrived(self, channel: str, t: float, excess_s: float) -> None:
@@ -406,6 +419,7 @@ class FaultInjector:
             entry["reaction_s"] = None if not reactions or len(known) < len(reactions) else max(known)
             entry["moved_while_stale_m"] = round(moved, 4)
             entry["moved_while_stale"] = moved > moved_tolerance_m
+            entry["missed_ticks"] = sum(1 for t in self.missed_ticks if f.start - 1e-9 <= t < f.end - 1e-9)
             entry["drive_latency_ms"] = self._latency_in(f.start, f.end)
             out.append(entry)
         return out

@@ -134,6 +134,8 @@ class SimNode:
         # Ticks whose drive is not waited for: their clock was withheld or spoiled by a fault
         # (False), or put while the service was away (True: a missed tick).
         self._no_clock: dict[int, bool] = {}
+        # Ticks whose clock a fault put off (clock-jump): the stamp their drive carries, in ns.
+        self._odd_stamps: dict[int, int] = {}
         self._camera_latency = sim.cfg.camera.latency_s
         self.stats = NodeStats()
         self.topics = dict(TOPICS, **(topics or {}))
@@ -179,9 +181,10 @@ class SimNode:
         with self._cond:
             self.stats.drives += 1
             key = round(d.stamp * 1e9)
-            if key >= round(self._t * 1e9) - 1:  # late answers to past ticks are of no use
+            odd = key in self._odd_stamps.values()
+            if key >= round(self._t * 1e9) - 1 or odd:  # late answers to past ticks are of no use
                 self._drives[key] = d
-            if self.faults is not None:
+            if self.faults is not None and not odd:
                 self.faults.drive_came(round(d.stamp / self.tick_s), time.perf_counter())
             self._cond.notify_all()
 
@@ -211,10 +214,14 @@ class SimNode:
             self._fill(self.lookahead)
         n = self.stats.ticks
         t = self._t
-        want = round(t * 1e9)
+        with self._cond:
+            odd = self._odd_stamps.get(n)  # kept until its drive is taken: the callback looks for it
+        want = round(t * 1e9) if odd is None else odd
         # A tick whose clock a fault withheld, or that went out while the service was away, gets
-        # no answer: the car's mux goes on without one.
-        deadline = time.perf_counter() + (0.0 if n in self._no_clock else self.drive_timeout_s)
+        # no answer: the car's mux goes on without one. One whose clock a fault put off may not
+        # (a service that ignores time running back): not worth the long wait.
+        wait = 0.0 if n in self._no_clock else self.drive_timeout_s if odd is None else min(self.drive_timeout_s, 2.0)
+        deadline = time.perf_counter() + wait
         while True:  # the frames encoded meanwhile (they wake this wait) go out from here
             self.flush()
             with self._cond:
@@ -230,6 +237,7 @@ class SimNode:
                     self._cond.wait(min(remaining, 0.5))
         with self._cond:
             drive = self._drives.pop(match) if match is not None else None
+            self._odd_stamps.pop(n, None)
             self._drives = {k: v for k, v in self._drives.items() if k > want}
             # The service sends a tick's safety command before its drive, so it is here too.
             safety = next((c for c in reversed(self._safety) if c.stamp <= t + 1e-9), None)
@@ -238,6 +246,8 @@ class SimNode:
         if drive is None:
             if counts_as_missed:
                 self.stats.missed_ticks += 1
+                if self.faults is not None:
+                    self.faults.missed(t)
             else:
                 self.stats.withheld_clocks += 1
         else:
@@ -282,7 +292,11 @@ class SimNode:
         if self.peer_alive is not None and not self.peer_alive():
             self._no_clock[k] = True  # put into a void: nobody will answer it
         if self.faults is not None:
-            send, mangle = self.faults.clock(t_k)
+            send, mangle, offset = self.faults.clock(t_k)
+            if offset:
+                payload = CLOCK.encode(t_k + offset)
+                with self._cond:  # the drive callback looks these up
+                    self._odd_stamps[k] = round((t_k + offset) * 1e9)
             if not send or mangle is not None:
                 self._no_clock[k] = False
                 if not send:

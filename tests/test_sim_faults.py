@@ -45,6 +45,9 @@ def test_spec_fields_and_defaults():
     assert parse_fault("odom-delay@3:1,0.05").param == 0.05
     assert parse_fault("scan-corrupt@1:1,garble").param == "garble"
     assert parse_fault("scan-flood@1:1").param == 10
+    assert parse_fault("clock-jump@1:1").param == -5.0 and parse_fault("clock-jump@1:1,2.5").param == 2.5
+    inj = injector("clock-jump@1:1,-5", "clock-dropout@3:1")
+    assert inj.clock(1.5) == (True, None, -5.0) and inj.clock(3.5) == (False, None, 0.0) and inj.clock(2.0)[2] == 0
 
 
 @pytest.mark.parametrize("spec, says", [
@@ -61,6 +64,8 @@ def test_spec_fields_and_defaults():
     ("scan-nan@1:1,1.5", "fraction of beams must be in (0, 1]"),
     ("scan-duplicate@1:1,1", "copies must be a whole number in [2, 100]"),
     ("scan-delay@1:1,soon", "is not a number"),
+    ("clock-jump@1:1,0", "seconds must not be 0"),
+    ("scan-jump@1:1", "jump applies to clock"),
 ])
 def test_bad_specs_say_what_is_wrong(spec, says):
     with pytest.raises(FaultError, match=r"--fault '" + spec.replace(".", r"\.").replace("+", r"\+") + "'") as err:

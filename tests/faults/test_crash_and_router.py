@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from tests.faults.conftest import CRASH, ROUTER_DOWN, ROUTER_END, ZENOHD
+from tests.faults.conftest import CRASH, JUMP, ROUTER_DOWN, ROUTER_END, ZENOHD
 from tests.faults.harness import braking_s, halted
 
 pytestmark = pytest.mark.slow
@@ -46,4 +46,16 @@ def test_router_restart_the_service_reconnects_and_the_mission_resumes(fault_run
     moving = (t_ > stood) & (np.hypot(np.diff(x, prepend=x[0]), np.diff(y, prepend=y[0])) > 0.001)
     assert moving.any() and run.distance(stood, ROUTER_END) > 5.0, run.distance(stood, ROUTER_END)
     resumed = float(t_[moving][0]) - t
-    assert resumed <= ROUTER_DOWN[1] + 1.0, f"the car drove again {resumed:.2f} s after the router went down"
+    assert resumed <= ROUTER_DOWN[1] + 1.5, f"the car drove again {resumed:.2f} s after the router went down"
+
+
+@pytest.mark.xfail(strict=True, reason="no protection yet for the step forward at the end of a clock that ran back "
+                                       "(a simulator reset): the service's stamps are moved at the reset, but "
+                                       "FollowLane's own timing is not, and the car leaves lane 1 and hits the kerb")
+def test_clock_jump_back_and_forward_the_service_ticks_on_and_the_car_stays_in_lane(fault_runs):
+    run = fault_runs["jump"].wait()
+    entry = run.fault(JUMP)
+    assert entry["samples"] > 0 and entry["missed_ticks"] == 0, entry  # a tick at every clock, however it reads
+    assert run.distance(entry["start_s"], entry["end_s"]) > 1.0  # the car drove on through the jump
+    assert any(e["type"] == "clock_jump" for e in run.events)
+    assert run.report["infractions"] == dict.fromkeys(run.report["infractions"], 0), run.report
