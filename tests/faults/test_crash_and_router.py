@@ -38,16 +38,18 @@ def test_router_restart_the_service_reconnects_and_the_mission_resumes(fault_run
     assert run.missed_ticks() > 0  # the outage was seen: no drive commands while the router was down
     t = router.killed_at
     speed = run.distance(t - 0.5, t) / 0.5
+    tt, x, y = run.trace.T
+    step = np.hypot(np.diff(x, prepend=x[0]), np.diff(y, prepend=y[0]))  # metres per 0.1 s sample
     # The car's mux ran out the last command (0.25 s) and braked: the car stood while cut off...
-    stood = t + 0.25 + REACTION_S + braking_s(speed) + 0.1
-    assert halted(run, stood, stood + 0.3), run.distance(t, stood + 0.3)
-    # ...and the mission resumed once the service was back, within 1 s of the router's return.
-    t_, x, y = run.trace.T
-    moving = (t_ > stood) & (np.hypot(np.diff(x, prepend=x[0]), np.diff(y, prepend=y[0])) > 0.001)
+    rest = (tt > t) & (step < 1e-4)
+    assert rest.any(), "the car never stopped while the router was down"
+    stood = float(tt[rest][0])
+    assert stood <= t + 0.25 + REACTION_S + braking_s(speed) + 0.2, f"at rest only {stood - t:.2f} s after the cut"
+    # ...and the mission resumed once the service was back, within 0.6 s of the router's return (Zenoh's own retry takes about 2 s).
+    moving = (tt > stood) & (step > 1e-3)
     assert moving.any() and run.distance(stood, ROUTER_END) > 5.0, run.distance(stood, ROUTER_END)
-    resumed = float(t_[moving][0]) - t
-    assert resumed <= ROUTER_DOWN[1] + 1.5, f"the car drove again {resumed:.2f} s after the router went down"
-
+    resumed = float(tt[moving][0]) - t
+    assert resumed <= ROUTER_DOWN[1] + 0.6, f"the car drove again {resumed:.2f} s after the router went down"
 
 @pytest.mark.xfail(strict=True, reason="no protection yet for the step forward at the end of a clock that ran back "
                                        "(a simulator reset): the service's stamps are moved at the reset, but "
