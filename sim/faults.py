@@ -326,6 +326,11 @@ class FaultInjector:
             return True, None, float(w.fault.param)
         return True, truncate if w.fault.param == "truncate" else garble, 0.0
 
+    def clock_offset(self, t: float) -> float:
+        """How far off the clock of time t reads (without counting it as touched)."""
+        w = next((w for w in self._by_channel.get("clock", ()) if w.fault.covers(t)), None)
+        return float(w.fault.param) if w is not None and w.fault.kind == "jump" else 0.0
+
     def missed(self, t: float) -> None:
         """No drive command answered the clock of tick time t."""
         self.missed_ticks.append(t)

@@ -276,6 +276,9 @@ class SimNode:
         while self._clocks <= last:
             k = self._clocks
             t_k = round(k * self.tick_s, 9)
+            if self.faults is not None and k > self.stats.ticks and self.faults.clock_offset(t_k) != \
+                    self.faults.clock_offset(round((k - 1) * self.tick_s, 9)):
+                return  # a clock that jumps goes out once every earlier tick is answered, as after a reset
             for smp in self.sim.advance(t_k, hold=True) if k > 0 else self.sim.start():
                 self._schedule(smp, k)
             if self.realtime:
