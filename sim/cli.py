@@ -104,12 +104,15 @@ def parse_goals(text: str) -> list[tuple[float, float]]:
     return goals
 
 
-def _tick_hz(profile: str) -> float:
+def _profile_path(profile: str) -> Path:
+    """A profile given as a file, or by name (racetree/profiles/NAME.yaml)."""
     path = Path(profile)
-    if not path.is_file():
-        path = ROOT / "racetree" / "profiles" / f"{profile}.yaml"
+    return path if path.is_file() else ROOT / "racetree" / "profiles" / f"{profile}.yaml"
+
+
+def _tick_hz(profile: str) -> float:
     try:
-        return float(yaml.safe_load(path.read_text())["rates"]["tick_hz"])
+        return float(yaml.safe_load(_profile_path(profile).read_text())["rates"]["tick_hz"])
     except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
         return 50.0
 
@@ -122,11 +125,8 @@ def service_max_ages(session: zenoh.Session, profile: str) -> dict[str, float]:
         with contextlib.suppress(AttributeError, TypeError, ValueError):
             ages = json.loads(reply.ok.payload.to_bytes())["watchdog"]["max_age"]
             return {ch: float(ages[ch]) for ch in faultlib.CHANNELS if ch in ages}
-    path = Path(profile)
-    if not path.is_file():
-        path = ROOT / "racetree" / "profiles" / f"{profile}.yaml"
     try:
-        default = float(((yaml.safe_load(path.read_text()) or {}).get("limits") or {}).get("sensor_timeout_s", 0.5))
+        default = float(((yaml.safe_load(_profile_path(profile).read_text()) or {}).get("limits") or {}).get("sensor_timeout_s", 0.5))
     except (OSError, AttributeError, TypeError, ValueError, yaml.YAMLError):
         default = 0.5
     return {**dict.fromkeys(faultlib.SENSORS, default), "clock": SimNode.COMMAND_TIMEOUT_S}
