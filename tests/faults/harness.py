@@ -58,7 +58,7 @@ class Run:
                 stop(proc)
         threading.Thread(target=watch, daemon=True).start()
 
-    def wait(self, timeout: float = 240.0) -> Run:
+    def wait(self, timeout: float = 900.0) -> Run:
         if self.report:
             return self
         sim, *service = self.procs
@@ -118,7 +118,8 @@ def start_sim(name: str, out: Path, args: list[str], faults: list[str], service_
     """``python -m sim ARGS --fault ...``; with ``service_tree`` the service is started here (with
     the test-only leaves) instead of by the simulator."""
     out.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "sim", *args, "--quiet", "--report", str(out / "report.json"),
+    # A fresh machine compiles the numba kernels first (the suite runs before the rest): no hurry.
+    cmd = [sys.executable, "-m", "sim", *args, "--quiet", "--startup-timeout", "300", "--report", str(out / "report.json"),
            "--events", str(out / "events.jsonl"), "--trace", str(out / "trace.csv")]
     cmd += [a for f in faults for a in ("--fault", f)]
     if connect:

@@ -10,7 +10,8 @@ import pytest
 from tests.faults.conftest import CRASH, JUMP, ROUTER_DOWN, ROUTER_END, ZENOHD
 from tests.faults.harness import braking_s, halted
 
-pytestmark = pytest.mark.slow
+# The first test to read a run waits for it: on a loaded host, minutes.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 REACTION_S = 0.1 + 0.04  # the reaction allowed after the fault, plus the car's actuation latency
 

@@ -10,7 +10,8 @@ import pytest
 
 from tests.faults.conftest import CITY_FAULTS, TRACK_FAULTS
 
-pytestmark = pytest.mark.slow
+# The first test to read a run waits for it: on a loaded host, minutes.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 TICK = 0.02
 # Where the protection is not built yet (strict: the test must start passing when it is).
