@@ -119,10 +119,9 @@ class Service:
         self._publish_status = self.bus.json_publisher("status")
         self.sensors: tuple[str, ...] = ()
         self.watchdog = wd.InputWatchdog(profile.limits.max_age)
-        # Which channels the nodes ticked in a tick read: of every sensor, since a replaced tree
+        # Which channels the leaves ticked in a tick read: of every sensor, since a replaced tree
         # (hot reload, mission switch) may read one the first did not.
         self.ticked_reads = wd.TickedReads(SENSOR_CHANNELS)
-        self.tree.visitors.append(self.ticked_reads)
         self.clock_watch = (wd.ClockWatch(lambda: self.clock.last_sample, profile.limits.max_age["clock"],
                                        self._clock_stale, self._clock_fresh)
                             if isinstance(self.clock, SimClock) else None)
@@ -143,7 +142,8 @@ class Service:
         # signal, which only the main thread may set: a tree replaced on another runner thread waits.
         main = threading.current_thread() is threading.main_thread()
         self.tree.setup(timeout=60.0 if main else py_trees.common.Duration.INFINITE, clock=self.clock,
-                        arbiter=self.arbiter, events=self.events, profile=self.profile)
+                        arbiter=self.arbiter, events=self.events, profile=self.profile,
+                        ticked=self.ticked_reads.leaves)
 
     def _subscribe_sensors(self) -> None:
         """Subscribe to the sensor channels the tree reads that are not subscribed yet (a channel
@@ -204,7 +204,8 @@ class Service:
 
     def _install_tree(self, spec: TreeSpec, root: py_trees.behaviour.Behaviour) -> None:
         self.tree, self.spec = py_trees.trees.BehaviourTree(root), spec
-        self.tree.visitors.append(self.ticked_reads)
+        # Afresh: it caches what each leaf reads by id(), and a dead leaf's id can come back.
+        self.ticked_reads = wd.TickedReads(SENSOR_CHANNELS)
         self._snapshot_tree()
         self._setup_tree()
         self._subscribe_sensors()
@@ -269,6 +270,7 @@ class Service:
         if self._run_between_ticks():  # a mission switch: this tick's command was the stop between two trees
             return
         self._apply_inputs()
+        self.ticked_reads.start()
         try:
             self.tree.tick()
         except Exception as exc:  # a broken behaviour must not take the car's stop command with it
@@ -310,6 +312,7 @@ class Service:
         """Move the jump out of every time the service keeps: ages and timeouts go on as before."""
         wd.shift_received(SENSOR_CHANNELS, step)
         self.arbiter.shift(step)
+        self.watchdog.shift(step)
         self.events.emit("clock_jump", step_s=round(step, 4), clock="sim" if self.clock.sim else "wall",
                          count=self.clock.jumps)
 

@@ -13,7 +13,9 @@ each tick with a stale input, withdrawn at the first tick without one. The tree 
 keeps its state, so the mission resumes where it was when the input comes back.
 
 Ages come from the blackboard's ``/sensors/<ch>_received`` (whoever wrote it: the service, or a
-leaf such as ``Localize`` that makes the pose itself), against the service clock. A clock jump is
+leaf such as ``Localize`` that makes the pose itself), against the service clock. An input not
+received yet has its deadline from the first tick: the tree's own start-up (a lane follower
+waiting for its first frame) is left alone, a camera that never comes stops the car. A clock jump is
 moved out of those stamps (:func:`shift_received`) before they are compared, and an age below zero
 (a stamp from the future, which no jump handling should leave behind) counts as stale.
 """
@@ -48,26 +50,39 @@ def sensor_reads(node: py_trees.behaviour.Behaviour, channels: Iterable[str]) ->
                  and (f"/sensors/{ch}" in keys or f"/sensors/{ch}_received" in keys))
 
 
-class TickedReads(py_trees.visitors.VisitorBase):
-    """A visitor of the nodes ticked in one tick: which sensor each channel's readers are.
+class TickedReads:
+    """Which sensor channels the leaves ticked in one tick read, and who reads each.
 
-    What a node reads is worked out once per node (its registrations do not change)."""
+    The leaves say they were ticked themselves: ``RaceBehaviour.tick`` appends itself to the list
+    it got as ``setup(ticked=...)`` (:attr:`leaves`). That costs a list append per leaf, where a
+    py_trees visitor costs two calls per ticked node of any kind, and it also sees the leaves an
+    ``EternalGuard`` ticks as its condition, which a visitor of the tree's tick does not. What a
+    leaf reads is worked out once per leaf (its registrations do not change)."""
 
     def __init__(self, channels: Iterable[str]):
-        super().__init__(full=False)
         self.channels = tuple(channels)
-        self._reads: dict[object, tuple[str, ...]] = {}
-        self.readers: dict[str, list[str]] = {}
+        self.leaves: list[py_trees.behaviour.Behaviour] = []
+        self._reads: dict[int, tuple[str, ...]] = {}  # by id(leaf); the tree keeps its leaves alive
 
-    def initialise(self) -> None:
-        self.readers = {}
+    def start(self) -> None:
+        """Before the tree's tick."""
+        self.leaves.clear()
 
-    def run(self, behaviour: py_trees.behaviour.Behaviour) -> None:
-        reads = self._reads.get(behaviour.id)
-        if reads is None:
-            reads = self._reads[behaviour.id] = sensor_reads(behaviour, self.channels)
-        for ch in reads:
-            self.readers.setdefault(ch, []).append(behaviour.name)
+    @property
+    def readers(self) -> dict[str, list[str]]:
+        """After the tick: channel -> names of the ticked leaves that read it, in tick order."""
+        out: dict[str, list[str]] = {}
+        for leaf in self.leaves:
+            reads = self._reads.get(id(leaf))
+            if reads is None:
+                reads = self._reads[id(leaf)] = sensor_reads(leaf, self.channels)
+            for ch in reads:
+                names = out.get(ch)
+                if names is None:
+                    out[ch] = [leaf.name]
+                elif leaf.name not in names:
+                    names.append(leaf.name)
+        return out
 
 
 @dataclass
@@ -97,11 +112,19 @@ class InputWatchdog:
         self.stale: dict[str, Stale] = {}
         self.ages: dict[str, float | None] = {}  # at the last check, of the channels read then
         self.stops = 0  # stale episodes so far
+        self.start: float | None = None  # clock time of the first check
+
+    def shift(self, step: float) -> None:
+        """A clock jump (racetree.clock): the start moves with the receive stamps."""
+        if self.start is not None:
+            self.start += step
 
     def check(self, now: float, received: Mapping[str, float | None],
               readers: Mapping[str, list[str]]) -> tuple[list[Stale], list[tuple[Stale, float]]]:
         """Compare; returns the episodes that began this tick and those that ended (with how long
         they lasted). An input no ticked leaf reads any more ends its episode too."""
+        if self.start is None:
+            self.start = now
         began: list[Stale] = []
         ages: dict[str, float | None] = {}
         for ch, names in readers.items():
@@ -111,8 +134,8 @@ class InputWatchdog:
             t = received.get(ch)
             age = None if t is None else now - t
             ages[ch] = age
-            if age is not None and -FUTURE_TOLERANCE_S <= age <= limit:
-                continue
+            if -FUTURE_TOLERANCE_S <= (now - self.start if age is None else age) <= limit:
+                continue  # fresh; an input not received yet has its deadline from the first tick
             if ch not in self.stale:
                 self.stale[ch] = Stale(ch, age, limit, now, list(names))
                 self.stops += 1

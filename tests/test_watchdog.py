@@ -17,7 +17,7 @@ from racetree.bus import HOLD_MAX, SensorInbox
 from racetree.clock import SimClock, WallClock
 from racetree.loader import load
 
-MAX = {"scan": 0.15, "image": 0.3, "odom": 0.2, "pose": 0.3, "clock": 0.5}
+MAX = {"scan": 0.15, "image": 0.3, "odom": 0.2, "pose": 0.3, "clock": 1.0}
 
 
 def test_fresh_inputs_pass_and_a_stale_one_starts_and_ends_an_episode():
@@ -39,11 +39,14 @@ def test_fresh_inputs_pass_and_a_stale_one_starts_and_ends_an_episode():
 
 def test_never_received_from_the_future_and_no_longer_read():
     dog = wd.InputWatchdog(MAX)
-    dog.check(5.0, {"image": None, "pose": 6.0}, {"image": ["Follow lane"], "pose": ["Follow path"]})
-    assert dog.reason == ("stale image: none received yet (max 0.30 s); "
-                          "stale pose: stamped 1.00 s in the future")
+    readers = {"image": ["Follow lane"], "pose": ["Follow path"]}
+    dog.check(5.0, {"image": None, "pose": 6.0}, readers)
+    assert dog.reason == "stale pose: stamped 1.00 s in the future"  # the image's deadline runs from this first tick
+    dog.check(5.31, {"image": None, "pose": 6.0}, readers)
+    assert dog.reason == ("stale pose: stamped 1.00 s in the future; "
+                          "stale image: none received yet (max 0.30 s)")
     # the branch that read them stopped being ticked: nobody depends on them, the car may move
-    began, ended = dog.check(5.1, {"image": None, "pose": 6.0}, {})
+    began, ended = dog.check(5.4, {"image": None, "pose": 6.0}, {})
     assert not began and {s.channel for s, _ in ended} == {"image", "pose"} and dog.reason is None
 
 
@@ -78,13 +81,13 @@ def tree(tmp_path):
     clock = SimClock()
     clock.set(0.0)
     t = py_trees.trees.BehaviourTree(load(path).build())
-    t.setup(clock=clock, arbiter=Arbiter(clock), events=None, profile=None)
+    reads = wd.TickedReads(("scan", "image", "odom", "pose"))
+    t.setup(clock=clock, arbiter=Arbiter(clock), events=None, profile=None, ticked=reads.leaves)
+    t.add_pre_tick_handler(lambda _: reads.start())
     writer = py_trees.blackboard.Client(name="test")
     for key in ("/sensors/image_received", "/sensors/image", "/sensors/odom", "/sensors/scan_received"):
         writer.register_key(key=key, access=Access.WRITE)
         writer.set(key, None)
-    reads = wd.TickedReads(("scan", "image", "odom", "pose"))
-    t.visitors.append(reads)
     yield t, reads, writer, clock
     py_trees.blackboard.Blackboard.clear()
 
