@@ -149,6 +149,11 @@ def test_a_good_edit_takes_effect_within_a_second_and_keeps_the_goals(live, clie
     assert py_trees.blackboard.Blackboard.storage["/mission/goals"] == [(3.0, 4.0)]
     # the old tree's clients are gone: only the writer's and the new tree's remain
     assert set(py_trees.blackboard.Blackboard.clients) == tree_clients(service) | {service.writer.id()}
+    # an editor that saves by writing a new file and renaming it over the old one is seen too
+    (trees / "drive.yaml.new").write_text(DRIVE.format(name="Drive A", speed=0.75))
+    edited = time.monotonic()
+    os.replace(trees / "drive.yaml.new", trees / "drive.yaml")
+    assert car.first(0.75, edited) - edited < RELOAD_LIMIT_S
 
 
 def test_a_bad_edit_changes_nothing_and_the_events_say_where(live):
@@ -216,3 +221,15 @@ def test_mission_options_are_checked():
     for bad, message in ((["city"], "NAME=FILE"), (["a b=x.yaml"], "letters"), (["a=x", "a=y"], "twice")):
         with pytest.raises(ValueError, match=message):
             parse_missions(bad)
+
+
+def test_an_edit_whose_setup_fails_is_refused_and_the_previous_tree_drives_on(live):
+    service, car, trees = live
+    spec_before = service.spec
+    (trees / "bad_map.yaml").write_text("image: missing.png\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    write(trees / "drive.yaml", "root:\n  type: Localize\n  map: bad_map.yaml\n  start: [0, 0]\n")
+    failed = car.event("reload_failed", timeout=10.0)
+    assert failed["running"] == "a" and "missing.png" in failed["error"], failed
+    assert service.spec is spec_before  # the previous tree, set up again
+    car.first(1.0, time.monotonic())
+    assert set(py_trees.blackboard.Blackboard.clients) == tree_clients(service) | {service.writer.id()}
