@@ -3,6 +3,7 @@ and finish in about the time of the longest) and waited for by the tests that re
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -116,6 +117,13 @@ def busy() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
+class Runs(dict):
+    """The runs by name; a test of a run not started (RACETREE_FAULT_RUNS) is skipped."""
+
+    def __missing__(self, name: str) -> Run:
+        pytest.skip(f"run {name!r} not started (RACETREE_FAULT_RUNS={os.environ.get('RACETREE_FAULT_RUNS')})")
+
+
 @pytest.fixture(scope="session")
 def fault_runs(tmp_path_factory) -> dict[str, Run]:
     """The runs: the track (sensor, clock and crash faults, the service started here with the
@@ -124,16 +132,22 @@ def fault_runs(tmp_path_factory) -> dict[str, Run]:
     each test waits for its own."""
     base = tmp_path_factory.mktemp("faults")
     tree = crashing_tree(base / "track_crashing.yaml", *CRASH)
-    runs: dict[str, Run] = {}
+    # RACETREE_FAULT_RUNS=track,router starts only those (to try one protection removed, say).
+    wanted = set(os.environ.get("RACETREE_FAULT_RUNS", "track,city,router,jump").split(","))
+    runs = Runs()
     router = None
     try:
-        runs["track"] = start_sim("track", base / "track", ["--world", "track", "--max-time", str(TRACK_END)],
-                                  TRACK_FAULTS, service_tree=tree, port=free_port())
-        runs["city"] = start_sim("city", base / "city", ["--world", "city", "--max-time", str(CITY_END)], CITY_FAULTS)
-        runs["city"].helpers.append(busy())
-        runs["city"].stop_helpers_with_the_sim()
-        runs["jump"] = start_sim("jump", base / "jump", ["--world", "track", "--max-time", str(JUMP_END)], [JUMP])
-        if ZENOHD.exists():
+        if "track" in wanted:
+            runs["track"] = start_sim("track", base / "track", ["--world", "track", "--max-time", str(TRACK_END)],
+                                      TRACK_FAULTS, service_tree=tree, port=free_port())
+        if "city" in wanted:
+            runs["city"] = start_sim("city", base / "city", ["--world", "city", "--max-time", str(CITY_END)],
+                                     CITY_FAULTS)
+            runs["city"].helpers.append(busy())
+            runs["city"].stop_helpers_with_the_sim()
+        if "jump" in wanted:
+            runs["jump"] = start_sim("jump", base / "jump", ["--world", "track", "--max-time", str(JUMP_END)], [JUMP])
+        if "router" in wanted and ZENOHD.exists():
             router = RouterRestart(*ROUTER_DOWN)
             runs["router"] = start_sim("router", base / "router", ["--world", "city", "--max-time", str(ROUTER_END)],
                                        [], connect=router.endpoint)

@@ -29,7 +29,7 @@ def test_crashed_leaf_stops_the_car_and_the_service_keeps_ticking(fault_runs):
 
 
 def test_router_restart_the_service_reconnects_and_the_mission_resumes(fault_runs):
-    if "router" not in fault_runs:
+    if not ZENOHD.exists():
         pytest.skip(f"zenohd not built at {ZENOHD} (make test builds it: scripts/build_zenoh_bridge.sh)")
     run = fault_runs["router"].wait()
     router = run.router
