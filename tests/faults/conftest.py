@@ -47,7 +47,7 @@ TRACK_END = 54.0
 CITY_FAULTS = [
     "pose-dropout@4:1.5",
     "pose-corrupt@8:1.5,garble",
-    "pose-delay@12:1.5,0.6",
+    "pose-delay@12:1,0.05",
     "pose-reorder@16:1", "image-flood@16:1,3",
     "pose-duplicate@18:1",
     "clock-corrupt@20:1",

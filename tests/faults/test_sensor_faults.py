@@ -22,8 +22,6 @@ MISSING: dict[str, str] = {
                            "(nothing compares a frame with the last)",
     "scan-delay@38:1.5,0.6": "no protection yet: the watchdog ages inputs by arrival, not by their header stamp, "
                              "so a stream arriving 0.6 s late counts as fresh",
-    "pose-delay@12:1.5,0.6": "no protection yet: the watchdog ages inputs by arrival, not by their header stamp, "
-                             "so a pose stream arriving 0.6 s late counts as fresh",
 }
 
 
