@@ -119,12 +119,14 @@ class Service:
         self._publish_drive = self.bus.ros_publisher("drive")
         self._publish_safety = self.bus.ros_publisher("safety")
         self._publish_status = self.bus.json_publisher("status")
+        self.sensors: tuple[str, ...] = ()
         self.watchdog = wd.InputWatchdog(profile.limits.max_age)
-        self.ticked_reads = wd.TickedReads(SENSOR_CHANNELS)  # every channel: a later tree may read more
+        # Which channels the leaves ticked in a tick read: of every sensor, since a replaced tree
+        # (hot reload, mission switch) may read one the first did not.
+        self.ticked_reads = wd.TickedReads(SENSOR_CHANNELS)
         self.clock_watch = (wd.ClockWatch(lambda: self.clock.last_sample, profile.limits.max_age["clock"],
                                        self._clock_stale, self._clock_fresh)
                             if isinstance(self.clock, SimClock) else None)
-        self.sensors: tuple[str, ...] = ()
         self._subscribe_sensors()
         self.bus.subscribe_raw("goals", self._on_goal_message)
         self.bus.subscribe_ros("clicked_goals", self._on_clicked_goals,
@@ -204,7 +206,8 @@ class Service:
 
     def _install_tree(self, spec: TreeSpec, root: py_trees.behaviour.Behaviour) -> None:
         self.tree, self.spec = py_trees.trees.BehaviourTree(root), spec
-        self.ticked_reads.forget()
+        # Afresh: it caches what each leaf reads by id(), and a dead leaf's id can come back.
+        self.ticked_reads = wd.TickedReads(SENSOR_CHANNELS)
         self._snapshot_tree()
         self._setup_tree()
         self._subscribe_sensors()

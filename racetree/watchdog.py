@@ -68,11 +68,6 @@ class TickedReads:
         """Before the tree's tick."""
         self.leaves.clear()
 
-    def forget(self) -> None:
-        """When the tree is replaced: a new leaf may get a dead leaf's id."""
-        self.leaves.clear()
-        self._reads.clear()
-
     @property
     def readers(self) -> dict[str, list[str]]:
         """After the tick: channel -> names of the ticked leaves that read it, in tick order."""

@@ -9,6 +9,7 @@ that drives the car.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import re
@@ -23,6 +24,7 @@ import cv2
 import yaml
 import zenoh
 
+from sim import faults as faultlib
 from sim import imperfections, track_lanes
 from sim.camera import CameraParams
 from sim.car import CarParams
@@ -66,11 +68,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", default="sim", help="car profile the service runs with (default: sim)")
     parser.add_argument("--tick-hz", type=float, help="service tick rate (default: the profile's rates.tick_hz)")
     parser.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
+    parser.add_argument("--connect", metavar="ENDPOINT",
+                        help="use this Zenoh router (e.g. zenohd on tcp/127.0.0.1:7447) instead of being one; "
+                             "the service connects to it too")
     parser.add_argument("--no-service", action="store_true",
                         help="do not start the service; wait for one started by hand (prints the port)")
     parser.add_argument("--startup-timeout", type=float, default=60.0,
                         help="wall seconds to wait for the service's liveliness token")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                        help="inject a fault (repeatable): CHANNEL-KIND@START:DURATION[,PARAM], e.g. "
+                             f"scan-dropout@20:0.5; kinds: {', '.join(faultlib.KINDS)} (docs/sim.md)")
+    parser.add_argument("--max-age", action="append", default=[], metavar="CHANNEL=S",
+                        help="the input deadline the fault report judges staleness by (default: the service's "
+                             "own, limits.max_age of its profile, read from racetree/status)")
+    parser.add_argument("--stale-reaction", type=float, default=0.1, metavar="S",
+                        help="reaction allowed after an input's deadline before the car must brake (0.1 s)")
     parser.add_argument("--record", metavar="FILE.mcap",
                         help="record the run's Zenoh traffic to this MCAP file (racetree record)")
 
@@ -91,14 +104,32 @@ def parse_goals(text: str) -> list[tuple[float, float]]:
     return goals
 
 
-def _tick_hz(profile: str) -> float:
+def _profile_path(profile: str) -> Path:
+    """A profile given as a file, or by name (racetree/profiles/NAME.yaml)."""
     path = Path(profile)
-    if not path.is_file():
-        path = ROOT / "racetree" / "profiles" / f"{profile}.yaml"
+    return path if path.is_file() else ROOT / "racetree" / "profiles" / f"{profile}.yaml"
+
+
+def _tick_hz(profile: str) -> float:
     try:
-        return float(yaml.safe_load(path.read_text())["rates"]["tick_hz"])
+        return float(yaml.safe_load(_profile_path(profile).read_text())["rates"]["tick_hz"])
     except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
         return 50.0
+
+
+def service_max_ages(session: zenoh.Session, profile: str) -> dict[str, float]:
+    """Each input's maximum age as the running service has it (``watchdog.max_age`` of
+    ``racetree/status``: the simulator never imports racetree); from a service without one, the
+    profile's ``limits.sensor_timeout_s`` for every sensor and the car's command expiry for the clock."""
+    for reply in session.get("racetree/status", timeout=5.0):
+        with contextlib.suppress(AttributeError, TypeError, ValueError):
+            ages = json.loads(reply.ok.payload.to_bytes())["watchdog"]["max_age"]
+            return {ch: float(ages[ch]) for ch in faultlib.CHANNELS if ch in ages}
+    try:
+        default = float(((yaml.safe_load(_profile_path(profile).read_text()) or {}).get("limits") or {}).get("sensor_timeout_s", 0.5))
+    except (OSError, AttributeError, TypeError, ValueError, yaml.YAMLError):
+        default = 0.5
+    return {**dict.fromkeys(faultlib.SENSORS, default), "clock": SimNode.COMMAND_TIMEOUT_S}
 
 
 def mission_goals(world, goals: list[tuple[float, float]], tolerance: float) -> list[tuple[float, float]]:
@@ -141,6 +172,31 @@ def _wait_alive(session: zenoh.Session, proc: subprocess.Popen | None, timeout: 
     return None
 
 
+class ServiceWatch:
+    """Whether the service is there: its process runs (when the simulator started it) and its
+    liveliness token is up. While it is not (it died, or the router or link is down) the node
+    waits for no drive command: the car's mux runs out its last command and stops it, and the
+    world goes on at the wall clock's pace until the service is back."""
+
+    def __init__(self, session: zenoh.Session, proc: subprocess.Popen | None):
+        self.proc = proc
+        self.tokens: set[str] = set()
+        self.lost = 0  # times the last token went away
+        self._sub = session.liveliness().declare_subscriber("racetree/alive/*", self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.tokens.add(key)
+        elif key in self.tokens:
+            self.tokens.discard(key)
+            if not self.tokens:
+                self.lost += 1
+
+    def alive(self) -> bool:
+        return bool(self.tokens) and (self.proc is None or self.proc.poll() is None)
+
+
 def _stop(proc: subprocess.Popen | None, timeout: float = 5.0) -> None:
     if proc is None or proc.poll() is not None:
         return
@@ -173,6 +229,13 @@ def run(args: argparse.Namespace) -> int:
         for k, (gx, gy) in enumerate(goals):
             if not world.map.is_free_world(gx, gy):
                 return _bad(f"--goals: goal {k + 1} ({gx:g}, {gy:g}) is not on a free cell of {world.map.source}")
+    try:
+        faults = faultlib.parse_faults(args.fault)
+        max_ages = faultlib.parse_max_ages(args.max_age)
+    except faultlib.FaultError as exc:
+        return _bad(str(exc))
+    if not (math.isfinite(args.stale_reaction) and args.stale_reaction >= 0):
+        return _bad(f"--stale-reaction must be a number >= 0, got {args.stale_reaction}")
     for name in ("camera_noise", "camera_exposure", "camera_blur", "camera_latency"):
         value = getattr(args, name)
         if not (math.isfinite(value) and value >= 0):
@@ -204,7 +267,8 @@ def run(args: argparse.Namespace) -> int:
     # more per simulated second and no faster a run.
     cv2.setNumThreads(1)
     port = args.port or free_port()
-    session = zenoh.open(router_config(port))
+    endpoint = args.connect or f"tcp/127.0.0.1:{port}"
+    session = zenoh.open(client_config(args.connect) if args.connect else router_config(port))
     proc = None
     node = None
     recorder = None
@@ -214,7 +278,7 @@ def run(args: argparse.Namespace) -> int:
     scratch = None
     try:
         if args.record:
-            recorder = _start_recorder(args.record, port, args.startup_timeout)
+            recorder = _start_recorder(args.record, endpoint, args.startup_timeout)
             if recorder is None:
                 return 1
         if tree is not None:
@@ -222,29 +286,45 @@ def run(args: argparse.Namespace) -> int:
                 scratch = tempfile.TemporaryDirectory(prefix="racetree-sim-")
                 tree = _clockwise_tree(tree, Path(scratch.name))
             cmd = [sys.executable, "-m", "racetree", "run", str(tree), "--profile", args.profile,
-                   "--connect", f"tcp/127.0.0.1:{port}", *world_arguments(world, tree)]
+                   "--connect", endpoint, *world_arguments(world, tree)]
             proc = subprocess.Popen(cmd, stdout=sys.stderr, cwd=str(ROOT))
         else:
-            print(f"sim: router on tcp/127.0.0.1:{port}; waiting for racetree/alive/*", file=sys.stderr)
+            print(f"sim: {'connected to' if args.connect else 'router on'} {endpoint}; waiting for racetree/alive/*",
+                  file=sys.stderr)
         sim = Simulation(world, config)
-        node = SimNode(sim, session, tick_s=tick_s, realtime=args.realtime,
-                       peer_alive=(lambda: proc.poll() is None) if proc is not None else None)
+        injector = None
+        if faults:
+            periods = {"scan": 1.0 / config.lidar.rate_hz, "pose": 1.0 / config.lidar.rate_hz,
+                       "image": 1.0 / config.camera.rate_hz, "odom": 1.0 / config.odom_rate_hz, "clock": tick_s}
+            injector = faultlib.FaultInjector(faults, tick_s, {"image": config.camera.latency_s}, periods)
+        watch = ServiceWatch(session, proc)
+        node = SimNode(sim, session, tick_s=tick_s, realtime=args.realtime, faults=injector, peer_alive=watch.alive)
         alive = _wait_alive(session, proc, args.startup_timeout)
         if alive is None:
             why = f"exited with code {proc.returncode}" if proc is not None and proc.poll() is not None else \
                 f"no racetree/alive/* token within {args.startup_timeout:g} s"
             print(f"sim: the service {why}", file=sys.stderr)
             return 1
+        if faults:
+            max_ages = {**service_max_ages(session, args.profile), **max_ages}
         if goals:
             session.put("racetree/goals", json.dumps({"goals": [list(g) for g in goals], "mode": "replace"}))
             time.sleep(0.2)  # let the goal intake take them before the first tick
         last_line = 0.0
+        away = None  # (sim time, wall time) when the service went away
         try:
             while not sim.scorer.done and node.t < args.max_time - 1e-9:
                 if proc is not None and proc.poll() is not None:
                     print(f"\nsim: the service exited with code {proc.returncode} at t = {node.t:.2f} s",
                           file=sys.stderr)
                     break
+                if watch.alive():
+                    away = None
+                else:  # no service: the world goes on at the wall clock's pace
+                    away = away or (node.t, time.perf_counter())
+                    ahead = (node.t - away[0]) - (time.perf_counter() - away[1])
+                    if ahead > 0:
+                        time.sleep(ahead)
                 node.tick()
                 if not args.quiet and node.wall_elapsed() - last_line >= 1.0:
                     last_line = node.wall_elapsed()
@@ -256,6 +336,10 @@ def run(args: argparse.Namespace) -> int:
             _progress(node)
             print(file=sys.stderr)
         report = sim.report(wall)
+        if injector is not None:
+            car = config.car
+            report["faults"] = injector.report(max_ages, args.stale_reaction, car.latency_s, car.max_accel,
+                                               car.max_decel)
         text = json.dumps(report, indent=2)
         print(text)
         if args.report:
@@ -325,13 +409,13 @@ def _clockwise_tree(tree: Path, out_dir: Path) -> Path:
     return tree_with(tree, out_dir / tree.name, "FollowLane", side="right")
 
 
-def _start_recorder(path: str, port: int, timeout: float) -> subprocess.Popen | None:
+def _start_recorder(path: str, endpoint: str, timeout: float) -> subprocess.Popen | None:
     """``racetree record`` as a process of its own (the simulator never imports racetree), started
     before the service and waited for (its liveliness token), so the file holds the whole run."""
-    cmd = [sys.executable, "-m", "racetree", "record", path, "--connect", f"tcp/127.0.0.1:{port}"]
+    cmd = [sys.executable, "-m", "racetree", "record", path, "--connect", endpoint]
     proc = subprocess.Popen(cmd, stdout=sys.stderr, cwd=str(ROOT))
     deadline = time.monotonic() + timeout
-    with zenoh.open(client_config(port)) as probe:
+    with zenoh.open(client_config(endpoint)) as probe:
         while time.monotonic() < deadline and proc.poll() is None:
             if any(r.ok is not None for r in probe.liveliness().get("racetree/recorder/*", timeout=0.5)):
                 return proc

@@ -43,6 +43,7 @@ from bridges.cdr import CLOCK, DRIVE, IMAGE, ODOMETRY, POSE_COV, SCAN, DecodeErr
 from bridges.keystyle import make_style
 from bridges.types import Drive
 from sim.engine import Sample, Simulation
+from sim.faults import Delivery, FaultInjector
 
 #: channel -> (ROS topic, codec); the defaults of racetree's sim profile (docs/keys.md)
 TOPICS = {
@@ -72,10 +73,17 @@ def router_config(port: int) -> zenoh.Config:
     return conf
 
 
-def client_config(port: int) -> zenoh.Config:
+def client_config(port: int | str) -> zenoh.Config:
+    """A client of the router on 127.0.0.1:``port``, or at the endpoint ``port`` names."""
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    endpoint = port if isinstance(port, str) else f"tcp/127.0.0.1:{port}"
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    if isinstance(port, str):
+        # A router of its own (zenohd, as on a car) may restart: the car side is back within
+        # 0.1-0.5 s of it, as the service is (racetree.profile.RECONNECT_RETRY; Zenoh's default
+        # retries after 1 s, then 2 s, then 4 s).
+        conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
     conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
 
@@ -87,16 +95,20 @@ class NodeStats:
     drives: int = 0
     safety: int = 0
     dropped: int = 0  # payloads that failed to decode
+    withheld_clocks: int = 0  # clocks a fault withheld or spoiled: no drive is waited for
     last_error: str = ""
     published: dict[str, int] = field(default_factory=dict)
 
 
 class SimNode:
+    COMMAND_TIMEOUT_S = 0.25  # the car's mux: a command older than this stops the car
+
     def __init__(self, sim: Simulation, session: zenoh.Session, tick_s: float = 0.02, key_style: str = "ros2dds",
-                 drive_timeout_s: float = 30.0, command_timeout_s: float = 0.25, safety_fresh_s: float = 0.25,
+                 drive_timeout_s: float = 30.0, command_timeout_s: float = COMMAND_TIMEOUT_S, safety_fresh_s: float = 0.25,
                  realtime: bool = False, topics: dict | None = None, overlap: bool | None = None,
-                 peer_alive: Callable[[], bool] | None = None):
+                 peer_alive: Callable[[], bool] | None = None, faults: FaultInjector | None = None):
         self.sim = sim
+        self.faults = faults
         self.session = session
         self.tick_s = tick_s
         # Generous: a slow answer (numba compiling on a cold cache, a loaded machine) must not
@@ -119,7 +131,12 @@ class SimNode:
         self._clocks = 0  # clocks published so far (ticks 0 .. _clocks - 1)
         self._backlog: deque[tuple[str, zenoh.ZBytes | Future]] = deque()  # puts behind a frame, in order
         # Samples waiting for their delivery tick (camera frames: capture + latency), by tick.
-        self._due: dict[int, list[tuple[Sample, Future | None]]] = {}
+        self._due: dict[int, list[tuple[Delivery, Future | None]]] = {}
+        # Ticks whose drive is not waited for: their clock was withheld or spoiled by a fault
+        # (False), or put while the service was away (True: a missed tick).
+        self._no_clock: dict[int, bool] = {}
+        # Ticks whose clock a fault put off (clock-jump): the stamp their drive carries, in ns.
+        self._odd_stamps: dict[int, int] = {}
         self._camera_latency = sim.cfg.camera.latency_s
         self.stats = NodeStats()
         self.topics = dict(TOPICS, **(topics or {}))
@@ -130,6 +147,8 @@ class SimNode:
         self._pubs = {ch: session.declare_publisher(style.key(topic, codec.typename),
                                                     congestion_control=zenoh.CongestionControl.BLOCK)
                       for ch, (topic, codec) in self.topics.items() if ch not in ("drive", "safety")}
+        if faults is not None:
+            faults.matching = lambda channel: self._pubs[channel].matching_status.matching
         self._cond = threading.Condition()
         self._drives: dict[int, Drive] = {}  # stamp in ns -> command, for ticks not yet consumed
         self._safety: list[Drive] = []  # safety commands by stamp, the newest last
@@ -163,8 +182,11 @@ class SimNode:
         with self._cond:
             self.stats.drives += 1
             key = round(d.stamp * 1e9)
-            if key >= round(self._t * 1e9) - 1:  # late answers to past ticks are of no use
+            odd = key in self._odd_stamps.values()
+            if key >= round(self._t * 1e9) - 1 or odd:  # late answers to past ticks are of no use
                 self._drives[key] = d
+            if self.faults is not None and not odd:
+                self.faults.drive_came(round(d.stamp / self.tick_s), time.perf_counter())
             self._cond.notify_all()
 
     def _on_safety(self, payload: bytes) -> None:
@@ -193,25 +215,42 @@ class SimNode:
             self._fill(self.lookahead)
         n = self.stats.ticks
         t = self._t
-        want = round(t * 1e9)
-        deadline = time.perf_counter() + self.drive_timeout_s
+        with self._cond:
+            odd = self._odd_stamps.get(n)  # kept until its drive is taken: the callback looks for it
+        want = round(t * 1e9) if odd is None else odd
+        # A tick whose clock a fault withheld, or that went out while the service was away, gets
+        # no answer: the car's mux goes on without one. One whose clock a fault put off may not
+        # (a service that ignores time running back): not worth the long wait.
+        wait = 0.0 if n in self._no_clock else self.drive_timeout_s if odd is None else min(self.drive_timeout_s, 2.0)
+        deadline = time.perf_counter() + wait
         while True:  # the frames encoded meanwhile (they wake this wait) go out from here
             self.flush()
             with self._cond:
                 match = next((k for k in self._drives if abs(k - want) <= 1), None)
                 remaining = deadline - time.perf_counter()
-                if match is not None or remaining <= 0 or (self.peer_alive is not None and not self.peer_alive()):
+                # The service answers its clocks in order: an answer to a later one means this
+                # clock never reached it (lost while the link was down).
+                answered_later = any(k > want + 1 for k in self._drives)
+                if match is not None or remaining <= 0 or answered_later or (
+                        self.peer_alive is not None and not self.peer_alive()):
                     break
                 if not (self._backlog and self._backlog[0][1].done()):
                     self._cond.wait(min(remaining, 0.5))
         with self._cond:
             drive = self._drives.pop(match) if match is not None else None
+            self._odd_stamps.pop(n, None)
             self._drives = {k: v for k, v in self._drives.items() if k > want}
             # The service sends a tick's safety command before its drive, so it is here too.
             safety = next((c for c in reversed(self._safety) if c.stamp <= t + 1e-9), None)
             del self._safety[:sum(1 for c in self._safety if c.stamp < t - self.safety_fresh_s)]
+        counts_as_missed = self._no_clock.pop(n, True)
         if drive is None:
-            self.stats.missed_ticks += 1
+            if counts_as_missed:
+                self.stats.missed_ticks += 1
+                if self.faults is not None:
+                    self.faults.missed(t)
+            else:
+                self.stats.withheld_clocks += 1
         else:
             self._last_cmd = (t, drive.speed, drive.steering_angle)
         if safety is not None and t - safety.stamp <= self.safety_fresh_s:
@@ -226,6 +265,10 @@ class SimNode:
         self._fill(n + 1 + self.lookahead)
         t_next = round((n + 1) * self.tick_s, 9)
         self.sim.commit(t_next)
+        if self.faults is not None:
+            s = self.sim.scored_state
+            self.faults.commanded(t, speed)
+            self.faults.observe(self.sim.scored_t, s.x, s.y, s.speed)
         with self._cond:
             self._t = t_next
 
@@ -234,16 +277,39 @@ class SimNode:
         while self._clocks <= last:
             k = self._clocks
             t_k = round(k * self.tick_s, 9)
+            if self.faults is not None and k > self.stats.ticks and self.faults.clock_offset(t_k) != \
+                    self.faults.clock_offset(round((k - 1) * self.tick_s, 9)):
+                return  # a clock that jumps goes out once every earlier tick is answered, as after a reset
             for smp in self.sim.advance(t_k, hold=True) if k > 0 else self.sim.start():
                 self._schedule(smp, k)
             if self.realtime:
                 delay = self._wall0 + t_k - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
-            for smp, encoded in self._due.pop(k, ()):
-                self._publish(smp, encoded)
-            self._put("clock", zenoh.ZBytes(CLOCK.encode(t_k)))
+            for delivery, encoded in self._due.pop(k, ()):
+                self._publish(delivery, encoded, t_k)
+            self._put_clock(k, t_k)
             self._clocks += 1
+
+    def _put_clock(self, k: int, t_k: float) -> None:
+        payload = CLOCK.encode(t_k)
+        if self.peer_alive is not None and not self.peer_alive():
+            self._no_clock[k] = True  # put into a void: nobody will answer it
+        if self.faults is not None:
+            send, mangle, offset = self.faults.clock(t_k)
+            if offset:
+                payload = CLOCK.encode(t_k + offset)
+                with self._cond:  # the drive callback looks these up
+                    self._odd_stamps[k] = round((t_k + offset) * 1e9)
+            if not send or mangle is not None:
+                self._no_clock[k] = False
+                if not send:
+                    return
+                payload = mangle(payload)
+            else:
+                self.faults.clock_put(k, time.perf_counter())
+            self.faults.arrived("clock", t_k, 0.0 if mangle is None else math.inf)
+        self._put("clock", zenoh.ZBytes(payload))
 
     def _schedule(self, smp: Sample, k: int) -> None:
         """Queue a sample of tick k for the clock it must precede: its own, or for a camera frame
@@ -253,18 +319,23 @@ class SimNode:
         due = k
         if smp.channel == "image":
             due = max(k, math.ceil(round((smp.stamp + self._camera_latency) / self.tick_s, 6)))
-        encoded = None
-        if smp.pending:
-            encoded = self._worker.submit(self._encode, smp)
-            encoded.add_done_callback(self._wake)  # a wait for a drive puts it out
-        self._due.setdefault(due, []).append((smp, encoded))
+        deliveries = [Delivery(due, smp)] if self.faults is None else self.faults.route(smp, due)
+        for d in deliveries:
+            encoded = None
+            if smp.pending:
+                encoded = self._worker.submit(self._encode, smp, d)
+                encoded.add_done_callback(self._wake)  # a wait for a drive puts it out
+            self._due.setdefault(max(d.tick, k), []).append((d, encoded))
 
     def _wake(self, _: Future) -> None:
         with self._cond:
             self._cond.notify_all()
 
-    def _publish(self, smp: Sample, encoded: Future | None) -> None:
-        self._put(smp.channel, encoded if encoded is not None else self._encode(smp))
+    def _publish(self, d: Delivery, encoded: Future | None, t_k: float) -> None:
+        channel = d.sample.channel
+        if self.faults is not None:
+            self.faults.arrived(channel, t_k, d.excess_s)
+        self._put(channel, encoded if encoded is not None else self._encode(d.sample, d))
 
     def _put(self, channel: str, payload: zenoh.ZBytes | Future) -> None:
         """Put now, or, behind a frame still encoding, as soon as it is: every put keeps its
@@ -287,9 +358,15 @@ class SimNode:
             backlog.popleft()
             self._pubs[channel].put(payload)
 
-    def _encode(self, smp: Sample) -> zenoh.ZBytes:
+    def _encode(self, smp: Sample, d: Delivery | None = None) -> zenoh.ZBytes:
+        value = smp.value
+        if d is not None and d.transform is not None:
+            value = d.transform(value)
+        payload = self._codecs[smp.channel].encode(value)
+        if d is not None and d.mangle is not None:
+            payload = d.mangle(payload)
         # Wrapped in ZBytes: put(ZBytes) of a 760 kB frame takes 0.09 ms, put(bytes) 0.23 ms.
-        return zenoh.ZBytes(self._codecs[smp.channel].encode(smp.value))
+        return zenoh.ZBytes(payload)
 
     def wall_elapsed(self) -> float:
         return 0.0 if self._wall0 is None else time.perf_counter() - self._wall0
