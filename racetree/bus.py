@@ -41,7 +41,10 @@ class ChannelStats:
     received: int = 0
     dropped: int = 0
     superseded: int = 0  # samples replaced by a newer one before any tick saw them
+    invalid: int = 0  # scans with no usable return (racetree.watchdog.scan_usable)
+    frozen: int = 0  # frames identical to the previous one (racetree.watchdog.FrameRepeat)
     last_error: str = ""
+    run: int = 0  # samples refused (invalid, frozen) since the last one put
 
 
 #: samples held per channel on the sim clock: one per clock sample not yet ticked (SimClock's backlog)
@@ -64,10 +67,16 @@ class SensorInbox:
     ticks have not reached, at most :data:`HOLD_MAX`. A flood of scans costs a dictionary store
     each, not memory or a longer tick. On the wall clock a sample's age is measured on the
     monotonic clock, so a wall clock step between its arrival and its tick does not change it.
+
+    With ``stamp_age`` a sample counts as received no later than its header stamp (``.stamp``):
+    a stream that arrives late is as old as its content, where the clocks are comparable (the sim
+    clock, whose stamps are sim time; a car whose clock is the service's: ``limits.stamp_age``).
+    A stamp ahead of the arrival (clock skew, a clock that ran back) does not make it fresher.
     """
 
-    def __init__(self, clock):
+    def __init__(self, clock, stamp_age: bool = False):
         self._clock = clock
+        self._stamp_age = stamp_age
         self._hold = bool(getattr(clock, "sim", False))
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[Any, float]] = {}  # value, monotonic arrival (wall) / tick time (sim)
@@ -80,6 +89,7 @@ class SensorInbox:
             if st is None:
                 st = self.stats[channel] = ChannelStats()
             st.received += 1
+            st.run = 0
             if self._hold:  # tagged with the number of clock samples before it
                 held = self._held.get(channel)
                 if held is None:
@@ -102,6 +112,21 @@ class SensorInbox:
             st.last_error = reason
             return st.dropped
 
+    def reject(self, channel: str, why: str) -> int:
+        """A sample that decoded but carries no news (``invalid``, ``frozen``): counted, not put, so
+        the channel's freshness does not advance. Returns how many of that kind so far."""
+        with self._lock:
+            st = self.stats.setdefault(channel, ChannelStats())
+            st.received += 1
+            st.run += 1
+            setattr(st, why, getattr(st, why) + 1)
+            return getattr(st, why)
+
+    def rejected(self) -> dict[str, tuple[str, int]]:
+        """Per channel refusing samples now: (why, how many since the last one put)."""
+        with self._lock:
+            return {ch: ("invalid" if s.invalid else "frozen", s.run) for ch, s in self.stats.items() if s.run}
+
     def take(self) -> dict[str, tuple[Any, float]]:
         """Everything received since the last take (one value per channel: the newest); on a
         simulated clock, what arrived before the current tick's clock sample."""
@@ -117,12 +142,19 @@ class SensorInbox:
                 mono = time.monotonic()
                 latest = {ch: (value, now - (mono - arrived)) for ch, (value, arrived) in self._latest.items()}
             self._latest = {}
+            if self._stamp_age:
+                for ch, (value, received) in latest.items():
+                    stamp = getattr(value, "stamp", None)
+                    if stamp is not None and stamp < received:
+                        latest[ch] = (value, stamp)
             return latest
 
     def summary(self) -> dict[str, dict[str, Any]]:
         with self._lock:
             return {c: {"received": s.received, "dropped": s.dropped,
                         **({"superseded": s.superseded} if s.superseded else {}),
+                        **({"invalid": s.invalid} if s.invalid else {}),
+                        **({"frozen": s.frozen} if s.frozen else {}),
                         **({"last_error": s.last_error} if s.last_error else {})}
                     for c, s in self.stats.items()}
 

@@ -70,6 +70,11 @@ class Limits:
     max_age: dict[str, float] = field(default_factory=lambda: dict(MAX_AGE_DEFAULTS))
     #: A leaf's update() longer than this (wall s) is reported and counted; None: half the tick period.
     leaf_budget_s: float | None = None
+    #: Age a sensor sample by its header stamp too (no younger than now - stamp): only where the
+    #: car's clock is the service's (the service runs on the car, or both are synchronised by
+    #: chrony/PTP). Off, a stream delayed past its max age passes as fresh; on with clocks apart,
+    #: every input reads stale (or none does). The sim clock always ages by stamp (its stamps are sim time).
+    stamp_age: bool = False
 
 
 @dataclass
@@ -99,7 +104,8 @@ _SECTIONS: dict[str, dict[str, type | tuple]] = {
     "zenoh": {"mode": str, "connect": list, "listen": list, "namespace": (str, type(None)),
               "config_file": (str, type(None)), "multicast_scouting": bool},
     "limits": {"max_speed": float, "max_steering": float, "proposal_timeout_s": float,
-               "sensor_timeout_s": float, "max_goals": int, "max_age": dict, "leaf_budget_s": float},
+               "sensor_timeout_s": float, "max_goals": int, "max_age": dict, "leaf_budget_s": float,
+               "stamp_age": bool},
     "rates": {"tick_hz": float},
     "car": {"actuation_latency_s": float},
 }

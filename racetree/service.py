@@ -91,7 +91,8 @@ class Service:
         self.clock = SimClock() if profile.clock == "sim" else WallClock()
         self.arbiter = Arbiter(self.clock, profile.limits.proposal_timeout_s, profile.limits.max_speed,
                                profile.limits.max_steering)
-        self.inbox = SensorInbox(self.clock)
+        self.inbox = SensorInbox(self.clock, stamp_age=profile.clock == "sim" or profile.limits.stamp_age)
+        self._frames = wd.FrameRepeat()
         self._goal_queue: queue.SimpleQueue[goal_msgs.GoalCommand] = queue.SimpleQueue()
         self.goals: list[tuple[float, float]] = []
         self.goals_version = 0
@@ -150,7 +151,7 @@ class Service:
         stays subscribed for the service's life: a later tree may read it again)."""
         for ch in channels_read():
             if ch not in self.sensors:
-                self.bus.subscribe_ros(ch, lambda v, ch=ch: self.inbox.put(ch, v),
+                self.bus.subscribe_ros(ch, lambda v, ch=ch: self._on_sensor(ch, v),
                                        lambda reason, ch=ch: self._sensor_dropped(ch, reason))
                 self.sensors = tuple(c for c in SENSOR_CHANNELS if c in (*self.sensors, ch))
 
@@ -215,6 +216,22 @@ class Service:
         dropped = self.inbox.drop(channel, reason)
         if dropped == 1 or dropped % 100 == 0:  # say it once, then every hundredth
             self.events.emit("sensor_dropped", channel=channel, dropped=dropped, reason=reason)
+
+    def _on_sensor(self, channel: str, value) -> None:
+        """A decoded sample to the inbox, unless it carries no news: a scan with no usable return
+        or a frame identical to the last (a frozen driver) is counted and does not make the input
+        fresh, so the watchdog stops the car at its deadline as if it were silent."""
+        why = None
+        if channel == "scan" and not wd.scan_usable(value):
+            why = "invalid"
+        elif channel == "image" and self._frames.repeated(value.pixels):
+            why = "frozen"
+        if why is None:
+            self.inbox.put(channel, value)
+            return
+        n = self.inbox.reject(channel, why)
+        if n == 1 or n % 100 == 0:  # say it once, then every hundredth
+            self.events.emit("sensor_rejected", channel=channel, why=why, count=n)
 
     def _reject_goal(self, reason: str) -> None:
         self.goals_rejected += 1
@@ -296,7 +313,8 @@ class Service:
     def _guard_inputs(self) -> None:
         """A stop above every tree priority while an input the ticked leaves read is stale."""
         now = self.clock.now()
-        began, ended = self.watchdog.check(now, wd.received_times(self.sensors), self.ticked_reads.readers)
+        began, ended = self.watchdog.check(now, wd.received_times(self.sensors), self.ticked_reads.readers,
+                                           self.inbox.rejected())
         for st in began:
             self.events.emit("input_stale", channel=st.channel, reason=st.reason, max_age_s=st.max_age,
                              age_s=None if st.age is None else round(st.age, 4), readers=st.readers)
@@ -313,6 +331,10 @@ class Service:
         wd.shift_received(SENSOR_CHANNELS, step)
         self.arbiter.shift(step)
         self.watchdog.shift(step)
+        for node in self.tree.root.iterate():  # and out of the leaves' own timers
+            jumped = getattr(node, "clock_jumped", None)
+            if jumped is not None:
+                jumped(step)
         self.events.emit("clock_jump", step_s=round(step, 4), clock="sim" if self.clock.sim else "wall",
                          count=self.clock.jumps)
 

@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
+import numpy as np
 import py_trees
 from py_trees.blackboard import Blackboard
 
@@ -37,6 +38,38 @@ WATCHDOG_PRIORITY = int(Priority.SAFETY) + 50
 SOURCE = "watchdog"
 #: how far in the future a receive stamp may be before it counts as stale (float noise only)
 FUTURE_TOLERANCE_S = 1e-3
+
+
+#: a scan with fewer beams than this fraction (and at least one) finite and within its
+#: range_min..range_max says nothing about the walls: it is no fresh scan (a LiDAR on open ground
+#: still returns from the floor and the near objects on far more than 5 % of its beams)
+MIN_VALID_BEAMS = 0.05
+#: stride of the bytes a frame is compared by (a prime, so it does not fall on the same column of
+#: every row): 8 kB of a 758 kB bgr8 frame, a 2 us comparison; a real camera's noise changes them
+FRAME_STRIDE = 97
+
+
+def scan_usable(scan) -> bool:
+    """Whether a scan has returns to go by: enough beams finite and within the sensor's range."""
+    r = scan.ranges
+    ok = np.count_nonzero((r >= scan.range_min) & (r <= scan.range_max))  # NaN compares False
+    return bool(ok >= max(1, MIN_VALID_BEAMS * len(r)))
+
+
+class FrameRepeat:
+    """Tells a frozen camera (the same picture again, with new stamps) from a live one: a live
+    sensor's noise changes every frame, so a frame whose subsampled bytes equal the previous
+    frame's is a driver repeating itself, not news."""
+
+    def __init__(self, stride: int = FRAME_STRIDE):
+        self.stride = stride
+        self._last: bytes | None = None
+
+    def repeated(self, pixels: np.ndarray) -> bool:
+        sample = pixels.reshape(-1)[::self.stride].tobytes()
+        same = sample == self._last
+        self._last = sample
+        return same
 
 
 def sensor_reads(node: py_trees.behaviour.Behaviour, channels: Iterable[str]) -> tuple[str, ...]:
@@ -94,6 +127,7 @@ class Stale:
     max_age: float
     since: float  # clock time of detection
     readers: list[str] = field(default_factory=list)
+    rejected: tuple[str, int] | None = None  # (why, how many) samples came since the last usable one
 
     @property
     def reason(self) -> str:
@@ -101,6 +135,11 @@ class Stale:
             return f"stale {self.channel}: none received yet (max {self.max_age:.2f} s)"
         if self.age < 0:
             return f"stale {self.channel}: stamped {-self.age:.2f} s in the future"
+        if self.rejected:
+            why, n = self.rejected
+            last = {"invalid": "valid", "frozen": "new"}.get(why, "usable")
+            return (f"stale {self.channel}: {self.age:.2f} s since the last {last} {self.channel} "
+                    f"(max {self.max_age:.2f} s; {n} {why})")
         return f"stale {self.channel}: {self.age:.2f} s old (max {self.max_age:.2f} s)"
 
 
@@ -119,10 +158,12 @@ class InputWatchdog:
         if self.start is not None:
             self.start += step
 
-    def check(self, now: float, received: Mapping[str, float | None],
-              readers: Mapping[str, list[str]]) -> tuple[list[Stale], list[tuple[Stale, float]]]:
+    def check(self, now: float, received: Mapping[str, float | None], readers: Mapping[str, list[str]],
+              rejected: Mapping[str, tuple[str, int]] | None = None,
+              ) -> tuple[list[Stale], list[tuple[Stale, float]]]:
         """Compare; returns the episodes that began this tick and those that ended (with how long
-        they lasted). An input no ticked leaf reads any more ends its episode too."""
+        they lasted). An input no ticked leaf reads any more ends its episode too. ``rejected``:
+        per channel, the samples refused since its last usable one (why, how many), for the reason."""
         if self.start is None:
             self.start = now
         began: list[Stale] = []
@@ -137,7 +178,7 @@ class InputWatchdog:
             if -FUTURE_TOLERANCE_S <= (now - self.start if age is None else age) <= limit:
                 continue  # fresh; an input not received yet has its deadline from the first tick
             if ch not in self.stale:
-                self.stale[ch] = Stale(ch, age, limit, now, list(names))
+                self.stale[ch] = Stale(ch, age, limit, now, list(names), (rejected or {}).get(ch))
                 self.stops += 1
                 began.append(self.stale[ch])
         ended = [(s, now - s.since) for ch, s in list(self.stale.items())

@@ -30,7 +30,7 @@ def test_profile_errors_are_all_reported(tmp_path):
     assert [f"{d.line}:{d.col}: {d.message}" for d in exc.value.diagnostics] == [
         "1:12: 'key_style' must be one of ros2dds, rmw_zenoh, got 'dds'",
         "4:3: unknown field 'limits.max_sped' (known: max_speed, max_steering, proposal_timeout_s, "
-        "sensor_timeout_s, max_goals, max_age, leaf_budget_s)",
+        "sensor_timeout_s, max_goals, max_age, leaf_budget_s, stamp_age)",
         "5:14: 'max_speed' must be float, got 'fast'",
         "7:10: key for 'drive' must be a plain Zenoh key, got '/a/*'",
     ]

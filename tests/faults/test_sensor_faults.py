@@ -15,14 +15,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 TICK = 0.02
 # Where the protection is not built yet (strict: the test must start passing when it is).
-MISSING: dict[str, str] = {
-    "scan-nan@30:1.5,1": "no protection yet: a scan of NaN counts as fresh (the watchdog ages inputs by arrival; "
-                         "nothing rejects a scan with no numbers in it)",
-    "image-freeze@34:1.5": "no protection yet: a frozen camera (the same frame with new stamps) counts as fresh "
-                           "(nothing compares a frame with the last)",
-    "scan-delay@38:1.5,0.6": "no protection yet: the watchdog ages inputs by arrival, not by their header stamp, "
-                             "so a stream arriving 0.6 s late counts as fresh",
-}
+MISSING: dict[str, str] = {}
 
 
 def _staling(spec: str) -> bool:
