@@ -285,6 +285,10 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
     def now(self) -> float:
         return self.clock.now()
 
+    def clock_jumped(self, step: float) -> None:
+        """The service's clock jumped by ``step`` s (a simulator reset, an NTP step): a leaf that
+        keeps times of its own moves them by ``step`` here, so a jump is not time passing."""
+
     def read(self, short: str, default: Any = None) -> Any:
         """A key's value, or ``default`` while nothing has written it yet."""
         key = self._storage_key.get(short)

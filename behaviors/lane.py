@@ -101,6 +101,9 @@ class FollowLane(RaceBehaviour):
         self.propose(cmd.speed, steering, priority_value(self.p.priority), f"lane {cmd.state}")
         return Status.RUNNING
 
+    def clock_jumped(self, step: float) -> None:
+        self.follower.shift(step)
+
     def _observation(self, est) -> LineObservation:
         obs = LineObservation.from_estimate(est, self.lane_params.check_x_m)
         if self.mirror > 0:

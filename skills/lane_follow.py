@@ -67,6 +67,9 @@ class FollowParams:
     max_steering: float = 0.34
     max_steering_rate: float = 3.0  # rad/s, about the course servo's slew
     speed: float = 4.0  # set speed, m/s
+    #: a longer step between two updates is not integrated (a clock that stepped forward, a
+    #: follower not ticked meanwhile): its stamps move with it, as after a clock jump (shift)
+    max_gap_s: float = 0.5
     min_speed: float = 0.5  # floor of the speed the control law divides by (de/ds = de/dt / v)
     #: Slow down by this factor of the set speed per radian of steering, so curves are taken slower.
     curve_slowdown: float = 0.0
@@ -280,6 +283,8 @@ class LaneFollower:
             raise ValueError(f"LaneFollower.update: time must be finite, got {t}")
         if self._t is not None and t < self._t:
             raise ValueError(f"LaneFollower.update: time went backwards ({t} < {self._t}); call reset()")
+        if self._t is not None and t - self._t > p.max_gap_s:
+            self.shift(t - self._t)  # 5 s of dead reckoning at 4 m/s is 20 m: the line is lost, then found far off
         dt = 0.0 if self._t is None else t - self._t
         self._t = t
         v = self._speed if speed is None else float(speed)
@@ -336,6 +341,20 @@ class LaneFollower:
         if p.adapt_speed and speed is not None:
             speed_cmd = self._adapt_speed(t, speed_cmd, float(speed))
         return self._command(speed_cmd, steer, state, err, psi)
+
+    def shift(self, step: float) -> None:
+        """Move every time the follower keeps by ``step`` s: a clock jump (or a gap) is not time the
+        car drove, so the filter, its integrals and the lost-line timers go on as before it."""
+        if self._t is not None:
+            self._t += step
+        if self._last_seen is not None:
+            self._last_seen += step
+        if self._speed_t is not None:
+            self._speed_t += step
+        if self._set is not None:
+            self._set = (self._set[0], self._set[1] + step)
+        self._motion = deque((t1 + step, t0 + step, v, w) for t1, t0, v, w in self._motion)
+        self._commands = deque((t + step, steer, speed) for t, steer, speed in self._commands)
 
     def _adapt_speed(self, t: float, set_speed: float, measured: float) -> float:
         """The command that gives ``set_speed`` at the wheels: it plus the learned shortfall."""

@@ -249,3 +249,27 @@ def test_the_speed_loop_makes_up_for_slow_wheels():
     assert cmds[-1].speed <= 4.0 * 1.1
     # No measured speed (nothing to learn from): the set speed.
     assert LaneFollower().update(0.0, LineObservation((0.5, 0.0), None)).speed == 4.0
+
+
+def _tracking(speed: float = 4.0, **params) -> LaneFollower:
+    f = LaneFollower(FollowParams(speed=speed, **params))
+    for k in range(100):  # 2 s on a straight line 0.5 m to the left, as the follower wants it
+        f.update(k * 0.02, LineObservation((0.5, 0.0), None, 0.6), speed=speed, yaw_rate=0.0)
+    return f
+
+
+def test_a_clock_jump_moved_out_of_the_follower_is_not_time_passing():
+    """A simulator reset (the service calls FollowLane.clock_jumped), then the clock stepping
+    forward again: no 5 s of dead reckoning, no lost line, no fresh start losing the trims."""
+    f = _tracking()
+    trim, ff = f.speed_trim, f.ff_gain
+    f.shift(-5.0)  # the clock ran back 5 s
+    back = f.update(1.98 - 5.0 + 0.02, None, speed=4.0, yaw_rate=0.0)
+    assert back.state == "tracking" and back.speed > 3.0
+    # forward again, unannounced (the sim clock cannot tell it from ticks): a gap past max_gap_s
+    fwd = f.update(2.02, None, speed=4.0, yaw_rate=0.0)
+    assert fwd.state == "tracking" and fwd.speed > 3.0 and abs(fwd.steering) < 0.05, fwd
+    assert f.speed_trim == pytest.approx(trim, abs=0.005) and f.ff_gain == pytest.approx(ff, abs=0.005)  # two ticks on
+    # without the gap rule the same step is 5 s without a line: the car stops
+    g = _tracking(max_gap_s=math.inf)
+    assert g.update(1.98 + 5.0, None, speed=4.0, yaw_rate=0.0).state == "stopped"

@@ -53,9 +53,6 @@ def test_router_restart_the_service_reconnects_and_the_mission_resumes(fault_run
     resumed = float(tt[moving][0]) - t
     assert resumed <= ROUTER_DOWN[1] + 1.2, f"the car drove again {resumed:.2f} s after the router went down"
 
-@pytest.mark.xfail(strict=True, reason="no protection yet for the step forward at the end of a clock that ran back "
-                                       "(a simulator reset): the service's stamps are moved at the reset, but "
-                                       "FollowLane's own timing is not, and the car leaves lane 1 and hits the kerb")
 def test_clock_jump_back_and_forward_the_service_ticks_on_and_the_car_stays_in_lane(fault_runs):
     run = fault_runs["jump"].wait()
     entry = run.fault(JUMP)
