@@ -22,8 +22,13 @@ from tests.watchdog_rig import guarded_tree
 
 TREE = guarded_tree("    - {type: ConstantDrive, name: Drive, speed: 1.0, reason: driving}\n")
 
-SCAN = cdr.SCAN.encode(Scan(0.0, -2.35, 0.0044, 0.06, 30.0, np.full(1081, 5.0, np.float32)))
-ODOM = cdr.ODOMETRY.encode(Odometry(0.0, 0.0, 0.0, 0.0, speed=1.0))
+RANGES = np.full(1081, 5.0, np.float32)
+
+
+def stamped(t: float) -> tuple[bytes, bytes]:
+    """A scan and odometry stamped ``t`` (on the sim clock a sample is no younger than its stamp)."""
+    return (cdr.SCAN.encode(Scan(t, -2.35, 0.0044, 0.06, 30.0, RANGES)),
+            cdr.ODOMETRY.encode(Odometry(t, 0.0, 0.0, 0.0, speed=1.0)))
 
 
 class Sim:
@@ -37,9 +42,10 @@ class Sim:
         self.pubs = {k: session.declare_publisher(k) for k in ("scan", "odom", "clock")}
 
     def step(self, t: float, scan: bool = True) -> float:
+        scan_bytes, odom_bytes = stamped(t)
         if scan:
-            self.pubs["scan"].put(SCAN)
-        self.pubs["odom"].put(ODOM)
+            self.pubs["scan"].put(scan_bytes)
+        self.pubs["odom"].put(odom_bytes)
         self.pubs["clock"].put(cdr.CLOCK.encode(t))
         drive = wait_for(lambda: next((d for d in self.drives.items if abs(d.stamp - t) < 1e-6), None),
                          timeout=3.0, every=0.001)
@@ -84,10 +90,15 @@ def test_stale_scan_stop_a_reset_and_a_silent_clock(sim_service):
     assert any(e["type"] == "input_fresh" and e["channel"] == "scan" for e in sim.events)
 
     # the simulation restarts at 0: the next tick is there at once, and the scan received 0.02 s
-    # before the restart is 0.02 s old after it (not stamped 100 s in the future: a stop)
+    # before the restart is 0.02 s old after it (not stamped 100 s in the future: a stop); the
+    # leaves are told the step (RaceBehaviour.clock_jumped) to move timers of their own
+    told = []
+    leaf = next(n for n in service.tree.root.iterate() if n.name == "Drive")
+    leaf.clock_jumped = told.append
     assert sim.step(0.0, scan=False) == 1.0
     jump = next(e for e in sim.events if e["type"] == "clock_jump")
     assert jump["step_s"] == pytest.approx(-t) and jump["clock"] == "sim"
+    assert told == [pytest.approx(-t)]
     assert sim.step(0.02) == 1.0
 
     # the clock falls silent: no tick, so no command; said once, and once when it is back

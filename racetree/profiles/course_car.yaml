@@ -24,3 +24,6 @@ limits:
   max_steering: 0.34                # rad, the car's steering servo range
   proposal_timeout_s: 0.25
   sensor_timeout_s: 0.5
+  # Age samples by their header stamps too (a stream delayed past its max age is stale): only when
+  # this service runs on the car itself, or its clock is synchronised with the car's (chrony, PTP).
+  stamp_age: false

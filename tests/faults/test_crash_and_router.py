@@ -59,4 +59,8 @@ def test_clock_jump_back_and_forward_the_service_ticks_on_and_the_car_stays_in_l
     assert entry["samples"] > 0 and entry["missed_ticks"] == 0, entry  # a tick at every clock, however it reads
     assert run.distance(entry["start_s"], entry["end_s"]) > 1.0  # the car drove on through the jump
     assert any(e["type"] == "clock_jump" for e in run.events)
+    # Neither the step back nor the step forward is time without a line: the follower never let go.
+    let_go = [e for e in run.events if e["type"] in ("drive_source", "preempted") and e["t"] >= entry["start_s"]
+              and e.get("reason") in ("lane stopped", "lane slowing", "lane waiting")]
+    assert not let_go, let_go
     assert run.report["infractions"] == dict.fromkeys(run.report["infractions"], 0), run.report
