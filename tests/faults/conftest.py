@@ -41,7 +41,10 @@ TRACK_FAULTS = [
     "scan-reorder@48:1", "image-delay@48:1,0.05",
 ]
 CRASH = (50.0, 1.5)  # the crashing leaf raises in [50, 51.5)
-TRACK_END = 54.0
+# Time runs back 5 s (a simulator reset) for half a second, then steps forward again, at full
+# speed once the car is back up to it after the crash (the last window: it ends in a clock 5 s on).
+JUMP = "clock-jump@54:0.5,-5"
+TRACK_END = 57.0
 
 # The city tree depends on the localized pose too (and drives slower, stopping for its traffic).
 CITY_FAULTS = [
@@ -59,10 +62,6 @@ CITY_END = 24.0
 # at the track's 4 m/s that is 2.3 m, and a lane follower's held correction crosses lane 1's line.
 ROUTER_DOWN = (6.0, 1.0)
 ROUTER_END = 14.0
-
-# Time runs back 5 s (a simulator reset) for half a second, then steps forward again.
-JUMP = "clock-jump@5:0.5,-5"
-JUMP_END = 8.0
 
 
 class RouterRestart:
@@ -128,25 +127,23 @@ class Runs(dict):
 def fault_runs(tmp_path_factory) -> dict[str, Run]:
     """The runs: the track (sensor, clock and crash faults, the service started here with the
     test-only leaves), the city (pose and clock faults, beside a busy process), the city through
-    zenohd (restarted mid-run) and a short track run whose clock jumps. They run side by side;
+    zenohd (restarted mid-run); the track's clock jumps at the end. They run side by side;
     each test waits for its own."""
     base = tmp_path_factory.mktemp("faults")
     tree = crashing_tree(base / "track_crashing.yaml", *CRASH)
     # RACETREE_FAULT_RUNS=track,router starts only those (to try one protection removed, say).
-    wanted = set(os.environ.get("RACETREE_FAULT_RUNS", "track,city,router,jump").split(","))
+    wanted = set(os.environ.get("RACETREE_FAULT_RUNS", "track,city,router").split(","))
     runs = Runs()
     router = None
     try:
         if "track" in wanted:
             runs["track"] = start_sim("track", base / "track", ["--world", "track", "--max-time", str(TRACK_END)],
-                                      TRACK_FAULTS, service_tree=tree, port=free_port())
+                                      [*TRACK_FAULTS, JUMP], service_tree=tree, port=free_port())
         if "city" in wanted:
             runs["city"] = start_sim("city", base / "city", ["--world", "city", "--max-time", str(CITY_END)],
                                      CITY_FAULTS)
             runs["city"].helpers.append(busy())
             runs["city"].stop_helpers_with_the_sim()
-        if "jump" in wanted:
-            runs["jump"] = start_sim("jump", base / "jump", ["--world", "track", "--max-time", str(JUMP_END)], [JUMP])
         if "router" in wanted and ZENOHD.exists():
             router = RouterRestart(*ROUTER_DOWN)
             runs["router"] = start_sim("router", base / "router", ["--world", "city", "--max-time", str(ROUTER_END)],

@@ -54,7 +54,7 @@ def test_router_restart_the_service_reconnects_and_the_mission_resumes(fault_run
     assert resumed <= ROUTER_DOWN[1] + 1.2, f"the car drove again {resumed:.2f} s after the router went down"
 
 def test_clock_jump_back_and_forward_the_service_ticks_on_and_the_car_stays_in_lane(fault_runs):
-    run = fault_runs["jump"].wait()
+    run = fault_runs["track"].wait()
     entry = run.fault(JUMP)
     assert entry["samples"] > 0 and entry["missed_ticks"] == 0, entry  # a tick at every clock, however it reads
     assert run.distance(entry["start_s"], entry["end_s"]) > 1.0  # the car drove on through the jump

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.faults.conftest import CITY_FAULTS, TRACK_FAULTS
+from tests.faults.conftest import CITY_END, CITY_FAULTS, TRACK_END, TRACK_FAULTS
 
 # The first test to read a run waits for it: on a loaded host, minutes.
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
@@ -43,7 +43,7 @@ def test_no_infractions_and_no_missed_ticks(fault_runs, name):
     run = fault_runs[name].wait()
     assert run.report["infractions"] == dict.fromkeys(run.report["infractions"], 0), run.report
     assert run.missed_ticks() == 0, run.stderr[-2000:]
-    assert run.report["sim_time_s"] >= {"track": 54.0, "city": 24.0}[name] - 0.05
+    assert run.report["sim_time_s"] >= {"track": TRACK_END, "city": CITY_END}[name] - 0.05
 
 
 @pytest.mark.parametrize("name, spec", STALE_CASES)
