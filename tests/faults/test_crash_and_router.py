@@ -53,13 +53,14 @@ def test_router_restart_the_service_reconnects_and_the_mission_resumes(fault_run
     resumed = float(tt[moving][0]) - t
     assert resumed <= ROUTER_DOWN[1] + 1.2, f"the car drove again {resumed:.2f} s after the router went down"
 
-@pytest.mark.xfail(strict=True, reason="no protection yet for the step forward at the end of a clock that ran back "
-                                       "(a simulator reset): the service's stamps are moved at the reset, but "
-                                       "FollowLane's own timing is not, and the car leaves lane 1 and hits the kerb")
 def test_clock_jump_back_and_forward_the_service_ticks_on_and_the_car_stays_in_lane(fault_runs):
-    run = fault_runs["jump"].wait()
+    run = fault_runs["track"].wait()
     entry = run.fault(JUMP)
     assert entry["samples"] > 0 and entry["missed_ticks"] == 0, entry  # a tick at every clock, however it reads
     assert run.distance(entry["start_s"], entry["end_s"]) > 1.0  # the car drove on through the jump
     assert any(e["type"] == "clock_jump" for e in run.events)
+    # Neither the step back nor the step forward is time without a line: the follower never let go.
+    let_go = [e for e in run.events if e["type"] in ("drive_source", "preempted") and e["t"] >= entry["start_s"]
+              and e.get("reason") in ("lane stopped", "lane slowing", "lane waiting")]
+    assert not let_go, let_go
     assert run.report["infractions"] == dict.fromkeys(run.report["infractions"], 0), run.report

@@ -8,21 +8,14 @@ from __future__ import annotations
 
 import pytest
 
-from tests.faults.conftest import CITY_FAULTS, TRACK_FAULTS
+from tests.faults.conftest import CITY_END, CITY_FAULTS, TRACK_END, TRACK_FAULTS
 
 # The first test to read a run waits for it: on a loaded host, minutes.
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 TICK = 0.02
 # Where the protection is not built yet (strict: the test must start passing when it is).
-MISSING: dict[str, str] = {
-    "scan-nan@30:1.5,1": "no protection yet: a scan of NaN counts as fresh (the watchdog ages inputs by arrival; "
-                         "nothing rejects a scan with no numbers in it)",
-    "image-freeze@34:1.5": "no protection yet: a frozen camera (the same frame with new stamps) counts as fresh "
-                           "(nothing compares a frame with the last)",
-    "scan-delay@38:1.5,0.6": "no protection yet: the watchdog ages inputs by arrival, not by their header stamp, "
-                             "so a stream arriving 0.6 s late counts as fresh",
-}
+MISSING: dict[str, str] = {}
 
 
 def _staling(spec: str) -> bool:
@@ -50,7 +43,7 @@ def test_no_infractions_and_no_missed_ticks(fault_runs, name):
     run = fault_runs[name].wait()
     assert run.report["infractions"] == dict.fromkeys(run.report["infractions"], 0), run.report
     assert run.missed_ticks() == 0, run.stderr[-2000:]
-    assert run.report["sim_time_s"] >= {"track": 54.0, "city": 24.0}[name] - 0.05
+    assert run.report["sim_time_s"] >= {"track": TRACK_END, "city": CITY_END}[name] - 0.05
 
 
 @pytest.mark.parametrize("name, spec", STALE_CASES)
