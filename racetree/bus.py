@@ -162,7 +162,8 @@ class SensorInbox:
 
     def summary(self) -> dict[str, dict[str, Any]]:
         with self._lock:
-            return {c: {"received": s.received, "dropped": s.dropped, "superseded": s.superseded,
+            return {c: {"received": s.received, "dropped": s.dropped,
+                        **({"superseded": s.superseded} if s.superseded else {}),
                         **({"invalid": s.invalid} if s.invalid else {}),
                         **({"frozen": s.frozen} if s.frozen else {}),
                         **({"last_error": s.last_error} if s.last_error else {})}

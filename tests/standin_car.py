@@ -253,7 +253,7 @@ class StandinCar:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._image_data: bytes | None = None
+        self._image_frames: tuple[bytes, bytes] | None = None
 
     # lifecycle
     def __enter__(self) -> "StandinCar":
@@ -359,12 +359,14 @@ class StandinCar:
 
     def publish_image(self) -> None:
         h, w = self.image_shape
-        if self._image_data is None:
-            rows = np.arange(h, dtype=np.uint8)[:, None, None]
-            self._image_data = np.broadcast_to(rows, (h, w, 3)).tobytes()
+        if self._image_frames is None:  # two frames a grey level apart, taken in turn: a real sensor's
+            rows = np.arange(h, dtype=np.uint8)[:, None, None]  # noise never repeats a frame, and the
+            frame = np.ascontiguousarray(np.broadcast_to(rows, (h, w, 3)))  # service takes a repeat for
+            self._image_frames = (frame.tobytes(), (frame ^ 1).tobytes())  # a frozen camera
         header = _stamp(time.time())
         header.frame_id = "zed_left_camera_optical_frame"
-        self._image_w.write(Image(header, h, w, "bgr8", 0, w * 3, self._image_data))
+        data = self._image_frames[self.published["image"] % 2]
+        self._image_w.write(Image(header, h, w, "bgr8", 0, w * 3, data))
         self.published["image"] += 1
 
     def wait_for(self, what: str, count: int, timeout: float) -> list[Drive]:

@@ -124,12 +124,15 @@ def test_wall_clock_tracks_from_a_wrong_start_without_blocking_the_tick(room):
         w.set("/sensors/initialpose", Pose(5.0, 3.0, 5.0, 1.0, "map", cov))
         node.tick_once()
         assert node.read("pose").x == pytest.approx(3.0) and node.read("pose").y == pytest.approx(5.0)
+        def cloud_there():  # the worker restarts the filter when it next takes work, within 2 s
+            return np.hypot(*(node.worker.mcl.particles[:, :2].mean(axis=0) - (3.0, 5.0))) < 0.1
+
         for _ in range(200):
-            if node.worker.updates == 0 or node.worker._generation and not node.worker._queue:
+            if cloud_there():
                 break
             time.sleep(0.01)
+        assert cloud_there()
         spread = node.worker.mcl.particles[:, :2]
-        assert np.hypot(*(spread.mean(axis=0) - (3.0, 5.0))) < 0.1
         assert 0.1 < spread[:, 0].std() < 0.3  # 0.2 m from the covariance, not start_std's 0.3
     finally:
         node.shutdown()

@@ -46,14 +46,16 @@ CRASH = (50.0, 1.5)  # the crashing leaf raises in [50, 51.5)
 JUMP = "clock-jump@54:0.5,-5"
 TRACK_END = 57.0
 
-# The city tree depends on the localized pose too (and drives slower, stopping for its traffic).
+# The city tree localizes itself when the car's pose goes stale (behaviors.localize: the service's
+# own MCL takes over after 0.2 s and hands back when the pose returns), so a stale pose must not
+# stop it; its clock fault comes first, while the car is driving (at 21 s it waits at goal 1).
 CITY_FAULTS = [
+    "clock-corrupt@1.5:1",
     "pose-dropout@4:1.5",
     "pose-corrupt@8:1.5,garble",
     "pose-delay@12:1,0.05",
     "pose-reorder@16:1", "image-flood@16:1,3",
     "pose-duplicate@18:1",
-    "clock-corrupt@20:1",
 ]
 CITY_END = 24.0
 

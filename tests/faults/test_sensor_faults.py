@@ -32,8 +32,13 @@ def _cases(run: str, specs: list[str]):
         yield pytest.param(run, spec, marks=marks, id=f"{run}:{spec}")
 
 
+def _car_pose(spec: str) -> bool:
+    return spec.startswith("pose-")
+
+
 STALE_CASES = [*_cases("track", [s for s in TRACK_FAULTS if _staling(s)]),
-               *_cases("city", [s for s in CITY_FAULTS if _staling(s)])]
+               *_cases("city", [s for s in CITY_FAULTS if _staling(s) and not _car_pose(s)])]
+HANDOVER_CASES = [*_cases("city", [s for s in CITY_FAULTS if _staling(s) and _car_pose(s)])]
 FRESH_CASES = [*_cases("track", [s for s in TRACK_FAULTS if not _staling(s)]),
                *_cases("city", [s for s in CITY_FAULTS if not _staling(s)])]
 
@@ -58,6 +63,20 @@ def test_stale_input_stops_the_car(fault_runs, name, spec):
     last = entry["stale"][-1]
     # The mission resumes once the input is fresh again.
     assert run.distance(last["until_s"], last["until_s"] + 2.0) > 1.0, entry
+
+
+@pytest.mark.parametrize("name, spec", HANDOVER_CASES)
+def test_a_stale_car_pose_hands_over_to_the_services_own_localization(fault_runs, name, spec):
+    """The city tree's Localize leaf takes over from a car whose pose goes stale: the car drives
+    on, on the service's MCL, and the car's pose is used again once it is back."""
+    run = fault_runs[name]
+    entry = run.fault(spec)
+    assert entry["stale"], f"{spec} never made the pose stale: {entry}"
+    start, until = entry["start_s"], entry["stale"][-1]["until_s"]
+    kinds = [(e["type"], e["t"]) for e in run.events if e.get("source") == "Localize"]
+    assert any(k == "localizing" and start <= t <= until + 0.1 for k, t in kinds), kinds
+    assert any(k == "car_pose" and until <= t <= until + 1.0 for k, t in kinds), kinds
+    assert run.distance(start + 0.3, until) > 1.0, entry  # it drove on meanwhile: no stop
 
 
 @pytest.mark.parametrize("name, spec", FRESH_CASES)
