@@ -362,7 +362,9 @@ class StandinCar:
         if self._image_frames is None:  # two frames a grey level apart, taken in turn: a real sensor's
             rows = np.arange(h, dtype=np.uint8)[:, None, None]  # noise never repeats a frame, and the
             frame = np.ascontiguousarray(np.broadcast_to(rows, (h, w, 3)))  # service takes a repeat for
-            self._image_frames = (frame.tobytes(), (frame ^ 1).tobytes())  # a frozen camera
+            other = frame.copy()                                    # a frozen camera (the last row
+            other[-1, 1:] ^= 1                                      # differs; column 0 stays the row)
+            self._image_frames = (frame.tobytes(), other.tobytes())
         header = _stamp(time.time())
         header.frame_id = "zed_left_camera_optical_frame"
         data = self._image_frames[self.published["image"] % 2]

@@ -175,15 +175,15 @@ def test_a_flood_of_scans_and_frames_adds_no_latency_to_the_drive_command(rig, r
             quiet.extend(x for _ in range(5) for x in rig.latency_trial(sensors))
             sensors.set(scan_hz=400.0, image_hz=150.0)
             time.sleep(0.2)  # a queue (if there were one) fills
-            before = _status(rig.session)["sensors"]["scan"]
+            before, t0 = _status(rig.session)["sensors"]["scan"], time.monotonic()
             flooded.extend(x for _ in range(5) for x in rig.latency_trial(sensors))
-            after = _status(rig.session)["sensors"]["scan"]
+            after, elapsed = _status(rig.session)["sensors"]["scan"], time.monotonic() - t0
     finally:
         rig.car.muted.discard("scan")
         sensors.close()
     # a flood indeed, and the service took it in: most scans were superseded before a tick used them
     received, superseded = after["received"] - before["received"], after["superseded"] - before.get("superseded", 0)
-    assert received > 300 and superseded > 0.5 * received, (before, after)
+    assert received / elapsed > 200 and superseded > 0.5 * received, (before, after, elapsed)  # 400 Hz put
     # measured on this host: p50 26 ms quiet, 34 ms flooded (docs/reliability.md); the bound leaves
     # room for a loaded host (the flood's bytes load the router too), a queue would add seconds
     q, f = statistics.median(quiet), statistics.median(flooded)
