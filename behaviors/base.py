@@ -127,6 +127,17 @@ class Key:
     doc: str = ""
 
 
+#: The keys of a leaf that puts LiDAR returns in the map: the scan and the pose, each with its
+#: receive time (both must be fresh), and the odometry that moves the pose to the scan's stamp.
+SCAN_IN_MAP_KEYS = {
+    "scan": Key("/sensors/scan"),
+    "scan_received": Key("/sensors/scan_received"),
+    "pose": Key("/sensors/pose"),
+    "pose_received": Key("/sensors/pose_received"),
+    "odom": Key("/sensors/odom"),
+}
+
+
 class RaceBehaviour(py_trees.behaviour.Behaviour):
     """A leaf with declared ``PARAMS`` and ``KEYS`` and the service's infrastructure from setup().
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 from py_trees.common import Access, Status
 
-from behaviors.base import Key, Param, RaceBehaviour
+from behaviors.base import SCAN_IN_MAP_KEYS, Key, Param, RaceBehaviour
 from behaviors.proposals import Priority
 from behaviors.registry import register
 from skills.maps import MapError, load_map
@@ -66,11 +66,7 @@ class YieldToPedestrian(RaceBehaviour):
         "max_age": Param(float, 0.5, "s after which the scan or pose is stale", minimum=0.0),
     }
     KEYS = {
-        "scan": Key("/sensors/scan"),
-        "scan_received": Key("/sensors/scan_received"),
-        "pose": Key("/sensors/pose"),
-        "pose_received": Key("/sensors/pose_received"),
-        "odom": Key("/sensors/odom"),
+        **SCAN_IN_MAP_KEYS,
         "path": Key("/mission/path"),
         "pedestrian": Key("/traffic/pedestrian", Access.WRITE, "the person the car waits for, or None"),
     }

@@ -26,7 +26,7 @@ import numpy as np
 import yaml
 from py_trees.common import Access, Status
 
-from behaviors.base import Key, Param, RaceBehaviour
+from behaviors.base import SCAN_IN_MAP_KEYS, Key, Param, RaceBehaviour
 from behaviors.proposals import Priority
 from behaviors.registry import register
 from skills.colour import ColourTable, FrameColours
@@ -478,11 +478,7 @@ class StopForCrosswalk(_TrafficStop):
         "lidar_x": Param(float, 0.27, "LiDAR position ahead of the car's origin, m"),
     }
     KEYS = {
-        "scan": Key("/sensors/scan"),
-        "scan_received": Key("/sensors/scan_received"),
-        "pose": Key("/sensors/pose"),
-        "pose_received": Key("/sensors/pose_received"),
-        "odom": Key("/sensors/odom"),
+        **SCAN_IN_MAP_KEYS,
     }
 
     def setup(self, **kwargs) -> None:
