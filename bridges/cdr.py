@@ -216,6 +216,121 @@ def encode_clock(t: float) -> bytes:
     return b"\x00\x01\x00\x00" + _TIME.pack(*_sec_nanosec(t))
 
 
+# The sensor stream's decoders read their values by hand too: through rosbags' message objects an
+# odometry sample cost the service 58 us, a scan 33, a frame 84 (each several a tick, on the Zenoh
+# receive thread; bench/codecs.py). Each reads only the exact layout rosbags writes (little-endian,
+# every field in place, nothing after the last) and returns None for anything else, which then goes
+# through rosbags as before: the same value or the same DecodeError, whatever the payload
+# (tests/test_cdr.py compares both routes on rosbags' bytes and on fuzzed, truncated, flipped ones).
+
+_CDR_LE = b"\x00\x01\x00\x00"
+_U32X2 = struct.Struct("<II")
+
+
+def _string_at(buf: bytes | memoryview, pos: int) -> tuple[str, int]:
+    """A CDR string at ``pos`` (aligned to 4 first): its text and the position after it."""
+    pos += -(pos - 4) % 4
+    (n,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    end = pos + n
+    if n < 1 or end > len(buf) or buf[end - 1] != 0:
+        raise ValueError("not a CDR string")
+    return bytes(buf[pos:end - 1]).decode(), end
+
+
+def _header_at(buf: bytes | memoryview) -> tuple[float, str, int]:
+    if buf[:4] != _CDR_LE:
+        raise ValueError("not little-endian CDR")
+    sec, nanosec = _TIME.unpack_from(buf, 4)
+    frame_id, pos = _string_at(buf, 12)
+    return sec + nanosec * 1e-9, frame_id, pos  # as _seconds does
+
+
+def decode_odometry(buf: bytes | memoryview) -> Odometry | None:
+    try:
+        stamp, frame_id, pos = _header_at(buf)
+        child, pos = _string_at(buf, pos)
+        pos += -(pos - 4) % 8
+        x, y, _, qx, qy, qz, qw = _POSE.unpack_from(buf, pos)
+        covariance = np.frombuffer(buf, "<f8", 36, pos + 56)
+        speed, _, _, _, _, yaw_rate = _TWIST.unpack_from(buf, pos + 344)
+    except (ValueError, struct.error, IndexError, UnicodeDecodeError):
+        return None
+    if pos + 680 != len(buf):
+        return None
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))  # yaw_from_quaternion
+    return Odometry(stamp, x, y, yaw, speed, yaw_rate, frame_id, child, covariance)
+
+
+def decode_scan(buf: bytes | memoryview) -> Scan | None:
+    try:
+        stamp, frame_id, pos = _header_at(buf)
+        pos += -(pos - 4) % 4
+        angle_min, _, angle_increment, _, scan_time, range_min, range_max = _SCAN_FLOATS.unpack_from(buf, pos)
+        (n,) = _U32.unpack_from(buf, pos + 28)
+        ranges = np.frombuffer(buf, "<f4", n, pos + 32)
+        pos += 32 + 4 * n
+        (k,) = _U32.unpack_from(buf, pos)
+    except (ValueError, struct.error, IndexError, UnicodeDecodeError):
+        return None
+    if pos + 4 + 4 * k != len(buf):
+        return None
+    return Scan(stamp, angle_min, angle_increment, range_min, range_max, ranges, frame_id, scan_time)
+
+
+def decode_clock(buf: bytes | memoryview) -> float | None:
+    if len(buf) != 12 or buf[:4] != _CDR_LE:
+        return None
+    sec, nanosec = _TIME.unpack_from(buf, 4)
+    return sec + nanosec * 1e-9
+
+
+def decode_image(buf: bytes | memoryview) -> Image | None:
+    """Through :func:`image_from_ros`, on the fields read by hand (its checks and conversions; an
+    error there is left to rosbags' route, which says it as it always did)."""
+    try:
+        _, frame_id, pos = _header_at(buf)
+        pos += -(pos - 4) % 4
+        height, width = _U32X2.unpack_from(buf, pos)
+        encoding, pos = _string_at(buf, pos + 8)
+        is_bigendian = buf[pos]
+        pos += 1 + (-(pos + 1 - 4) % 4)
+        step, n = _U32X2.unpack_from(buf, pos)
+        data = np.frombuffer(buf, np.uint8, n, pos + 8)
+        if pos + 8 + n != len(buf):
+            return None
+        stamp = _StampFields(*_TIME.unpack_from(buf, 4))
+        return image_from_ros(_ImageFields(_HeaderFields(stamp, frame_id), height, width, encoding, is_bigendian,
+                                           step, data))
+    except Exception:  # noqa: BLE001 - rosbags' route decides what the error is
+        return None
+
+
+@dataclass(slots=True)
+class _StampFields:
+    sec: int
+    nanosec: int
+
+
+@dataclass(slots=True)
+class _HeaderFields:
+    stamp: _StampFields
+    frame_id: str
+
+
+@dataclass(slots=True)
+class _ImageFields:
+    """What :func:`image_from_ros` reads of a rosbags ``sensor_msgs/msg/Image``."""
+
+    header: _HeaderFields
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: np.ndarray
+
+
 # Encodings a car's camera driver may publish (the ZED wrapper publishes bgra8) -> channels.
 # bgr8 stays a zero-copy view on the payload; others need one copy to become contiguous BGR.
 _IMAGE_ENCODINGS = {"bgr8": 3, "rgb8": 3, "bgra8": 4, "rgba8": 4}
@@ -343,6 +458,7 @@ class Codec:
     to_ros: Callable[[Any], Any]
     from_ros: Callable[[Any], Any]
     encoder: Callable[[Any], bytes] | None = None  # a faster route to the same bytes
+    decoder: Callable[[bytes | memoryview], Any] | None = None  # a faster route to the same value, or None
 
     def encode(self, value: Any) -> bytes:
         if self.encoder is not None:
@@ -350,6 +466,11 @@ class Codec:
         return serialize(self.to_ros(value), self.typename)
 
     def decode(self, payload: bytes | memoryview) -> Any:
+        if self.decoder is not None:
+            value = self.decoder(payload)
+            if value is not None:
+                _check_finite(value, self.typename)
+                return value
         msg = deserialize(payload, self.typename)
         try:
             value = self.from_ros(msg)
@@ -378,12 +499,12 @@ def _check_finite(value: Any, typename: str) -> None:
         raise DecodeError(f"{typename} carries a non-finite value")
 
 
-SCAN = Codec("sensor_msgs/msg/LaserScan", scan_to_ros, scan_from_ros, encode_scan)
-IMAGE = Codec("sensor_msgs/msg/Image", image_to_ros, image_from_ros, encode_image)
-ODOMETRY = Codec("nav_msgs/msg/Odometry", odometry_to_ros, odometry_from_ros, encode_odometry)
+SCAN = Codec("sensor_msgs/msg/LaserScan", scan_to_ros, scan_from_ros, encode_scan, decode_scan)
+IMAGE = Codec("sensor_msgs/msg/Image", image_to_ros, image_from_ros, encode_image, decode_image)
+ODOMETRY = Codec("nav_msgs/msg/Odometry", odometry_to_ros, odometry_from_ros, encode_odometry, decode_odometry)
 DRIVE = Codec("ackermann_msgs/msg/AckermannDriveStamped", drive_to_ros, drive_from_ros, encode_drive)
 POSE_ARRAY = Codec("geometry_msgs/msg/PoseArray", pose_list_to_ros, pose_list_from_ros)
-CLOCK = Codec("rosgraph_msgs/msg/Clock", clock_to_ros, clock_from_ros, encode_clock)
+CLOCK = Codec("rosgraph_msgs/msg/Clock", clock_to_ros, clock_from_ros, encode_clock, decode_clock)
 POSE_STAMPED = Codec("geometry_msgs/msg/PoseStamped", pose_stamped_to_ros, pose_stamped_from_ros)
 POSE_COV = Codec("geometry_msgs/msg/PoseWithCovarianceStamped", pose_cov_to_ros, pose_cov_from_ros)
 STRING = Codec("std_msgs/msg/String", *_scalar("std_msgs/msg/String", str))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 
 import numpy as np
@@ -315,3 +316,72 @@ def test_fuzz_multi_bit_flips(typename, data):
 def test_decode_error_names_the_type():
     with pytest.raises(DecodeError, match="LaserScan"):
         cdr.SCAN.decode(b"\x00\x01\x00\x00\x01")
+
+
+# --- the hand-written decoders: the same value or the same DecodeError as rosbags' route ------------
+
+HAND_DECODED = [c for c in (cdr.SCAN, cdr.IMAGE, cdr.ODOMETRY, cdr.CLOCK) if c.decoder is not None]
+
+
+def _outcome(codec, payload):
+    """("value", fields as exact bytes/reprs) or ("error", message) of decoding ``payload``."""
+    try:
+        value = codec.decode(payload)
+    except DecodeError as exc:
+        return "error", str(exc)
+    return "value", _exact(value)
+
+
+def _exact(value):
+    if isinstance(value, np.ndarray):
+        return value.dtype.str, value.shape, value.flags.writeable, value.tobytes()
+    if isinstance(value, float):
+        return float.hex(value) if not math.isnan(value) else "nan"
+    if hasattr(value, "__slots__") and not isinstance(value, str | bool):
+        return type(value).__name__, tuple(_exact(getattr(value, n)) for n in value.__slots__)
+    return type(value).__name__, value
+
+
+def _payloads(codec):
+    """Valid messages (frame names of every length mod 4 and 8, a padded image, intensities), each
+    truncated at every byte, each with every single bit flipped, and with bytes after the end."""
+    out = []
+    for frame in ("", "a", "ab", "abc", "laser", "odom_frame"):
+        _, msg, _ = next(c() for c in CASES if c()[0] is codec)
+        if hasattr(msg, "header"):
+            msg.header.frame_id = frame
+        if hasattr(msg, "child_frame_id"):
+            msg.child_frame_id = frame[::-1] + "x"
+        out.append(ros_bytes(msg, codec.typename))
+    if codec is cdr.SCAN:
+        _, msg, _ = case_scan()
+        msg.intensities = np.ones(len(RANGES), np.float32)
+        out.append(ros_bytes(msg, codec.typename))
+    if codec is cdr.IMAGE:
+        padded = np.zeros((4, 17), np.uint8)
+        padded[:, :15] = PIXELS.reshape(4, 15)
+        for encoding, step, data in (("bgr8", 17, padded.reshape(-1)), ("rgb8", 15, PIXELS.reshape(-1)),
+                                     ("mono8", 5, np.zeros(20, np.uint8)), ("bgr8", 15, np.zeros(7, np.uint8))):
+            out.append(ros_bytes(T["sensor_msgs/msg/Image"](header=_header("zed"), height=4, width=5, encoding=encoding,
+                                                            is_bigendian=0, step=step, data=data), codec.typename))
+    valid = list(out)
+    for payload in valid[:2]:
+        out += [payload[:n] for n in range(len(payload))]
+        out += [payload + b"\0", payload + b"\0\0\0\0", b"\x01" + payload[1:], payload[:2] + b"\x01" + payload[3:]]
+        for i in range(len(payload) * 8):
+            flipped = bytearray(payload)
+            flipped[i // 8] ^= 1 << (i % 8)
+            out.append(bytes(flipped))
+    return valid, out
+
+
+@pytest.mark.parametrize("codec", HAND_DECODED, ids=[c.typename for c in HAND_DECODED])
+def test_hand_decoder_equals_rosbags_route(codec):
+    rosbags_route = dataclasses.replace(codec, decoder=None)
+    valid, payloads = _payloads(codec)
+    assert all(codec.decoder(p) is not None for p in valid if _outcome(rosbags_route, p)[0] == "value")
+    taken = 0
+    for payload in payloads:
+        assert _outcome(codec, payload) == _outcome(rosbags_route, payload), payload
+        taken += codec.decoder(payload) is not None
+    assert taken > len(valid)  # the flips of values are read by hand, not all sent back to rosbags
