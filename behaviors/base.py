@@ -37,6 +37,9 @@ REQUIRED = object()
 FAULT_PRIORITY = int(Priority.SAFETY) + 50
 #: a leaf's budget when the profile names none: this share of the tick period
 BUDGET_SHARE = 0.5
+#: py_trees' statuses, listed once: the tick checks each leaf's against them (a fresh list(Status) a
+#: leaf tick cost more than the check)
+_STATUSES = list(py_trees.common.Status)
 #: reported faults: the first, then every this many; overruns: at most one report per this many wall s
 FAULT_REPORT_EVERY = 100
 OVERRUN_REPORT_S = 5.0
@@ -245,7 +248,7 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         took = time.perf_counter() - t0
         if self.budget is not None and took > self.budget:
             self._overrun(took)
-        if new_status not in list(py_trees.common.Status):
+        if new_status not in _STATUSES:
             self.logger.error(f"A behaviour returned an invalid status, setting to INVALID [{new_status}][{self.name}]")
             new_status = py_trees.common.Status.INVALID
         if new_status != py_trees.common.Status.RUNNING:

@@ -20,6 +20,7 @@ import numpy as np
 _FIRST_S = 1e-5  # upper edge of the first bin; below it everything counts as 10 us
 _GROWTH = 1.02  # each bin 2 % wider than the last
 _BINS = int(math.ceil(math.log(100.0 / _FIRST_S) / math.log(_GROWTH))) + 1  # up to 100 s, then the last bin
+_LOG_GROWTH = math.log(_GROWTH)
 _EDGES = _FIRST_S * _GROWTH ** np.arange(_BINS)  # upper edge of each bin, seconds
 
 
@@ -29,30 +30,38 @@ class LatencyRecorder:
 
     def __init__(self):
         self._lock = threading.Lock()
-        self._counts: dict[str, np.ndarray] = {}
+        self._counts: dict[str, list[int]] = {}  # a list: a numpy element's += cost 1 us a record
         self._max: dict[str, float] = {}
 
     def record(self, channel: str, seconds: float) -> None:
-        k = 0 if seconds <= _FIRST_S else min(int(math.log(seconds / _FIRST_S) / math.log(_GROWTH)) + 1, _BINS - 1)
         with self._lock:
-            counts = self._counts.get(channel)
-            if counts is None:
-                counts = self._counts[channel] = np.zeros(_BINS, dtype=np.int64)
-                self._max[channel] = 0.0
-            counts[k] += 1
-            self._max[channel] = max(self._max[channel], seconds)
+            self._record(channel, seconds)
+
+    def _record(self, channel: str, seconds: float) -> None:
+        """Under the lock."""
+        k = 0 if seconds <= _FIRST_S else min(int(math.log(seconds / _FIRST_S) / _LOG_GROWTH) + 1, _BINS - 1)
+        counts = self._counts.get(channel)
+        if counts is None:
+            counts = self._counts[channel] = [0] * _BINS
+            self._max[channel] = 0.0
+        counts[k] += 1
+        if seconds > self._max[channel]:
+            self._max[channel] = seconds
 
     def used(self, arrivals: dict[str, float], now: float) -> None:
         """The tick's drive command went out at ``now`` (monotonic): ``arrivals`` are the samples
         it took first, channel -> arrival time."""
-        for channel, arrived in arrivals.items():
-            self.record(channel, max(now - arrived, 0.0))
+        if not arrivals:
+            return
+        with self._lock:  # once a tick, not once a channel
+            for channel, arrived in arrivals.items():
+                self._record(channel, max(now - arrived, 0.0))
 
     def summary(self) -> dict[str, dict[str, float]]:
         """channel -> count and p50/p90/p99/max in ms (a percentile is its bin's upper edge)."""
         out = {}
         with self._lock:
-            items = [(ch, c.copy(), self._max[ch]) for ch, c in self._counts.items()]
+            items = [(ch, np.array(c, dtype=np.int64), self._max[ch]) for ch, c in self._counts.items()]
         for channel, counts, worst in items:
             n = int(counts.sum())
             cum = np.cumsum(counts)

@@ -72,6 +72,39 @@ def input_writer() -> py_trees.blackboard.Client:
     return writer
 
 
+#: each sensor channel's two keys (value, receive time), as _apply_inputs writes them
+INPUT_KEYS = {ch: (f"/sensors/{ch}", f"/sensors/{ch}_received") for ch in SENSOR_CHANNELS}
+
+
+class Tree(py_trees.trees.BehaviourTree):
+    """py_trees' BehaviourTree, ticked the same way, without walking every node of the tree after
+    the tick when no visitor asks for it (a "full" visitor): the service's snapshot visitor sees
+    only the ticked nodes, and the walk (a generator through all ~45 nodes and a list built per
+    node) cost more than the visitor itself. With a full visitor the tick is py_trees' own."""
+
+    def tick(self, pre_tick_handler=None, post_tick_handler=None) -> None:
+        visitors = self.visitors
+        if any(v.full for v in visitors):
+            super().tick(pre_tick_handler, post_tick_handler)
+            return
+        if pre_tick_handler is not None:
+            pre_tick_handler(self)
+        for handler in self.pre_tick_handlers:
+            handler(self)
+        for visitor in visitors:
+            visitor.initialise()
+        for node in self.root.tick():
+            for visitor in visitors:
+                node.visit(visitor)
+        for visitor in visitors:
+            visitor.finalise()
+        for handler in self.post_tick_handlers:
+            handler(self)
+        if post_tick_handler is not None:
+            post_tick_handler(self)
+        self.count += 1
+
+
 def forget_tree_clients(root: py_trees.behaviour.Behaviour) -> None:
     """Unregister the blackboard clients of a tree's behaviours. py_trees keeps clients and key
     metadata globally, so a replaced tree would otherwise stay registered (its keys "read" by no
@@ -109,7 +142,7 @@ class Service:
         self._between_ticks: queue.SimpleQueue[Callable[[], bool]] = queue.SimpleQueue()
 
         py_trees.blackboard.Blackboard.clear()  # one service per process owns the blackboard
-        self.tree = py_trees.trees.BehaviourTree(spec.build())
+        self.tree = Tree(spec.build())
         self.writer = input_writer()
 
         self.bus = Bus(profile, connect, listen, mode)
@@ -206,7 +239,7 @@ class Service:
         self.arbiter.clear()
 
     def _install_tree(self, spec: TreeSpec, root: py_trees.behaviour.Behaviour) -> None:
-        self.tree, self.spec = py_trees.trees.BehaviourTree(root), spec
+        self.tree, self.spec = Tree(root), spec
         # Afresh: it caches what each leaf reads by id(), and a dead leaf's id can come back.
         self.ticked_reads = wd.TickedReads(SENSOR_CHANNELS)
         self._snapshot_tree()
@@ -261,9 +294,18 @@ class Service:
 
     # --- the tick --------------------------------------------------------------------------------
     def _apply_inputs(self) -> None:
+        # Straight into the blackboard's storage, as RaceBehaviour.write does: the writer holds
+        # every sensor key for writing, and its set() resolved and checked the name each time.
+        storage = None if py_trees.blackboard.Blackboard.activity_stream is not None else \
+            py_trees.blackboard.Blackboard.storage
         for channel, (value, received) in self.inbox.take().items():
-            self.writer.set(f"/sensors/{channel}", value)
-            self.writer.set(f"/sensors/{channel}_received", received)
+            keys = INPUT_KEYS.get(channel)
+            if storage is None or keys is None:
+                self.writer.set(f"/sensors/{channel}", value)
+                self.writer.set(f"/sensors/{channel}_received", received)
+            else:
+                storage[keys[0]] = value
+                storage[keys[1]] = received
         while True:
             try:
                 command = self._goal_queue.get_nowait()
@@ -369,7 +411,9 @@ class Service:
 
     # --- status -----------------------------------------------------------------------------------
     def _mission_state(self) -> str:
-        return self.writer.get("/mission/state") or ""
+        if py_trees.blackboard.Blackboard.activity_stream is not None:
+            return self.writer.get("/mission/state") or ""
+        return py_trees.blackboard.Blackboard.storage.get("/mission/state") or ""  # the writer's own key
 
     def _summary(self) -> tuple:
         root = self.tree.root
