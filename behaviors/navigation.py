@@ -720,7 +720,7 @@ class FollowPath(RaceBehaviour):
                               self.cum)
         if is_degenerate(window):
             window = clean_polyline(path)[-2:]
-        cmd = self.pursuit.step(clean_polyline(window), pose.x, pose.y, pose.yaw, pose.speed)
+        cmd = self.pursuit.step(clean_polyline(window), pose.x, pose.y, pose.yaw, pose.speed, cleaned=True)
         self.speed_cmd = self.speed_for(s, remaining)
         self.feedback_message = (f"{self.speed_cmd:.1f} m/s steer {cmd.steering:+.2f} cte {cmd.cross_track_error:+.2f} m, "
                                  f"{remaining:.1f} m to go")

@@ -11,9 +11,9 @@ from behaviors.base import SCAN_IN_MAP_KEYS, Key, Param, RaceBehaviour
 from behaviors.proposals import Priority
 from behaviors.registry import register
 from skills.maps import MapError, load_map
-from skills.pedestrians import Tracker, clusters, in_the_way, pose_at, scan_points, to_map
+from skills.pedestrians import Tracker, clusters, in_the_way, pose_at, scan_in_map
 from skills.safety import BeamDirections
-from skills.trajectory import arc_lengths, is_degenerate, nearest_point, slice_by_arc
+from skills.trajectory import RouteCache, arc_lengths, is_degenerate, nearest_point, slice_by_arc
 
 REASON = "yielding to pedestrian"
 
@@ -87,16 +87,22 @@ class YieldToPedestrian(RaceBehaviour):
         self.waiting_for = None  # skills.pedestrians.InTheWay, while yielding
         self.yielding = False  # a stopped_for event went out for this yield
         self.limit_source = f"{self.name} (approach)"
+        self.routes = RouteCache()  # the route's arc lengths, once per route rather than per tick
         warm = np.array([[0.0, 0.0], [1.0, 0.0]])
         nearest_point(warm, (0.5, 0.5))
         slice_by_arc(warm, 0.1, 0.9, arc_lengths(warm))
+        beams = np.zeros(3)  # the scan kernel, for the types a scan brings (float64 ranges and directions)
+        scan_in_map(beams, beams, 0.0, 1.0, 0.0, (0.0, 0.0, 0.0), self.directions.of(beams), self.floor,
+                    self.open_floor)
+        self.directions = BeamDirections()
         self.write("pedestrian", None)
 
     def lane(self, pose) -> np.ndarray:
         """The lane ahead of the car, map frame, starting at the car's nearest point on the route."""
         path = self.read("path")
-        if path is not None and len(path) >= 2 and not is_degenerate(path):
-            cum = arc_lengths(path)
+        route = self.routes.of(path) if path is not None and len(path) >= 2 else None
+        if route is not None and not route.degenerate():
+            cum = route.arc_lengths()
             s = nearest_point(path, (pose.x, pose.y)).arc_length
             ahead = slice_by_arc(path, s, min(float(cum[-1]), s + self.p.look_ahead), cum)
             if not is_degenerate(ahead):
@@ -108,13 +114,12 @@ class YieldToPedestrian(RaceBehaviour):
         if scan.stamp == self.scan_stamp:
             return  # one tracker step per scan, not per tick
         self.scan_stamp = scan.stamp
-        pts = scan_points(scan.ranges, scan.angles, scan.range_min, self.p.look_ahead + 3.0, self.p.lidar_x,
-                          self.directions.of(scan.angles))
         odom = self.read("odom") or pose
         skew = min(max(scan.stamp - pose.stamp, -self.p.max_age), self.p.max_age)
-        pts = to_map(pts, *pose_at(pose.x, pose.y, pose.yaw, odom.speed, odom.yaw_rate, skew))
-        if self.floor is not None:
-            pts = pts[self.floor.lookup(self.open_floor, pts[:, 0], pts[:, 1])]
+        # the returns in the map, those next to its walls dropped: one pass over the beams
+        pts = scan_in_map(scan.ranges, scan.angles, scan.range_min, self.p.look_ahead + 3.0, self.p.lidar_x,
+                          pose_at(pose.x, pose.y, pose.yaw, odom.speed, odom.yaw_rate, skew),
+                          self.directions.of(scan.angles), self.floor, self.open_floor)
         found = clusters(pts, self.p.gap, 3, self.p.max_width)
         self.tracker.update(scan.stamp, np.array([(c.x, c.y) for c in found]))
 
@@ -128,7 +133,8 @@ class YieldToPedestrian(RaceBehaviour):
             return self._release()  # blind is the safety branch's business
         self._observe(scan, pose)
         people = [tr for tr in self.tracker.tracks if self.tracker.is_person(tr)]
-        way = in_the_way(people, self.lane(pose), self.p.half_width, self.p.horizon, self.p.min_speed)
+        # the lane only matters to a person: with nobody tracked, in_the_way finds nobody anyway
+        way = in_the_way(people, self.lane(pose), self.p.half_width, self.p.horizon, self.p.min_speed) if people else []
         if way:
             self.waiting_for = way[0]
             self.blocked_until = now + self.p.clear_s

@@ -19,7 +19,7 @@ from skills.safety import (
     slow_speed,
     stopping_distance,
 )
-from skills.trajectory import is_degenerate
+from skills.trajectory import RouteCache
 
 SLOW_REASON = "slowing: obstacle on the arc ahead"
 
@@ -101,6 +101,7 @@ class ObstacleAhead(RaceBehaviour):
             arc_corridor_returns(np.ones(3), np.zeros(3), 0.1, k, 0.0, 0.0, BeamDirections().of(np.zeros(3)))
         self.pursuit = PurePursuit(self.p.wheelbase, 1.0, max_steering=self.p.max_steering)
         self.slow_source = f"{self.name} (slow zone)"
+        self.routes = RouteCache()  # the route's cleaned form, once per route rather than per tick
 
     def initialise(self) -> None:
         if not hasattr(self, "blocked_until"):
@@ -114,10 +115,13 @@ class ObstacleAhead(RaceBehaviour):
         if self.p.arc != "path":
             return 0.0
         path, pose = self.read("path"), self.read("pose")
-        if path is None or pose is None or len(path) < 2 or is_degenerate(path):
+        if path is None or pose is None or len(path) < 2:
+            return 0.0
+        route = self.routes.of(path)
+        if route.degenerate():
             return 0.0
         self.pursuit.lookahead = self.pursuit.max_lookahead = reach
-        steer = self.pursuit.step(path, pose.x, pose.y, pose.yaw).steering
+        steer = self.pursuit.step(route.clean(), pose.x, pose.y, pose.yaw, cleaned=True).steering
         return arc_curvature(steer, self.p.wheelbase)
 
     def update(self) -> Status:

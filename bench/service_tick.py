@@ -56,9 +56,13 @@ TREE = ROOT / "trees" / "city_driving.yaml"
 TICK_S = 0.02  # the sim profile's 50 Hz
 CODECS = {"scan": SCAN, "odom": ODOMETRY, "pose": ODOMETRY}
 #: the modules the tick's CPU goes through that this bench compares, in import order
-FROZEN = ("skills.trajectory", "skills.pure_pursuit", "skills.safety", "behaviors.base", "behaviors.registry",
-          "behaviors.common", "behaviors.navigation", "behaviors.safety")
-BASELINE_REV = "a9545e3"  # the last commit before the tick was made cheaper
+FROZEN = ("skills.trajectory", "skills.pure_pursuit", "skills.safety", "skills.pedestrians", "behaviors.base",
+          "behaviors.registry", "behaviors.common", "behaviors.navigation", "behaviors.safety",
+          "behaviors.pedestrians", "behaviors.recovery")
+#: frozen when the revision has them (older baselines ran the current ones)
+OPTIONAL = ("skills.pedestrians", "behaviors.pedestrians", "behaviors.recovery")
+BASELINE_REV = "a9545e3"
+FROZEN_DIR = Path("/tmp/racetree-frozen")  # the baseline's sources, one directory per commit  # the last commit before the tick was made cheaper
 
 
 # --- the baseline, loaded from git ---------------------------------------------------------------
@@ -72,15 +76,27 @@ def frozen_registry(rev: str) -> dict[str, type]:
     saved = {name: sys.modules.get(name) for name in FROZEN}
     frozen: dict[str, types.ModuleType] = {}
     try:
+        sha = subprocess.run(["git", "rev-parse", rev], cwd=ROOT, check=True, capture_output=True,
+                             text=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError) as exc:
+        raise SystemExit(f"no git revision {rev}: {exc}") from None
+    try:
         for name in FROZEN:
             path = name.replace(".", "/") + ".py"
             try:
                 src = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=ROOT, check=True, capture_output=True,
                                      text=True).stdout
             except (OSError, subprocess.CalledProcessError) as exc:
+                if name in OPTIONAL:  # not yet a module of its own at that revision: shared
+                    continue
                 raise SystemExit(f"cannot read {path} at git revision {rev}: {exc}") from None
             mod = types.ModuleType(name)
-            mod.__file__ = f"{rev}:{path}"
+            # a real file, so numba can cache the revision's kernels (keyed on the commit)
+            file = FROZEN_DIR / sha / path
+            file.parent.mkdir(parents=True, exist_ok=True)
+            if not file.exists() or file.read_text() != src:
+                file.write_text(src)
+            mod.__file__ = str(file)
             sys.modules[name] = mod
             exec(compile(src, mod.__file__, "exec"), mod.__dict__)  # noqa: S102 - our own source, from git
             frozen[name] = mod
@@ -101,7 +117,7 @@ class Rig:
     py_trees' blackboard is one class-level dict; each rig keeps its own and puts it in place while
     it ticks, so two trees can run side by side in one process."""
 
-    def __init__(self, registry: dict[str, type] | None):
+    def __init__(self, registry: dict[str, type] | None, leaves: bool = False):
         self.storage: dict = {}
         py_trees.blackboard.Blackboard.storage = self.storage
         self.clock = SimClock()
@@ -109,8 +125,22 @@ class Rig:
         self.arbiter = Arbiter(self.clock)  # the sim profile's limits are the defaults
         self.tree = py_trees.trees.BehaviourTree(load(TREE, registry).build())
         self.writer = input_writer()
-        self.tree.setup(timeout=15.0, clock=self.clock, arbiter=self.arbiter, events=None, profile=None)
+        self.tree.setup(timeout=300.0, clock=self.clock, arbiter=self.arbiter, events=None, profile=None)
         self.goals_version = 0
+        self.leaf_cpu: dict[str, float] = {}  # leaf name -> thread CPU s in its update, with ``leaves``
+        if leaves:
+            for node in self.tree.root.iterate():
+                if not node.children:
+                    node.update = self._timed(node.update, node.name)
+
+    def _timed(self, update, name: str):
+        def timed():
+            t0 = time.thread_time()
+            try:
+                return update()
+            finally:
+                self.leaf_cpu[name] = self.leaf_cpu.get(name, 0.0) + time.thread_time() - t0
+        return timed
 
     def tick(self, t: float, inputs: dict, goals: list | None) -> tuple[Decision, float]:
         """One tick at time t: (the decision, seconds of CPU the service's tick spent)."""
@@ -184,8 +214,9 @@ def record(registry: dict[str, type], seconds: float, seed: int) -> list[Tick]:
 
 
 # --- replay ---------------------------------------------------------------------------------------
-def replay(recording: list[Tick], baseline: dict[str, type], current: dict[str, type] | None) -> dict:
-    rigs = {"baseline": Rig(baseline), "current": Rig(current)}
+def replay(recording: list[Tick], baseline: dict[str, type], current: dict[str, type] | None,
+           leaves: bool = False) -> dict:
+    rigs = {"baseline": Rig(baseline, leaves), "current": Rig(current, leaves)}
     times: dict[str, list[float]] = {name: [] for name in rigs}
     winners: list[str] = []
     gc.collect()
@@ -206,7 +237,7 @@ def replay(recording: list[Tick], baseline: dict[str, type], current: dict[str, 
             raise SystemExit(f"tick {k} (t={tick.t:.2f}): current differs from baseline in its {what}:\n"
                              f"  baseline {b[0]}\n  current  {c[0]}")
         winners.append(tick.decision[4])
-    return {"times": times, "winners": winners}
+    return {"times": times, "winners": winners, "leaves": {name: rig.leaf_cpu for name, rig in rigs.items()}}
 
 
 def main() -> None:
@@ -215,13 +246,18 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=3, help="replays of the recording (fresh trees each)")
     parser.add_argument("--baseline-rev", default=BASELINE_REV, help="git revision of the baseline modules")
+    parser.add_argument("--leaves", action="store_true",
+                        help="also time each leaf's update (thread CPU), per simulated second")
     args = parser.parse_args()
     baseline = frozen_registry(args.baseline_rev)
     recording = record(baseline, args.seconds, args.seed)
     per_tick: dict[str, list[list[float]]] = {"baseline": [], "current": []}
     winners: list[str] = []
+    leaf_runs: dict[str, list[dict[str, float]]] = {"baseline": [], "current": []}
     for _ in range(args.repeats):
-        res = replay(recording, baseline, None)
+        res = replay(recording, baseline, None, args.leaves)
+        for name, cpu in res["leaves"].items():
+            leaf_runs[name].append(cpu)
         for name, ts in res["times"].items():
             per_tick[name].append(ts)
         winners = res["winners"]
@@ -242,6 +278,15 @@ def main() -> None:
         print(f"  {label:<28}{len(idx):>6}{b:>11.1f}{c:>11.1f}{c / b:>8.3f}")
     tb, tc = sum(med["baseline"]), sum(med["current"])
     print(f"  total CPU over the run: baseline {tb / 1e6:.3f} s, current {tc / 1e6:.3f} s, ratio {tc / tb:.3f}")
+    if args.leaves:
+        sim_s = n * TICK_S
+        print(f"each leaf's update, thread CPU ms per simulated second, median of {args.repeats} replays:")
+        print(f"  {'leaf':<28}{'baseline':>11}{'current':>11}{'ratio':>8}")
+        names = sorted(leaf_runs["baseline"][0], key=lambda k: -leaf_runs["baseline"][0][k])
+        for leaf in names:
+            b = statistics.median(r.get(leaf, 0.0) for r in leaf_runs["baseline"]) * 1e3 / sim_s
+            c = statistics.median(r.get(leaf, 0.0) for r in leaf_runs["current"]) * 1e3 / sim_s
+            print(f"  {leaf:<28}{b:>11.2f}{c:>11.2f}{c / b if b else float('nan'):>8.3f}")
 
 
 if __name__ == "__main__":

@@ -22,10 +22,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
 from skills.trajectory import arc_lengths, nearest_point
+
+if TYPE_CHECKING:
+    from skills.maps import OccupancyMap
 
 
 @dataclass(frozen=True)
@@ -50,6 +55,68 @@ def scan_points(ranges: np.ndarray, angles: np.ndarray, range_min: float = 0.0, 
         return np.column_stack([r * directions[0][ok] + x_offset, r * directions[1][ok]])
     a = np.asarray(angles, dtype=np.float64)[ok]
     return np.column_stack([r * np.cos(a) + x_offset, r * np.sin(a)])
+
+
+@njit(cache=True, nogil=True)
+def _scan_in_map_kernel(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, range_min: float, max_range: float,
+                        x_offset: float, x: float, y: float, c: float, s: float, cells: np.ndarray, use_map: bool,
+                        ox: float, oy: float, mc: float, ms: float, res: float) -> np.ndarray:
+    """scan_points, to_map and OccupancyMap.lookup in one pass, each with numpy's operations in
+    numpy's order (no fused multiply-add)."""
+    out = np.empty((r.shape[0], 2))
+    rows, cols = cells.shape
+    m = 0
+    for i in range(r.shape[0]):
+        ri = r[i]
+        if not (math.isfinite(ri) and ri >= range_min and ri < max_range):
+            continue
+        px = ri * cos_a[i] + x_offset
+        py = ri * sin_a[i]
+        mx = x + c * px - s * py
+        my = y + s * px + c * py
+        if use_map:
+            dx = mx - ox
+            dy = my - oy
+            col = math.floor((mc * dx + ms * dy) / res)
+            row = math.floor((-ms * dx + mc * dy) / res)
+            # numpy casts the floors to int64 and compares: the same for every finite cell, and
+            # NaN or a huge floor is outside either way
+            if not (row >= 0 and row < rows and col >= 0 and col < cols) or not cells[int(row), int(col)]:
+                continue
+        out[m, 0] = mx
+        out[m, 1] = my
+        m += 1
+    return out[:m].copy()
+
+
+def scan_in_map(ranges: np.ndarray, angles: np.ndarray, range_min: float, max_range: float, x_offset: float,
+                pose: tuple[float, float, float], directions: tuple[np.ndarray, np.ndarray] | None = None,
+                floor: OccupancyMap | None = None, cells: np.ndarray | None = None) -> np.ndarray:
+    """The scan's returns in the map frame, in beam order: ``to_map(scan_points(...), *pose)``,
+    and with a ``floor`` only those on its ``cells`` (``floor.lookup(cells, ...)``).
+
+    Bit for bit those functions' points (tests/test_pedestrians.py checks it), in one loop over
+    the beams rather than a dozen numpy calls on 1081 of them, when ``directions`` (cos and sin of
+    ``angles``, skills.safety.BeamDirections) fit the scan; otherwise it is those calls."""
+    # a float64 array of its own (the decoded scan is a read-only float32 view): the one type the
+    # kernel is compiled for at the leaves' setup
+    r = np.require(ranges, dtype=np.float64, requirements=("C", "W"))
+    x, y, yaw = pose
+    fits = (directions is not None and directions[0].shape == r.shape and directions[0].dtype == np.float64
+            and directions[1].dtype == np.float64)
+    if not fits or (floor is not None and (cells is None or cells.shape != floor.shape)):
+        pts = to_map(scan_points(ranges, angles, range_min, max_range, x_offset, directions), x, y, yaw)
+        return pts if floor is None else pts[floor.lookup(cells, pts[:, 0], pts[:, 1])]
+    use_map = floor is not None
+    grid = np.asarray(cells, dtype=np.bool_) if use_map else _NO_CELLS
+    ox, oy, oyaw = floor.origin if use_map else (0.0, 0.0, 0.0)
+    return _scan_in_map_kernel(r, directions[0], directions[1], float(range_min), float(max_range),
+                               float(x_offset), float(x), float(y), math.cos(yaw), math.sin(yaw), grid, use_map,
+                               float(ox), float(oy), math.cos(oyaw), math.sin(oyaw),
+                               float(floor.resolution) if use_map else 1.0)
+
+
+_NO_CELLS = np.ones((1, 1), dtype=np.bool_)
 
 
 def clusters(points: np.ndarray, gap: float = 0.2, min_points: int = 3, max_width: float = 0.9) -> list[Cluster]:

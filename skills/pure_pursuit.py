@@ -86,13 +86,16 @@ class PurePursuit:
     def lookahead_for(self, speed: float) -> float:
         return min(self.lookahead + self.speed_gain * abs(speed), self.max_lookahead)
 
-    def step(self, path: np.ndarray, x: float, y: float, yaw: float, speed: float = 0.0) -> PursuitCommand:
+    def step(self, path: np.ndarray, x: float, y: float, yaw: float, speed: float = 0.0,
+             cleaned: bool = False) -> PursuitCommand:
         """Steering for the car at (x, y, yaw) following ``path`` ((N, 2), in driving order).
 
         With ``bidirectional`` the path is driven in whichever direction the car faces (a lane
-        can be followed both ways round).
+        can be followed both ways round). ``cleaned``: ``path`` is already what
+        skills.trajectory.clean_polyline returns (cleaning it again changes nothing), for a caller
+        that keeps it per route.
         """
-        pts = clean_polyline(path)
+        pts = path if cleaned else clean_polyline(path)
         if self.bidirectional:
             pts, _ = orient_for_heading(pts, (x, y), yaw)
         x, y = float(x), float(y)  # scalar float64 arithmetic below: the same roundings as on arrays

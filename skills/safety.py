@@ -33,13 +33,19 @@ class BeamDirections:
     def __init__(self) -> None:
         self._angles: np.ndarray | None = None
         self._cos_sin: tuple[np.ndarray, np.ndarray] | None = None
+        self._frozen: np.ndarray | None = None  # the last read-only array that matched
 
     def of(self, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # bridges.types.Scan.angles is one read-only array per LiDAR that owns its data: the very
+        # array that matched last time cannot have changed since, so it needs no comparison
+        if angles is self._frozen and angles is not None:
+            return self._cos_sin
         a = np.asarray(angles)
-        # compared by value with a private copy (a microsecond), so no caller's array can go stale here
+        # compared by value with a private copy (a few microseconds), so no caller's array can go stale here
         if self._angles is None or a.dtype != self._angles.dtype or not np.array_equal(a, self._angles):
             self._angles = a.copy()
             self._cos_sin = (np.cos(a), np.sin(a))
+        self._frozen = a if a is angles and not a.flags.writeable and a.base is None else None
         return self._cos_sin
 
 

@@ -252,6 +252,53 @@ def slice_by_arc(points: np.ndarray, s0: float, s1: float, cum: np.ndarray | Non
     return _slice_kernel(pts, cum, float(s0), float(s1))
 
 
+class Route:
+    """The quantities of one route that do not change from tick to tick (its arc lengths, its
+    cleaned form, whether it is degenerate), each computed on first use and then kept.
+
+    For leaves that read the same route object (``/mission/path``) every tick and used to compute
+    these over the whole route every tick. The route is held, so its identity stays its own; a
+    route is never changed in place (PlanPath writes a new array), and the kept arrays are read,
+    never written, by their users. A computation that raises is not kept: it raises again on the
+    next call, as it did when it ran every tick."""
+
+    __slots__ = ("points", "_cum", "_clean", "_degenerate")
+
+    def __init__(self, points: np.ndarray):
+        self.points = points
+        self._cum: np.ndarray | None = None
+        self._clean: np.ndarray | None = None
+        self._degenerate: bool | None = None
+
+    def arc_lengths(self) -> np.ndarray:
+        if self._cum is None:
+            self._cum = arc_lengths(self.points)
+        return self._cum
+
+    def clean(self) -> np.ndarray:
+        if self._clean is None:
+            self._clean = clean_polyline(self.points)
+        return self._clean
+
+    def degenerate(self) -> bool:
+        if self._degenerate is None:
+            self._degenerate = is_degenerate(self.points)
+        return self._degenerate
+
+
+class RouteCache:
+    """The :class:`Route` of the last route object asked for: ``of(path)`` is that route's while
+    ``path`` is the same object, a fresh one for any other."""
+
+    def __init__(self) -> None:
+        self._route: Route | None = None
+
+    def of(self, points: np.ndarray) -> Route:
+        if self._route is None or self._route.points is not points:
+            self._route = Route(points)
+        return self._route
+
+
 @njit(cache=True, nogil=True)
 def _unwrapped_range(h: np.ndarray) -> float:
     """np.ptp(np.unwrap(h)), the same operations in the same order."""

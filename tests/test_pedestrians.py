@@ -208,3 +208,35 @@ def test_pose_at_moves_along_a_straight_line_and_an_arc():
                                atol=1e-12)
     # a quarter circle of radius 2 to the left, from heading +x
     np.testing.assert_allclose(pose_at(0.0, 0.0, 0.0, 1.0, 0.5, math.pi), (2.0, 2.0, math.pi / 2), atol=1e-9)
+
+
+def test_scan_in_map_is_bit_for_bit_scan_points_to_map_and_the_floor_lookup():
+    """The one-pass kernel against the numpy functions it replaced in YieldToPedestrian, on the
+    city map (rotated origins too) and scans with every kind of non-return."""
+    from bridges.types import _angles
+    from skills.maps import OccupancyMap, load_map
+    from skills.pedestrians import scan_in_map
+    from skills.safety import BeamDirections
+
+    city = load_map("maps/city/city.yaml")
+    turned = OccupancyMap(city.grid, city.resolution, (city.origin[0] + 1.3, city.origin[1] - 0.7, 0.4))
+    grids = {id(city): (city.free, city.inflated_free(0.15))}
+    grids[id(turned)] = grids[id(city)]
+    rng = np.random.default_rng(12)
+    dirs = BeamDirections()
+    for k in range(200):
+        n = 1081 if k % 5 else int(rng.integers(1, 50))
+        angles = _angles(-2.35619, 4.71239 / 1080, n)
+        ranges = rng.uniform(0.0, 12.0, n).astype(np.float32 if k % 2 else np.float64)
+        bad = rng.random(n) < 0.3 * rng.random()
+        ranges[bad] = rng.choice([np.inf, -np.inf, np.nan, 0.01], bad.sum())
+        pose = (float(rng.uniform(-1.0, 20.0)), float(rng.uniform(-1.0, 20.0)), float(rng.uniform(-4.0, 4.0)))
+        floor = (None, city, turned)[k % 3]
+        cells = None if floor is None else grids[id(floor)][k % 2]
+        rmin, reach, xo = float(rng.choice([0.0, 0.05])), float(rng.uniform(2.0, 30.0)), float(rng.choice([0.0, 0.27]))
+        want = to_map(scan_points(ranges, angles, rmin, reach, xo), *pose)
+        if floor is not None:
+            want = want[floor.lookup(cells, want[:, 0], want[:, 1])]
+        for directions in (dirs.of(angles), None):
+            got = scan_in_map(ranges, angles, rmin, reach, xo, pose, directions, floor, cells)
+            assert got.shape == want.shape and got.dtype == want.dtype and got.tobytes() == want.tobytes()

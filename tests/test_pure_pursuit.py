@@ -135,3 +135,17 @@ def test_step_matches_the_array_formulation_bit_for_bit():
             assert got[3:] == want[3:]
             checked += 1
     assert checked > 2000
+
+
+def test_a_cleaned_path_gives_the_same_command_without_cleaning_it_again():
+    rng = np.random.default_rng(3)
+    pp = PurePursuit(0.325, 0.6, 0.3, 1.5)
+    for _ in range(50):
+        path = np.cumsum(rng.normal(0.0, 0.5, (12, 2)), axis=0)
+        path[4] = path[3]  # a duplicate the cleaning drops
+        x, y, yaw, v = *rng.normal(0.0, 1.0, 2), float(rng.uniform(-3, 3)), float(rng.uniform(0, 3))
+        a = pp.step(path, x, y, yaw, v)
+        b = pp.step(clean_polyline(path), x, y, yaw, v, cleaned=True)
+        assert (a.steering.hex(), a.cross_track_error.hex(), a.goal_reached, a.segment) == \
+               (b.steering.hex(), b.cross_track_error.hex(), b.goal_reached, b.segment)
+        assert a.target.tobytes() == b.target.tobytes()

@@ -300,3 +300,18 @@ def test_obstacle_in_the_slow_zone_limits_the_speed_and_lets_the_mission_steer(a
     assert tick(node) == Status.FAILURE
     arbiter.propose(Proposal(2.5, 0.2, int(Priority.MISSION), "following route", "follow"))
     assert arbiter.decide().speed == 2.5  # clear for clear_s: the limit is withdrawn
+
+
+def test_beam_directions_trust_only_a_read_only_array_they_matched():
+    from bridges.types import _angles
+
+    dirs = BeamDirections()
+    frozen = _angles(-2.0, 0.004, 1001)  # a scan's angles: read-only, one array per LiDAR
+    first = dirs.of(frozen)
+    assert dirs.of(frozen) is first
+    np.testing.assert_array_equal(first[0], np.cos(frozen))
+    mine = np.linspace(-1.0, 1.0, 5)  # a writable array is compared every time
+    dirs.of(mine)
+    mine[2] = 0.5
+    np.testing.assert_array_equal(dirs.of(mine)[0], np.cos(mine))
+    assert dirs.of(frozen)[0].tobytes() == first[0].tobytes()
