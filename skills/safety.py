@@ -80,6 +80,13 @@ def _in_corridor(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, half_width
     radius = 1.0 / k if k != 0.0 else 0.0  # signed: the centre is at (0, radius), left for a left turn
     abs_r = abs(radius)
     sign = 1.0 if k > 0 else -1.0
+    # Squared distances from the centre that are surely outside the ring (a relative margin of
+    # 1e-9, far above the few ulps by which x*x + dy*dy and libm's hypot can differ from the exact
+    # values): those returns skip hypot, and the others get the very test below, so the result is
+    # the same. The inner bound only where the ring's inner edge is well away from the centre.
+    outer2 = (abs_r + half_width) * (abs_r + half_width) * (1.0 + 1e-9)
+    inner = abs_r - half_width
+    inner2 = inner * inner * (1.0 - 1e-9) if inner > 0.5 * abs_r else -1.0
     out = np.empty(r.shape[0])
     n = 0
     for i in range(r.shape[0]):
@@ -93,7 +100,8 @@ def _in_corridor(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, half_width
                 n += 1
             continue
         dy = ri * sin_a[i] - radius
-        if abs(math.hypot(x, dy) - abs_r) > half_width:
+        d2 = x * x + dy * dy
+        if d2 > outer2 or d2 < inner2 or abs(math.hypot(x, dy) - abs_r) > half_width:
             continue
         # angle swept about the centre from the car (at angle -pi/2 * sign) to the return
         swept = (sign * (math.atan2(dy, x) + sign * 0.5 * math.pi)) % (2.0 * math.pi)

@@ -136,9 +136,74 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 
 @njit(cache=True, nogil=True)
-def _nearest_kernel(pts: np.ndarray, px: float, py: float) -> tuple[int, float, float, float, float, np.ndarray]:
-    """(segment, t, projection x, y, distance, segment lengths) of the point nearest to (px, py):
-    the first of equal distances, or the first NaN one, as numpy's argmin."""
+def _block_sum(a: np.ndarray, lo: int, n: int) -> float:
+    """numpy's pairwise_sum of ``a[lo:lo + n]`` for n <= 128: a plain loop below 8 elements,
+    8 accumulators otherwise."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - n % 8:
+        k = lo + i
+        r0 += a[k]
+        r1 += a[k + 1]
+        r2 += a[k + 2]
+        r3 += a[k + 3]
+        r4 += a[k + 4]
+        r5 += a[k + 5]
+        r6 += a[k + 6]
+        r7 += a[k + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@njit(cache=True, nogil=True)
+def _pairwise_sum(a: np.ndarray, lo: int, n: int) -> float:
+    """``a[lo:lo + n].sum()`` as numpy sums float64 (its pairwise_sum: blocks of up to 128, above
+    that the two halves split at a multiple of 8, summed and added); tests/test_trajectory.py
+    checks it against numpy on every length up to thousands. The halving runs on an explicit
+    stack: numba's cache cannot load a recursive function (it segfaults)."""
+    if n <= 128:
+        return _block_sum(a, lo, n)
+    los = np.empty(256, dtype=np.int64)
+    ns = np.empty(256, dtype=np.int64)
+    combine = np.empty(256, dtype=np.bool_)
+    vals = np.empty(128)
+    los[0], ns[0], combine[0] = lo, n, False
+    top, vtop = 1, 0
+    while top > 0:
+        top -= 1
+        if combine[top]:  # both halves done: left + right
+            vals[vtop - 2] = vals[vtop - 2] + vals[vtop - 1]
+            vtop -= 1
+            continue
+        start, m = los[top], ns[top]
+        if m <= 128:
+            vals[vtop] = _block_sum(a, start, m)
+            vtop += 1
+            continue
+        n2 = m // 2
+        n2 -= n2 % 8
+        combine[top] = True  # after both halves; the left one is on top, so its value is pushed first
+        los[top + 1], ns[top + 1], combine[top + 1] = start + n2, m - n2, False
+        los[top + 2], ns[top + 2], combine[top + 2] = start, n2, False
+        top += 3
+    return vals[0]
+
+
+@njit(cache=True, nogil=True)
+def _nearest_kernel(pts: np.ndarray, px: float, py: float) -> tuple[int, float, float, float, float, float]:
+    """(segment, t, projection x, y, distance, arc length) of the point nearest to (px, py):
+    the first of equal distances, or the first NaN one, as numpy's argmin; the arc length is
+    numpy's (pairwise) sum of the segment lengths before it plus t times its own."""
     n = pts.shape[0] - 1
     lengths = np.empty(max(n, 0))
     best, best_t, best_x, best_y, best_d = -1, 0.0, 0.0, 0.0, 0.0
@@ -152,7 +217,7 @@ def _nearest_kernel(pts: np.ndarray, px: float, py: float) -> tuple[int, float, 
         lengths[k] = math.sqrt(len2)
         if best < 0 or (not math.isnan(best_d) and (d < best_d or math.isnan(d))):
             best, best_t, best_x, best_y, best_d = k, t, qx, qy, d
-    return best, best_t, best_x, best_y, best_d, lengths
+    return best, best_t, best_x, best_y, best_d, _pairwise_sum(lengths, 0, best) + best_t * lengths[best]
 
 
 def nearest_point(points: np.ndarray, p) -> Nearest:
@@ -160,8 +225,7 @@ def nearest_point(points: np.ndarray, p) -> Nearest:
     pts = np.asarray(points, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
         raise ValueError(f"nearest_point needs an (N >= 2, 2) polyline, got shape {pts.shape}")
-    i, t, qx, qy, d, lengths = _nearest_kernel(pts, float(p[0]), float(p[1]))
-    arc = float(lengths[:i].sum() + t * lengths[i])  # numpy's (pairwise) sum, as before
+    i, t, qx, qy, d, arc = _nearest_kernel(pts, float(p[0]), float(p[1]))
     return Nearest(i, t, np.array([qx, qy]), d, arc)
 
 

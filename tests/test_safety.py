@@ -315,3 +315,59 @@ def test_beam_directions_trust_only_a_read_only_array_they_matched():
     mine[2] = 0.5
     np.testing.assert_array_equal(dirs.of(mine)[0], np.cos(mine))
     assert dirs.of(frozen)[0].tobytes() == first[0].tobytes()
+
+
+def _arc_reference(r, cos_a, sin_a, half_width, range_min, x_offset, k):
+    """The arc corridor as the kernel computed it before it skipped hypot for returns surely off
+    the ring: hypot for every return."""
+    radius = 1.0 / k
+    abs_r = abs(radius)
+    sign = 1.0 if k > 0 else -1.0
+    out = np.empty(r.shape[0])
+    n = 0
+    for i in range(r.shape[0]):
+        ri = r[i]
+        if not (math.isfinite(ri) and ri >= range_min):
+            continue
+        x = ri * cos_a[i] + x_offset
+        dy = ri * sin_a[i] - radius
+        if abs(math.hypot(x, dy) - abs_r) > half_width:
+            continue
+        swept = (sign * (math.atan2(dy, x) + sign * 0.5 * math.pi)) % (2.0 * math.pi)
+        if 0.0 < swept <= math.pi:
+            out[n] = swept * abs_r
+            n += 1
+    return out[:n].copy()
+
+
+def test_arc_corridor_is_bit_for_bit_the_hypot_for_every_return_formulation():
+    """Returns right at the ring's edges too (where the squared-distance bounds must not decide)."""
+    from numba import njit
+
+    from skills.safety import arc_corridor_returns
+
+    reference = njit(_arc_reference)
+    rng = np.random.default_rng(8)
+    dirs = BeamDirections()
+    cos_a, sin_a = dirs.of(ANGLES)
+    hits = 0
+    for trial in range(300):
+        k = float(rng.choice([-1.0, 1.0]) * 10.0 ** rng.uniform(-5.9, 0.6))
+        hw, rmin, xo = float(rng.uniform(0.05, 1.0)), float(rng.choice([0.0, 0.02])), float(rng.choice([0.0, 0.27]))
+        ranges = rng.uniform(0.0, 12.0, len(ANGLES))
+        if trial % 2:  # put returns on the ring's edges: |(x, y) - (0, R)| = |R| +- hw
+            edge = abs(1.0 / k) + rng.choice([-hw, hw], len(ANGLES)) * (1.0 + rng.normal(0.0, 1e-12, len(ANGLES)))
+            # solve |(r cos + xo, r sin - R)| = edge for r >= 0
+            b = 2.0 * (xo * cos_a - sin_a / k)
+            c = xo * xo + 1.0 / (k * k) - edge * edge
+            disc = b * b - 4.0 * c
+            ok = disc >= 0
+            ranges[ok] = np.maximum(0.0, (-b[ok] + np.sqrt(disc[ok])) / 2.0)
+        ranges = ranges.astype(np.float32 if trial % 3 == 0 else np.float64)
+        bad = rng.random(len(ANGLES)) < 0.1
+        ranges[bad] = np.nan
+        want = reference(np.asarray(ranges, dtype=np.float64), cos_a, sin_a, hw, rmin, xo, k)
+        got = arc_corridor_returns(ranges, ANGLES, hw, k, rmin, xo, dirs.of(ANGLES))
+        assert got.tobytes() == want.tobytes()
+        hits += len(want)
+    assert hits > 20000  # the edges are hit, not only missed

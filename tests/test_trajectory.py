@@ -252,3 +252,16 @@ def test_route_cache_keeps_a_routes_quantities_and_drops_them_for_another_route(
     for _ in range(2):  # a failure is not kept: it fails again
         with pytest.raises(ValueError):
             cache.of(bad).clean()
+
+
+def test_the_nearest_points_arc_length_sums_as_numpy_does():
+    """The kernel's pairwise sum against numpy's sum, on every length up to 1100 and a few far
+    beyond (numpy's blocks of 8 and 128 and its halving)."""
+    from skills.trajectory import _pairwise_sum
+
+    rng = np.random.default_rng(4)
+    for n in [*range(1100), 4095, 8192, 8200, 20011]:
+        a = rng.uniform(0.0, 1.0, n) * 10.0 ** rng.uniform(-4, 3, n)
+        assert _pairwise_sum(a, 0, n).hex() == float(a.sum()).hex()
+        lo = int(rng.integers(0, n)) if n else 0
+        assert _pairwise_sum(a, lo, n - lo).hex() == float(a[lo:].sum()).hex()
