@@ -1,6 +1,6 @@
 """CPU per service tick of the city mission tree: the current behaviours and skills against a frozen baseline.
 
-    .venv/bin/python bench/service_tick.py [--seconds 80] [--repeats 3] [--baseline-rev a9545e3]
+    .venv/bin/python bench/service_tick.py [--seconds 80] [--repeats 3] [--baseline-rev a9545e3] [--leaves]
 
 The service shares the machine's two cores with the simulator, so its tick is on the critical path
 of the simulator's real-time factor. This measures that tick without Zenoh:
@@ -12,8 +12,10 @@ of the simulator's real-time factor. This measures that tick without Zenoh:
    The tree driving the recording is the baseline.
 2. Replay the recorded inputs into two trees built by racetree.loader.load from
    trees/city_driving.yaml: ``baseline`` (behaviors.base/common/navigation/safety and
-   skills.trajectory/pure_pursuit/safety as of git revision ``--baseline-rev``, loaded from git
-   into modules of their own) and ``current`` (the working tree). Each tick, both are fed, ticked
+   skills.trajectory/pure_pursuit/safety, and skills.pedestrians, behaviors.pedestrians and
+   behaviors.recovery where the revision has them, as of git revision ``--baseline-rev``, loaded
+   from git into modules of their own, their sources written under /tmp/racetree-frozen/<commit>
+   so numba can compile and cache their kernels) and ``current`` (the working tree). Each tick, both are fed, ticked
    and decided, interleaved, each on a blackboard of its own. A tick's time is what the service's
    ``_tick`` spends on it: the blackboard writes of the inputs, ``tree.tick()`` and
    ``arbiter.decide()``.
@@ -22,7 +24,8 @@ of the simulator's real-time factor. This measures that tick without Zenoh:
    the baseline must also reproduce the recording's decisions. Any difference stops the bench.
 
 Prints the median tick (over all ticks, and over the ticks each leaf's proposal won), per variant,
-and the ratio current/baseline.
+and the ratio current/baseline; with ``--leaves`` also each leaf's ``update`` in thread CPU ms per
+simulated second (the median over the replays).
 """
 
 from __future__ import annotations
