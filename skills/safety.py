@@ -33,13 +33,19 @@ class BeamDirections:
     def __init__(self) -> None:
         self._angles: np.ndarray | None = None
         self._cos_sin: tuple[np.ndarray, np.ndarray] | None = None
+        self._frozen: np.ndarray | None = None  # the last read-only array that matched
 
     def of(self, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # bridges.types.Scan.angles is one read-only array per LiDAR that owns its data: the very
+        # array that matched last time cannot have changed since, so it needs no comparison
+        if angles is self._frozen and angles is not None:
+            return self._cos_sin
         a = np.asarray(angles)
-        # compared by value with a private copy (a microsecond), so no caller's array can go stale here
+        # compared by value with a private copy (a few microseconds), so no caller's array can go stale here
         if self._angles is None or a.dtype != self._angles.dtype or not np.array_equal(a, self._angles):
             self._angles = a.copy()
             self._cos_sin = (np.cos(a), np.sin(a))
+        self._frozen = a if a is angles and not a.flags.writeable and a.base is None else None
         return self._cos_sin
 
 
@@ -74,6 +80,13 @@ def _in_corridor(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, half_width
     radius = 1.0 / k if k != 0.0 else 0.0  # signed: the centre is at (0, radius), left for a left turn
     abs_r = abs(radius)
     sign = 1.0 if k > 0 else -1.0
+    # Squared distances from the centre that are surely outside the ring (a relative margin of
+    # 1e-9, far above the few ulps by which x*x + dy*dy and libm's hypot can differ from the exact
+    # values): those returns skip hypot, and the others get the very test below, so the result is
+    # the same. The inner bound only where the ring's inner edge is well away from the centre.
+    outer2 = (abs_r + half_width) * (abs_r + half_width) * (1.0 + 1e-9)
+    inner = abs_r - half_width
+    inner2 = inner * inner * (1.0 - 1e-9) if inner > 0.5 * abs_r else -1.0
     out = np.empty(r.shape[0])
     n = 0
     for i in range(r.shape[0]):
@@ -87,7 +100,8 @@ def _in_corridor(r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, half_width
                 n += 1
             continue
         dy = ri * sin_a[i] - radius
-        if abs(math.hypot(x, dy) - abs_r) > half_width:
+        d2 = x * x + dy * dy
+        if d2 > outer2 or d2 < inner2 or abs(math.hypot(x, dy) - abs_r) > half_width:
             continue
         # angle swept about the centre from the car (at angle -pi/2 * sign) to the return
         swept = (sign * (math.atan2(dy, x) + sign * 0.5 * math.pi)) % (2.0 * math.pi)
