@@ -134,7 +134,7 @@ class SharedColours:
     def prepare(self) -> None:
         if self.table is None:
             self.table = ColourTable([*light_bands(), sign_band()])
-            self.table.bits(np.zeros((1, 1, 3), np.uint8))  # its kernel loaded (or compiled) now
+            self.table.warm()  # its kernels loaded (or compiled) now
 
     def of(self, image) -> FrameColours:
         """The FrameColours of ``image`` (a bridges.types.Image), made at its first reader."""

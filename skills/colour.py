@@ -89,36 +89,72 @@ class Band:
 
 
 class ColourTable:
-    """Up to eight :class:`Band` masks of a frame in one pass over its pixels.
+    """Up to eight :class:`Band` masks of a frame from one pass over its pixels (:meth:`scan`),
+    which also says which bands each row and column holds, so that a detector skips a band with no
+    pixel and looks at the others only over their pixels' extent.
 
-    A 2^24-entry table (16 MB) holds, for every BGR colour, one bit per band; it is filled by
-    OpenCV's own HSV conversion and ``inRange`` on an image of all colours, so each mask is bit
-    for bit :func:`hue_mask`'s, whatever OpenCV's rounding. Looking a frame's pixels up costs
-    0.25 ms at 672x376; the conversion and five ``inRange`` calls that three masks take cost four
-    times that. Build one per process (0.2 s) and share it: it never changes."""
+    Each mask is bit for bit :func:`hue_mask`'s, whatever OpenCV's rounding. The bands are filled
+    into a 2^24-entry table (one bit per band for every BGR colour) by OpenCV's own HSV conversion
+    and ``inRange`` on an image of all colours, and the pass is run on that image too: where it
+    gives the table's bits for every colour, it computes a pixel's bits as OpenCV's 8-bit BGR to
+    HSV does (its fixed-point ``sdiv``/``hdiv`` tables), after a test of the pixel's value and
+    spread (max - min of its channels) that a grey or dark pixel, most of a frame, fails and that
+    no colour in a band fails; the 16 MB table, which fell out of the cache between two frames,
+    is then dropped. Where it does not (another OpenCV), the pass looks every pixel up in the
+    table. Build one per process (0.5 s) and share it: it never changes."""
 
-    def __init__(self, bands: Sequence[Band]):
+    def __init__(self, bands: Sequence[Band], arithmetic: bool = True):
         self.bands = tuple(bands)
         if not 1 <= len(self.bands) <= 8:
             raise ValueError(f"ColourTable: 1 to 8 bands, got {len(self.bands)}")
+        self._tabs = _band_tables(self.bands)
+        self._pre = _pretest(min(b.s_min for b in self.bands), min(b.v_min for b in self.bands))
         table = np.zeros(1 << 24, dtype=np.uint8)
+        same = arithmetic
+        rows, cols, mine = np.zeros(1024, np.uint8), np.zeros(1024, np.uint8), np.zeros((1024, 1024), np.uint8)
         chunk = 1 << 20  # 16 slices of the colour cube: a few MB at a time, not 200
         for start in range(0, 1 << 24, chunk):
             # Entry (r << 16) | (g << 8) | b: its little-endian bytes are b, g, r, 0 -- a BGRA pixel.
-            every = np.arange(start, start + chunk, dtype="<u4").view(np.uint8).reshape(1024, 1024, 4)
-            hsv = cv2.cvtColor(cv2.cvtColor(every, cv2.COLOR_BGRA2BGR), cv2.COLOR_BGR2HSV)
+            every = cv2.cvtColor(np.arange(start, start + chunk, dtype="<u4").view(np.uint8).reshape(1024, 1024, 4),
+                                 cv2.COLOR_BGRA2BGR)
+            hsv = cv2.cvtColor(every, cv2.COLOR_BGR2HSV)
             part = table[start:start + chunk]
             for i, band in enumerate(self.bands):
                 bit = hue_mask(hsv, band.hue, band.s_min, band.v_min).reshape(-1)
                 part |= (bit >> 7) << i  # 255 -> 1 << i
-        self._table = table
+            if same:
+                mine[:] = 0
+                _scan(every, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, mine)
+                same = np.array_equal(mine.reshape(-1), part)
+        self.arithmetic = same  # whether the pass computes the bits (else it looks them up)
+        self._table = None if same else table
         self._index = {band: i for i, band in enumerate(self.bands)}
+
+    def warm(self) -> None:
+        """Load (or compile) the pass's kernels for the frames a camera leaf gets, writable or not."""
+        img = np.zeros((MIN_SIDE, MIN_SIDE, 3), np.uint8)
+        img[3:6, 3:6] = (0, 0, 255)
+        for frame in (img.copy(), img):
+            frame.flags.writeable = frame is not img
+            colours = FrameColours(frame, self)
+            for band in self.bands:
+                colours.mask(band)
+
+    def scan(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, cols, bits) of a frame: per row and per column the OR of its pixels' band bits,
+        and the (H, W) uint8 image of them (bit i set where the pixel is in band i)."""
+        img = np.ascontiguousarray(image_bgr)
+        h, w = img.shape[:2]
+        rows, cols, bits = np.zeros(h, np.uint8), np.zeros(w, np.uint8), np.zeros((h, w), np.uint8)
+        if self._table is None:
+            _scan(img, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, bits)
+        else:
+            _scan_table(img, self._table, rows, cols, bits)
+        return rows, cols, bits
 
     def bits(self, image_bgr: np.ndarray) -> np.ndarray:
         """(H, W) uint8, bit i set where the pixel is in band i."""
-        out = np.empty(image_bgr.shape[:2], dtype=np.uint8)
-        _lookup(np.ascontiguousarray(image_bgr), self._table, out)
-        return out
+        return self.scan(image_bgr)[2]
 
     def bit(self, band: Band) -> int | None:
         """The bit of ``band`` in :meth:`bits`, None for a band not in the table."""
@@ -127,41 +163,219 @@ class ColourTable:
 
 
 class FrameColours:
-    """One frame's colour work, done once however many detectors read the frame: its HSV image
-    (converted on first use: a frame with no lamp- or sign-coloured pixel never needs it) and its
-    band masks, from a shared :class:`ColourTable` where it has the band, else by :func:`hue_mask`."""
+    """One frame's colour work, done once however many detectors read the frame, and only as far
+    as they need it: from a shared :class:`ColourTable` (where it has the band) which bands each
+    row and column holds, a band's mask only over its pixels' extent, and the HSV image only in
+    the rows a judged blob reads (:meth:`hsv_rows`); without the table, :func:`hue_mask` on the
+    HSV image."""
 
     def __init__(self, image_bgr: np.ndarray, table: ColourTable | None = None):
         self.image = image_bgr
         self._table = table
-        self._bits = None
-        self._hsv = None
+        self._rows = self._cols = self._bits = None
+        self._hsv = self._done = None
+        self._hsv_whole = False
         self._masks: dict[Band, np.ndarray] = {}
+        self._extents: dict[Band, tuple[int, int, int, int] | None] = {}
 
     @property
     def hsv(self) -> np.ndarray:
-        if self._hsv is None:
-            self._hsv = cv2.cvtColor(self.image, cv2.COLOR_BGR2HSV)
+        """The frame's HSV image, all of it converted."""
+        if not self._hsv_whole:
+            if self._hsv is None:
+                self._hsv = cv2.cvtColor(self.image, cv2.COLOR_BGR2HSV)
+            else:
+                cv2.cvtColor(self.image, cv2.COLOR_BGR2HSV, dst=self._hsv)
+            self._hsv_whole = True
         return self._hsv
 
-    def mask(self, band: Band) -> np.ndarray:
-        """``hue_mask`` of the whole frame for ``band`` (255 set), computed once; do not write it."""
-        mask = self._masks.get(band)
-        if mask is None:
+    def hsv_rows(self, y0: int, y1: int) -> np.ndarray:
+        """The frame's (H, W, 3) HSV image with at least rows ``y0`` to ``y1`` (clipped to the
+        frame) converted; other rows may not be. A blob's tests read a window around it: the
+        conversion is the same pixel for pixel, at a fraction of the frame's cost."""
+        if self._hsv_whole:
+            return self._hsv
+        h = self.image.shape[0]
+        y0, y1 = max(int(y0), 0), min(int(y1), h)
+        if self._hsv is None:
+            self._hsv, self._done = np.empty(self.image.shape, dtype=np.uint8), np.zeros(h, dtype=bool)
+        if y0 < y1:
+            todo = np.flatnonzero(~self._done[y0:y1])
+            if todo.size:
+                lo, hi = y0 + int(todo[0]), y0 + int(todo[-1]) + 1
+                cv2.cvtColor(self.image[lo:hi], cv2.COLOR_BGR2HSV, dst=self._hsv[lo:hi])
+                self._done[lo:hi] = True
+        return self._hsv
+
+    def extent(self, band: Band, r0: int = 0, r1: int | None = None) -> tuple[int, int, int, int] | None:
+        """(y0, y1, x0, x1), the box of the pixels of ``band`` in rows ``r0`` to ``r1`` (its rows
+        counted from ``r0``), or None when those rows have none: a detector need not look there."""
+        h = self.image.shape[0]
+        r0, r1 = max(int(r0), 0), h if r1 is None else min(int(r1), h)
+        bit = self._table.bit(band) if self._table is not None else None
+        if bit is None:
+            m = self.mask(band)[r0:r1]
+            if not cv2.countNonZero(m):
+                return None
+            x, y, w, h = cv2.boundingRect(m)
+            return y, y + h, x, x + w
+        if self._rows is None:
+            self._rows, _, self._bits = self._table.scan(self.image)
+        y0, y1, x0, x1 = _extent(self._rows, self._bits, bit, r0, r1)
+        return None if y0 < 0 else (y0 - r0, y1 - r0, x0, x1)
+
+    def mask(self, band: Band, r0: int = 0, r1: int | None = None) -> np.ndarray:
+        """``hue_mask`` of the frame for ``band`` (255 set), right at least in rows ``r0`` to ``r1``
+        (all by default; a detector that reads some rows need not pay for the others), computed
+        once; do not write it."""
+        h = self.image.shape[0]
+        r0, r1 = max(int(r0), 0), h if r1 is None else min(int(r1), h)
+        found = self._masks.get(band)
+        if found is None:
             bit = self._table.bit(band) if self._table is not None else None
             if bit is None:
-                mask = hue_mask(self.hsv, band.hue, band.s_min, band.v_min)
+                found = hue_mask(self.hsv, band.hue, band.s_min, band.v_min), np.ones(h, dtype=bool)
             else:
-                if self._bits is None:
-                    self._bits = self._table.bits(self.image)
-                mask = cv2.compare(cv2.bitwise_and(self._bits, bit), 0, cv2.CMP_GT)
-            self._masks[band] = mask
+                found = np.zeros(self.image.shape[:2], dtype=np.uint8), np.zeros(h, dtype=bool)
+            self._masks[band] = found
+        mask, done = found
+        if not done[r0:r1].all():
+            extent = self.extent(band, r0, r1)
+            if extent is not None:  # (elsewhere in the rows the band has no pixel: the mask's zeros are right)
+                y0, y1, x0, x1 = extent
+                y0, y1 = y0 + r0, y1 + r0
+                inside = np.bitwise_and(self._bits[y0:y1, x0:x1], np.uint8(self._table.bit(band))) != 0
+                np.multiply(inside.view(np.uint8), np.uint8(255), out=mask[y0:y1, x0:x1])
+            done[r0:r1] = True
         return mask
 
 
+def _hsv_tables() -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's fixed-point reciprocals for 8-bit BGR to HSV (imgproc's ``initHSVTables``, hue
+    range 180): round((255 << 12) / v) and round((180 << 12) / (6 diff)), no ties among them."""
+    i = np.arange(1, 256, dtype=np.float64)
+    sdiv, hdiv = np.zeros(256, dtype=np.int64), np.zeros(256, dtype=np.int64)
+    sdiv[1:] = np.floor((255 << 12) / i + 0.5)
+    hdiv[1:] = np.floor((180 << 12) / (6.0 * i) + 0.5)
+    return sdiv, hdiv
+
+
+_SDIV, _HDIV = _hsv_tables()
+
+
+def _band_tables(bands: Sequence[Band]) -> np.ndarray:
+    """(3, 256) uint8: per hue, saturation and value, the bits of the bands that admit it
+    (``inRange``'s inclusive bounds; a wrapping hue band is 0 to hi and lo to 179)."""
+    tabs = np.zeros((3, 256), dtype=np.uint8)
+    x = np.arange(256)
+    for i, band in enumerate(bands):
+        lo, hi = band.hue
+        hue = (lo <= x) & (x <= hi) if lo <= hi else (x <= hi) | ((lo <= x) & (x <= 179))
+        tabs[0, hue] |= 1 << i
+        tabs[1, band.s_min:] |= 1 << i
+        tabs[2, band.v_min:] |= 1 << i
+    return tabs
+
+
+def _pretest(s_min: int, v_min: int) -> np.ndarray:
+    """(v_min, c, s_min) of the pass's first test: a pixel with saturation >= s_min and value >=
+    v_min has value v = max(b, g, r) >= v_min and spread d = v - min(b, g, r) with 256 d >= c v,
+    c the largest integer true of every such (v, d) under OpenCV's saturation round(255 d / v)
+    (``sdiv``; ColourTable's check over the colour cube runs this very test)."""
+    v = np.arange(256, dtype=np.int64)[:, None]
+    d = np.arange(256, dtype=np.int64)[None, :]
+    s = (d * _SDIV[v] + 2048) >> 12
+    ok = (d <= v) & (v >= v_min) & (s >= s_min)
+    c = int(((256 * d) // np.maximum(v, 1))[ok].min()) if ok.any() else 256
+    return np.array([v_min, c, s_min], dtype=np.int64)
+
+
 @njit(cache=True, nogil=True)
-def _lookup(img, table, out):
-    h, w = img.shape[:2]
-    flat, o = img.reshape(h * w, 3), out.reshape(h * w)
-    for p in range(h * w):
-        o[p] = table[(np.int64(flat[p, 2]) << 16) | (np.int64(flat[p, 1]) << 8) | np.int64(flat[p, 0])]
+def _scan(img, pre, tabs, sdiv, hdiv, rows, cols, bits):
+    """ColourTable.scan's pass: a first test on every pixel (value and spread; no branch, so the
+    compiler vectorises it), then OpenCV's HSV arithmetic and the bands only where it passed."""
+    h, w = img.shape[0], img.shape[1]
+    n = h * w
+    flat = img.reshape(n * 3)
+    v_min, c, k256 = np.float32(pre[0]), np.float32(pre[1]), np.float32(256)
+    cand = np.empty((n + 7) // 8 * 8, np.uint8)
+    cand[n:] = 0
+    for p in range(n):  # (float32 lanes, exact: 256 d and c v are integers below 2^17; numba widens integers to 64 bits)
+        b, g, r = np.float32(flat[3 * p]), np.float32(flat[3 * p + 1]), np.float32(flat[3 * p + 2])
+        v = max(b, max(g, r))
+        cand[p] = np.uint8(v >= v_min) & np.uint8((v - min(b, min(g, r))) * k256 >= c * v)
+    words = cand.view(np.uint64)  # eight pixels' tests at a time: most are all zero
+    hue_bits, s_bits, v_bits = tabs[0], tabs[1], tabs[2]
+    for y in range(h):
+        p0 = y * w
+        acc = np.uint8(0)
+        for k in range(p0 // 8, (p0 + w + 7) // 8):
+            if words[k]:
+                for p in range(max(8 * k, p0), min(8 * k + 8, p0 + w)):
+                    if cand[p]:
+                        out = _hsv_bits(np.int64(flat[3 * p]), np.int64(flat[3 * p + 1]), np.int64(flat[3 * p + 2]),
+                                        hue_bits, s_bits, v_bits, sdiv, hdiv)
+                        if out:
+                            x = p - p0
+                            bits[y, x] = out
+                            cols[x] |= out
+                            acc |= out
+        rows[y] = acc
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _hsv_bits(b, g, r, hue_bits, s_bits, v_bits, sdiv, hdiv):
+    """The band bits of one pixel: its hue, saturation and value by OpenCV's BGR2HSV arithmetic
+    (8 bits, hue 0-179), then the bands with that hue, with s_min <= s and with v_min <= v."""
+    v = max(b, max(g, r))
+    diff = v - min(b, min(g, r))
+    s = (diff * sdiv[v] + 2048) >> 12
+    if v == r:
+        hue = g - b
+    elif v == g:
+        hue = b - r + 2 * diff
+    else:
+        hue = r - g + 4 * diff
+    hue = (hue * hdiv[diff] + 2048) >> 12
+    if hue < 0:
+        hue += 180
+    return hue_bits[hue] & s_bits[s] & v_bits[v]
+
+
+@njit(cache=True, nogil=True)
+def _scan_table(img, table, rows, cols, bits):
+    h, w = img.shape[0], img.shape[1]
+    for y in range(h):
+        acc = np.uint8(0)
+        for x in range(w):
+            out = table[(np.int64(img[y, x, 2]) << 16) | (np.int64(img[y, x, 1]) << 8) | np.int64(img[y, x, 0])]
+            if out:
+                bits[y, x] = out
+                cols[x] |= out
+                acc |= out
+        rows[y] = acc
+
+
+@njit(cache=True, nogil=True)
+def _extent(rows, bits, bit, r0, r1):
+    """(y0, y1, x0, x1) of the pixels with ``bit`` in rows r0 to r1 (``rows``: each row's OR of
+    ``bits``), -1s for none."""
+    y0 = y1 = x0 = x1 = -1
+    for y in range(r0, r1):
+        if rows[y] & bit:
+            y0 = y if y0 < 0 else y0
+            y1 = y + 1
+    if y0 < 0:
+        return y0, y1, x0, x1
+    x0, x1 = bits.shape[1], 0
+    for y in range(y0, y1):
+        if rows[y] & bit:
+            for x in range(x0):
+                if bits[y, x] & bit:
+                    x0 = x
+                    break
+            for x in range(bits.shape[1] - 1, x1 - 1, -1):
+                if bits[y, x] & bit:
+                    x1 = x + 1
+                    break
+    return y0, y1, x0, x1

@@ -113,8 +113,11 @@ def read_light(image_bgr: np.ndarray, params: LightParams | None = None,
     best = LightReading(NONE, 0.0, None)
     for (state, lit_v), band in zip(((RED, p.lit_v), (AMBER, p.amber_lit_v), (GREEN, p.lit_v)), light_bands(p),
                                     strict=True):
-        mask = colours.mask(band)[r0:r1]  # (per pixel: the band's rows of the frame's mask)
-        found = _best_lamp(mask, lambda: colours.hsv[r0:r1], max_px, p, lit_v)
+        extent = colours.extent(band, r0, r1)
+        if extent is None:  # no pixel of the band in the rows: no blob
+            continue
+        mask = colours.mask(band, r0, r1)[r0:r1]  # (per pixel: the band's rows of the frame's mask)
+        found = _best_lamp(mask, extent, lambda y0, y1: colours.hsv_rows(r0 + y0, r0 + y1)[r0:r1], max_px, p, lit_v)
         if found is not None and found[0] > best.score:
             score, (x0, y0, x1, y1) = found
             best = LightReading(state, score, Box(x0, y0 + r0, x1, y1 + r0))
@@ -127,19 +130,23 @@ def find_red_light(image_bgr: np.ndarray, params: LightParams | None = None) -> 
     return reading.box if reading.state == RED else None
 
 
-def _best_lamp(mask: np.ndarray, hsv_of: Callable[[], np.ndarray], max_px: int, p: LightParams, lit_v: int):
-    """(score, (x0, y0, x1, y1)) of the best lamp-like blob of ``mask``, or None. ``hsv_of()``
-    gives the HSV image, asked for only once a blob is worth judging."""
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+def _best_lamp(mask: np.ndarray, extent: tuple[int, int, int, int], hsv_of: Callable[[int, int], np.ndarray],
+               max_px: int, p: LightParams, lit_v: int):
+    """(score, (x0, y0, x1, y1)) of the best lamp-like blob of ``mask``, or None. ``extent`` (y0,
+    y1, x0, x1) holds all of the mask's pixels: the contours are traced there (the same contours,
+    at a fraction of the frame's cost). ``hsv_of(y0, y1)`` gives the HSV image with at least
+    those rows converted, asked for only once a blob is worth judging, for the rows its tests read
+    (the housing ring is at most ``ring`` of the lamp outside it)."""
+    y0, y1, x0, x1 = extent
+    contours, _ = cv2.findContours(mask[y0:y1, x0:x1], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x0, y0))
     best = None
-    hsv = value = None
     for c in contours:
         x, y, w, h = cv2.boundingRect(c)
         if min(w, h) < p.min_px or max(w, h) > max_px or not (p.aspect[0] <= w / h <= p.aspect[1]):
             continue
-        if hsv is None:
-            hsv = hsv_of()
-            value = hsv[..., 2]
+        k = int(p.ring * min(w, h)) + 2  # >= _judge_lamp's ring and _painted's 1 px
+        hsv = hsv_of(y - k, y + h + k)
+        value = hsv[..., 2]
         box = _lamp_square(value, x, y, w, h)
         found = _judge_lamp(mask, value, box, p, lit_v)
         if found is not None and (best is None or found > best[0]) and not _painted(c, hsv, x, y, w, h, p):

@@ -110,14 +110,19 @@ def detect_stop_signs(image_bgr: np.ndarray, model: YoloOnnx | None = None,
     p = params or SignParams()
     if colours is None:
         colours = FrameColours(img)
+    extent = colours.extent(sign_band(p))
+    if extent is None:  # not a red pixel: no sign
+        return []
     red = colours.mask(sign_band(p))
-    contours, _ = cv2.findContours(red, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    y0, y1, x0, x1 = extent  # (all the red: its contours traced there are the frame's)
+    contours, _ = cv2.findContours(red[y0:y1, x0:x1], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x0, y0))
     out = []
     for c in contours:
         x, y, w, h = cv2.boundingRect(c)
         if min(w, h) < p.min_px and y > 0:  # (one cut by the top edge is judged by its width)
             continue
-        judged = _judge_sign(c, (x, y, w, h), colours.hsv, red, p)
+        k = int(p.ring * max(w, h)) + 2  # >= _judge_sign's border ring: the rows its window reads
+        judged = _judge_sign(c, (x, y, w, h), colours.hsv_rows(y - k, y + h + k), red, p)
         if judged is not None:
             score, legend = judged
             top, bottom = _edges_subpixel(img, red, x, y, w, h)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -50,3 +51,54 @@ def test_shared_colours_give_the_same_verdicts_as_each_detector_alone(tmp_path, 
 def test_a_table_takes_one_to_eight_bands():
     with pytest.raises(ValueError, match="1 to 8 bands"):
         ColourTable([])
+
+
+def test_the_pass_computes_the_tables_bits_and_bounds_each_band(table):
+    assert table.arithmetic  # OpenCV's HSV arithmetic checked on all 2^24 colours (else the table is looked up)
+    looked_up = ColourTable(table.bands, arithmetic=False)
+    assert not looked_up.arithmetic
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 256, (40, 300, 3), dtype=np.uint8)
+    img[:, 150:] = 128  # grey: no band
+    img[5, 200] = (0, 0, 255)  # one red pixel there
+    rows, cols, bits = table.scan(img)
+    assert all(np.array_equal(a, b) for a, b in zip((rows, cols, bits), looked_up.scan(img), strict=True))
+    colours = FrameColours(img, table)
+    for band in table.bands:
+        bit = table.bit(band)
+        ys, xs = np.nonzero(bits & bit)
+        assert np.array_equal(rows, np.bitwise_or.reduce(bits, axis=1))
+        assert colours.extent(band) == (ys.min(), ys.max() + 1, xs.min(), xs.max() + 1)
+        y0, y1, _, _ = colours.extent(band, 10, 20)
+        sel = ys[(ys >= 10) & (ys < 20)]
+        assert (y0, y1) == (sel.min() - 10, sel.max() + 1 - 10)
+    grey = np.full((32, 32, 3), 128, np.uint8)
+    assert all(FrameColours(grey, table).extent(b) is None for b in table.bands)
+    assert all(FrameColours(grey).extent(b) is None for b in table.bands)
+    assert not FrameColours(grey, table).mask(table.bands[0]).any()
+
+
+def test_hsv_rows_converts_the_rows_asked_for_as_the_whole_frame_does():
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 256, (50, 70, 3), dtype=np.uint8)
+    whole = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    colours = FrameColours(img)
+    assert np.array_equal(colours.hsv_rows(-5, 7)[:7], whole[:7])
+    assert np.array_equal(colours.hsv_rows(20, 30)[20:30], whole[20:30])
+    assert np.array_equal(colours.hsv_rows(5, 25)[:30], whole[:30])  # (the rows between filled too)
+    assert np.array_equal(colours.hsv_rows(45, 99)[45:], whole[45:])
+    assert np.array_equal(colours.hsv, whole)
+
+
+def test_contours_traced_in_the_masks_extent_are_the_frames():
+    rng = np.random.default_rng(4)
+    for _ in range(30):
+        mask = np.zeros((60, 80), np.uint8)
+        for _ in range(int(rng.integers(1, 6))):
+            x, y = int(rng.integers(0, 75)), int(rng.integers(0, 55))
+            mask[y:y + int(rng.integers(1, 12)), x:x + int(rng.integers(1, 12))] = 255
+        mask &= (rng.random(mask.shape) < 0.8).astype(np.uint8) * 255  # ragged, with holes
+        x, y, w, h = cv2.boundingRect(mask)
+        whole, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        crop, _ = cv2.findContours(mask[y:y + h, x:x + w], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x, y))
+        assert len(whole) == len(crop) and all(np.array_equal(a, b) for a, b in zip(whole, crop, strict=True))
