@@ -122,9 +122,10 @@ def _fmt(obj) -> str:
 class SharedColours:
     """The colour work of the latest camera frame, shared by the camera leaves of a process.
 
-    StopForLight and StopForSign read the same frames: one HSV conversion and one table lookup a
-    frame serve both (skills.colour; the verdicts are the same as each detector alone). The
-    table is built once, at the first leaf's setup, not in a tick."""
+    StopForLight and StopForSign read the same frames: one colour pass a frame serves both, and
+    each reads only the bands with pixels (skills.colour; the verdicts are the same as each
+    detector alone). The ColourTable is built and checked once, at the first leaf's setup, not in
+    a tick."""
 
     def __init__(self):
         self.table: ColourTable | None = None
