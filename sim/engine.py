@@ -78,6 +78,8 @@ class Simulation:
         self.scorer = Scorer(world, list(self.cfg.goals), self.cfg.laps, self.cfg.car, self.cfg.goal_tolerance)
         self.t = 0.0
         self._step = 0
+        self._peds_key: tuple = (None, None)  # (time, world.pedestrians) self._peds is for
+        self._peds: list[tuple[float, float, float]] = []
         periods = {"odom": 1.0 / self.cfg.odom_rate_hz}
         if self.lidar is not None:
             periods["scan"] = 1.0 / self.cfg.lidar.rate_hz
@@ -85,6 +87,7 @@ class Simulation:
             periods["image"] = 1.0 / self.cfg.camera.rate_hz
         self._periods = periods
         self._next_due = dict.fromkeys(periods, 0.0)
+        self._first_due = 0.0  # min(self._next_due.values())
         self._started = False
         self._executor: Executor | None = None
         # Scoring of steps computed ahead of the lockstep (advance(hold=True)) waits here until
@@ -150,7 +153,13 @@ class Simulation:
 
     # --- world state -----------------------------------------------------------------------------
     def pedestrians(self) -> list[tuple[float, float, float]]:
-        return [(*p.position(self.t), p.radius) for p in self.world.pedestrians]
+        """(x, y, radius) of each pedestrian now. Scoring asks at every step, and the LiDAR and the
+        camera again at the same time: computed once per time (do not modify the list)."""
+        peds = self.world.pedestrians
+        if self._peds_key[0] != self.t or self._peds_key[1] is not peds:  # (a soak swaps the world)
+            self._peds = [(*p.position(self.t), p.radius) for p in peds]
+            self._peds_key = (self.t, peds)
+        return self._peds
 
     def lights_red(self) -> list[bool]:
         return [lt.is_red(self.t) for lt in self.world.traffic_lights]
@@ -175,6 +184,8 @@ class Simulation:
         self.scored_t, self.scored_state = entry[0], entry[1]
 
     def _due(self) -> list[Sample]:
+        if self.t + 1e-9 < self._first_due:  # most physics steps: no sensor is due
+            return []
         out = []
         for channel, period in self._periods.items():
             if self.t + 1e-9 >= self._next_due[channel]:
@@ -182,6 +193,7 @@ class Simulation:
                 if self._next_due[channel] <= self.t:  # never fall behind by more than one period
                     self._next_due[channel] = self.t + period
                 out.extend(self._render(channel))
+        self._first_due = min(self._next_due.values())
         return out
 
     def _render(self, channel: str) -> list[Sample]:

@@ -129,11 +129,16 @@ class _Gate:
     # yet (a scorer that starts with the car past a line, as a soak's next mission can, saw no crossing)
     stopped_ok: bool = False
 
+    def __post_init__(self) -> None:
+        # along and lateral run for every gate at every physics step: the facing's cos and sin
+        # once (the same values math gives each time).
+        self._c, self._s = math.cos(self.yaw), math.sin(self.yaw)
+
     def along(self, px: float, py: float) -> float:
-        return math.cos(self.yaw) * (px - self.x) + math.sin(self.yaw) * (py - self.y)
+        return self._c * (px - self.x) + self._s * (py - self.y)
 
     def lateral(self, px: float, py: float) -> float:
-        return -math.sin(self.yaw) * (px - self.x) + math.cos(self.yaw) * (py - self.y)
+        return -self._s * (px - self.x) + self._c * (py - self.y)
 
 
 @dataclass
@@ -200,8 +205,10 @@ class Scorer:
         if t >= self._next_path_t:
             self.path.append((t, s.x, s.y))
             self._next_path_t = t + 0.1
+        cos_yaw, sin_yaw = math.cos(s.yaw), math.sin(s.yaw)
+        front = p.front
         # Lane lines near the car only (the body fits in a 0.6 m circle around its middle).
-        mx, my = s.x + 0.5 * (p.front - p.rear_overhang) * math.cos(s.yaw), s.y + 0.5 * (p.front - p.rear_overhang) * math.sin(s.yaw)
+        mx, my = s.x + 0.5 * (front - p.rear_overhang) * cos_yaw, s.y + 0.5 * (front - p.rear_overhang) * sin_yaw
         cx, cy = math.floor(mx / CELL), math.floor(my / CELL)
         near = self._near.get((cx, cy), False)
         if near is False:  # the segments of the 3 x 3 buckets around a cell, gathered once per cell
@@ -209,21 +216,25 @@ class Scorer:
                    if k in self._buckets]
             near = np.ascontiguousarray(self._segments[np.concatenate(idx)], dtype=np.float64) if idx else None
             self._near[(cx, cy)] = near
-        breach = near is not None and segments_hit_box(near, s.x, s.y, s.yaw, -p.rear_overhang, p.front,
-                                                       p.width / 2)
-        if self._edges["lane_breaches"].update(t, breach):
+        breach = near is not None and _segments_hit_box(near, s.x, s.y, s.yaw, -p.rear_overhang, front, p.width / 2)
+        edges = self._edges
+        if edges["lane_breaches"].update(t, breach):
             self._add("lane_breaches", t, s.x, s.y)
-        if self._edges["collisions"].update(t, colliding):
+        if edges["collisions"].update(t, colliding):
             self._add("collisions", t, s.x, s.y)
-        hit_ped = any(self._circle_hits_body(s, cx, cy, r) for cx, cy, r in pedestrians)
-        if self._edges["pedestrian_collisions"].update(t, hit_ped):
+        hit_ped = False
+        for cx, cy, r in pedestrians:
+            if self._circle_hits_body(s, cx, cy, r):
+                hit_ped = True
+                break
+        if edges["pedestrian_collisions"].update(t, hit_ped):
             self._add("pedestrian_collisions", t, s.x, s.y)
 
-        fx, fy = s.x + p.front * math.cos(s.yaw), s.y + p.front * math.sin(s.yaw)
+        fx, fy = s.x + front * cos_yaw, s.y + front * sin_yaw
         for gate, red in zip(self._lights, lights_red, strict=False):
             d = gate.along(fx, fy)
-            towards = math.cos(s.yaw - gate.yaw) < 0
-            if 0 < gate.prev_front < math.inf and d <= 0 and towards and abs(gate.lateral(fx, fy)) < GATE and red:
+            if 0 < gate.prev_front < math.inf and d <= 0 and red and math.cos(s.yaw - gate.yaw) < 0 and \
+                    abs(gate.lateral(fx, fy)) < GATE:
                 self._add("red_light_violations", t, fx, fy)
             gate.prev_front = d
         for gate in self._signs:

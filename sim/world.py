@@ -60,7 +60,8 @@ class TrafficLight:
         return "red" if p < self.red_s else "green" if p < self.red_s + self.green_s else "amber"
 
     def is_red(self, t: float) -> bool:
-        return self.state(t) == "red"
+        # state(t) == "red", without the strings: scoring asks every light at every physics step.
+        return (t + self.phase_s) % self.cycle_s < self.red_s
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,15 @@ class Pedestrian:
     def _segments(self) -> list[float]:
         return [float(v) for v in np.linalg.norm(np.diff(self.path, axis=0), axis=1)]
 
+    @cached_property
+    def _walk(self) -> tuple[list[tuple[float, float, float, float, float]], float]:
+        """Each segment as Python floats (length, x0, y0, x1 - x0, y1 - y0), and the path's length.
+        position runs at every physics step for every pedestrian: float arithmetic on these is
+        numpy's on the path's rows, operation for operation, without its per-call overhead."""
+        pts = [(float(x), float(y)) for x, y in self.path]
+        seg = [(d, x0, y0, x1 - x0, y1 - y0) for d, (x0, y0), (x1, y1) in zip(self._segments, pts[:-1], pts[1:], strict=True)]
+        return seg, sum(self._segments)
+
     @property
     def length(self) -> float:
         return sum(self._segments)
@@ -92,12 +102,13 @@ class Pedestrian:
     def position(self, t: float) -> tuple[float, float]:
         half = self.period_s / 2.0
         p = (t + self.phase_s) % self.period_s
-        s = min(self.speed * p, self.length) if p < half else max(self.length - self.speed * (p - half), 0.0)
-        seg = self._segments
-        for i, d in enumerate(seg):
-            if s <= d or i == len(seg) - 1:
-                a = self.path[i] + (self.path[i + 1] - self.path[i]) * (min(s, d) / d if d > 0 else 0.0)
-                return float(a[0]), float(a[1])
+        seg, length = self._walk
+        s = min(self.speed * p, length) if p < half else max(length - self.speed * (p - half), 0.0)
+        last = len(seg) - 1
+        for i, (d, x0, y0, dx, dy) in enumerate(seg):
+            if s <= d or i == last:
+                f = min(s, d) / d if d > 0 else 0.0
+                return x0 + dx * f, y0 + dy * f
             s -= d
         return float(self.path[-1][0]), float(self.path[-1][1])
 
