@@ -311,8 +311,11 @@ class Camera:
                 continue
             items.append((fx, fy, dist, b, math.atan2(dy, dx)))
         if self.caster is not None and items:
-            # One cast for all of them (each ray's range is the same as cast alone).
-            free = self.caster.cast(x, y, np.array([it[4] for it in items]))
+            # One cast for all of them (each ray's range is the same as cast alone), through the
+            # compiled rigid cast from the origin of a body at yaw 0: cast's ranges bit for bit,
+            # without its dozen array operations (0.1 ms a frame).
+            angles = np.array([it[4] for it in items])
+            free = self.caster.cast_rigid(x, y, 0.0, np.zeros((angles.size, 2)), angles)
             items = [it for it, f in zip(items, free.tolist(), strict=True) if not f < it[2] - 0.2]
         return [it[:4] for it in items]
 
