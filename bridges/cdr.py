@@ -160,6 +160,7 @@ _U32, _TIME = struct.Struct("<I"), struct.Struct("<iI")
 _SCAN_FLOATS, _DRIVE_FLOATS = struct.Struct("<7f"), struct.Struct("<5f")
 _POSE, _TWIST = struct.Struct("<7d"), struct.Struct("<6d")
 _NO_COVARIANCE = bytes(36 * 8)
+_F8 = np.dtype("<f8")
 
 # The sensor stream's codecs write their bytes by hand: through rosbags' message objects a
 # payload costs the simulator 2-3x the time (bench/codecs.py; more with cold caches in a run),
@@ -194,15 +195,33 @@ def encode_scan(scan: Scan) -> bytes:
     return bytes(out.buf)
 
 
+def _odometry_frames(frame_id: str, child_frame_id: str) -> bytes:
+    """The bytes between an odometry's stamp and its pose: both frame names and the padding to
+    the pose's 8-byte alignment (they depend on the names alone, as the stamp is 8 bytes)."""
+    key = (frame_id, child_frame_id)
+    mid = _ODOM_FRAMES.get(key)
+    if mid is None:
+        out = _Writer()
+        out.header(0.0, frame_id)
+        out.string(child_frame_id)
+        out.align(8)
+        mid = _ODOM_FRAMES[key] = bytes(out.buf[12:])
+    return mid
+
+
+_ODOM_FRAMES: dict[tuple[str, str], bytes] = {}
+
+
 def encode_odometry(odom: Odometry) -> bytes:
-    out = _Writer()
-    out.header(odom.stamp, odom.frame_id)
-    out.string(odom.child_frame_id)
-    out.pack(_POSE, 8, odom.x, odom.y, 0.0, 0.0, 0.0, math.sin(odom.yaw / 2), math.cos(odom.yaw / 2))
-    out.buf += np.asarray(odom.covariance, dtype="<f8").reshape(36).tobytes()
-    out.pack(_TWIST, 8, odom.speed, 0.0, 0.0, 0.0, 0.0, odom.yaw_rate)
-    out.buf += _NO_COVARIANCE
-    return bytes(out.buf)
+    # The simulator sends 90 of these a second: the layout's fixed parts come from a cache, and
+    # the message is one join (what _Writer writes, byte for byte; tests/test_cdr.py checks it).
+    cov = odom.covariance
+    cov = cov.tobytes() if isinstance(cov, np.ndarray) and cov.dtype == _F8 and cov.size == 36 and \
+        cov.flags.c_contiguous else np.asarray(cov, dtype="<f8").reshape(36).tobytes()
+    return b"".join((b"\x00\x01\x00\x00", _TIME.pack(*_sec_nanosec(odom.stamp)),
+                     _odometry_frames(odom.frame_id, odom.child_frame_id),
+                     _POSE.pack(odom.x, odom.y, 0.0, 0.0, 0.0, math.sin(odom.yaw / 2), math.cos(odom.yaw / 2)), cov,
+                     _TWIST.pack(odom.speed, 0.0, 0.0, 0.0, 0.0, odom.yaw_rate), _NO_COVARIANCE))
 
 
 def encode_drive(d: Drive) -> bytes:
