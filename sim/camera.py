@@ -228,16 +228,13 @@ class Camera:
     def _draw_walls(self, img: np.ndarray, x: float, y: float, yaw: float) -> None:
         if self.caster is None:
             return
-        n, d = self._col_near, self._col_dir
-        limit = self.caster.max_range - 1e-3
-        dist = self.caster.cast_rigid(x, y, yaw, n, self._col_angle).astype(np.float64)
-        hit = dist < limit
+        ranges = self.caster.cast_rigid(x, y, yaw, self._col_near, self._col_angle)
+        # Each column's wall base and top rows, in one compiled call (a dozen array operations in
+        # numpy, each of which lets go of the GIL and waits to take it back from the physics).
+        dist, hit, v_base, v_top = _wall_geometry(ranges, self._col_near, self._col_dir, self.h.inverse,
+                                                  self.caster.max_range - 1e-3, self.focal * self.world.wall_height)
         if not hit.any():
             return
-        base = n + dist[:, None] * d  # car frame
-        v_base = self.h.to_image(base)[:, 1]
-        depth = np.maximum(base[:, 0], 0.05)
-        v_top = v_base - self.focal * self.world.wall_height / depth
         # One polygon per run of columns that see a wall: along the tops, back along the bases.
         # Built, filled and painted in compiled code: as numpy calls per run they cost a frame
         # 0.3 ms of the GIL that the physics thread beside the camera wants.
@@ -467,6 +464,32 @@ _SPRITES = {"light": _light, "stop": _stop, "pedestrian": _pedestrian}
 
 
 # --- compiled per-frame kernels (no GIL: the camera renders on a thread beside the physics) --------
+@njit(cache=True, nogil=True)
+def _wall_geometry(ranges, near, direction, inverse, limit, focal_height):
+    """Per column: the wall's distance along the column's floor line (float64), whether it is
+    within ``limit``, and the image rows of its base (the homography's inverse, as
+    Homography.to_image: NaN behind the horizon) and its top (``focal_height`` / depth above).
+    The base's row may differ from numpy's in the last bit (numpy's matrix product sums through
+    BLAS); the outlines are rounded to 1/16 px, so the frames are the same."""
+    w = ranges.size
+    dist = np.empty(w)
+    hit = np.empty(w, dtype=np.bool_)
+    v_base = np.empty(w)
+    v_top = np.empty(w)
+    m = inverse
+    for k in range(w):
+        r = np.float64(ranges[k])
+        dist[k] = r
+        hit[k] = r < limit
+        bx = near[k, 0] + r * direction[k, 0]  # car frame
+        by = near[k, 1] + r * direction[k, 1]
+        den = (bx * m[2, 0] + by * m[2, 1]) + m[2, 2]
+        vb = ((bx * m[1, 0] + by * m[1, 1]) + m[1, 2]) / den if den > 0 else np.nan
+        v_base[k] = vb
+        v_top[k] = vb - focal_height / max(bx, 0.05)
+    return dist, hit, v_base, v_top
+
+
 @njit(cache=True, nogil=True)
 def _wall_outlines(v_top, v_base, hit):
     """The wall polygons in cv2.fillPoly's 1/16-pixel units: one per run of columns whose base is
