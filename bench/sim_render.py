@@ -1,0 +1,100 @@
+"""The simulator camera's render, by part, on the frames of a real city drive.
+
+    .venv/bin/python bench/sim_render.py [--seconds 20] [--passes 2]
+
+Drives the city engine (pure pursuit along the lane, seed 0) for ``--seconds`` and records each
+frame's pose, billboards and exposure; then renders those frames again ``--passes`` times in this
+process and prints ``thread_time`` per frame of the whole render and of its parts (the floor warp,
+the walls, the billboards, exposure and noise), and a hash of the frames (equal across trees that
+render the same bytes). Run it from two trees, alternating, to compare them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import cv2  # noqa: E402
+
+import sim.camera as camera_module  # noqa: E402
+from bench.sim import driving_line  # noqa: E402
+from sim.engine import SimConfig, Simulation  # noqa: E402
+from sim.world import load_world, resolve_world  # noqa: E402
+from skills.pure_pursuit import PurePursuit  # noqa: E402
+
+
+def record(seconds: float) -> tuple[Simulation, list[tuple]]:
+    world = load_world(resolve_world("city"))
+    sim = Simulation(world, SimConfig(seed=0))
+    cam = sim.camera
+    frames = []
+    render = cam.render
+
+    def recording(x, y, yaw, billboards=(), rng=None, exposure=None):
+        frames.append((x, y, yaw, list(billboards), exposure))
+        return render(x, y, yaw, billboards, rng, exposure)
+
+    cam.render = recording
+    pp, path = PurePursuit(lookahead=1.0), driving_line(world)
+    sim.start()
+    t = 0.0
+    while t < seconds - 1e-9:
+        s = sim.car.state
+        sim.command(2.0, pp.step(path, s.x, s.y, s.yaw, s.speed).steering)
+        t = round(t + 0.02, 9)
+        sim.advance(t)
+    cam.render = render
+    return sim, frames
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--passes", type=int, default=2)
+    args = ap.parse_args()
+    cv2.setNumThreads(1)  # as the simulator's process runs (sim/cli.py)
+    sim, frames = record(args.seconds)
+    cam = sim.camera
+    parts: dict[str, float] = {}
+
+    def timed(name, fn):
+        def wrapper(*a, **kw):
+            t0 = time.thread_time()
+            out = fn(*a, **kw)
+            parts[name] = parts.get(name, 0.0) + time.thread_time() - t0
+            return out
+        return wrapper
+
+    for name in ("_draw_walls", "_visible_billboards", "_draw_billboards", "_degrade"):
+        setattr(cam, name, timed(name.strip("_"), getattr(cam, name)))
+    warp = cv2.warpPerspective
+    camera_module.cv2.warpPerspective = timed("warp", warp)
+    try:
+        digest = hashlib.sha256()
+        for x, y, yaw, billboards, exposure in frames:  # also warms every cache and kernel
+            digest.update(cam.render(x, y, yaw, billboards, exposure=exposure).tobytes())
+        print(f"{len(frames)} frames of a {args.seconds:g} s city drive; frames sha256 {digest.hexdigest()[:16]}")
+        for k in range(args.passes):
+            parts.clear()
+            cam._static = None  # the first frame of a pass draws its pose afresh
+            t0 = time.thread_time()
+            for x, y, yaw, billboards, exposure in frames:
+                cam.render(x, y, yaw, billboards, exposure=exposure)
+            total = time.thread_time() - t0
+            per = {name: f"{1000 * v / len(frames):.3f}" for name, v in parts.items()}
+            print(f"pass {k}: render {1000 * total / len(frames):.3f} ms a frame; parts {per}; "
+                  f"{time.strftime('%H:%M:%S', time.gmtime())} UTC, load {os.getloadavg()[0]:.1f}")
+    finally:
+        camera_module.cv2.warpPerspective = warp
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
