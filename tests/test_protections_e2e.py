@@ -144,6 +144,11 @@ def test_a_silent_lidar_stops_the_car_within_the_deadline_and_it_resumes(rig):
     tick is tested on the sim clock (tests/test_watchdog_zenoh.py)."""
     start = len(rig.events)
     trials = [rig.trial() for _ in range(5)]
+    # The last silence's input_fresh event travels on its own key: it may land just after the
+    # drive that ended the trial (seen at load 12).
+    end = time.monotonic() + 2.0
+    while sum(e["type"] == "input_fresh" for e in rig.events[start:]) < 5 and time.monotonic() < end:
+        time.sleep(0.01)
     events = rig.events[start:]
     assert statistics.median(t.reaction_s for t in trials) <= DEADLINE + 0.25, trials
     assert statistics.median(t.resume_s for t in trials) <= 0.2, trials  # the first tick after the first scan
