@@ -112,6 +112,7 @@ class ColourTable:
         table = np.zeros(1 << 24, dtype=np.uint8)
         same = arithmetic
         rows, cols, mine = np.zeros(1024, np.uint8), np.zeros(1024, np.uint8), np.zeros((1024, 1024), np.uint8)
+        spans = np.empty((2, 1024, len(self.bands)), np.int32)
         chunk = 1 << 20  # 16 slices of the colour cube: a few MB at a time, not 200
         for start in range(0, 1 << 24, chunk):
             # Entry (r << 16) | (g << 8) | b: its little-endian bytes are b, g, r, 0 -- a BGRA pixel.
@@ -124,7 +125,8 @@ class ColourTable:
                 part |= (bit >> 7) << i  # 255 -> 1 << i
             if same:
                 mine[:] = 0
-                _scan(every, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, mine)
+                spans[0], spans[1] = -1, 0
+                _scan(every, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, mine, spans)
                 same = np.array_equal(mine.reshape(-1), part)
         self.arithmetic = same  # whether the pass computes the bits (else it looks them up)
         self._table = None if same else table
@@ -143,14 +145,23 @@ class ColourTable:
     def scan(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows, cols, bits) of a frame: per row and per column the OR of its pixels' band bits,
         and the (H, W) uint8 image of them (bit i set where the pixel is in band i)."""
+        return self.scan_spans(image_bgr)[:3]
+
+    def scan_spans(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`scan` and the (2, H, bands) int32 spans: per row and band the first column with
+        the band's bit and one past the last (-1 and 0 in a row without it). A band's box over
+        some rows is then a pass over those rows (:meth:`FrameColours.extent`), not over the
+        pixels of each: the yellow centre line is in the amber lamp band and in half the rows."""
         img = np.ascontiguousarray(image_bgr)
         h, w = img.shape[:2]
         rows, cols, bits = np.zeros(h, np.uint8), np.zeros(w, np.uint8), np.zeros((h, w), np.uint8)
+        spans = np.empty((2, h, len(self.bands)), np.int32)
+        spans[0], spans[1] = -1, 0
         if self._table is None:
-            _scan(img, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, bits)
+            _scan(img, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, bits, spans)
         else:
-            _scan_table(img, self._table, rows, cols, bits)
-        return rows, cols, bits
+            _scan_table(img, self._table, rows, cols, bits, spans)
+        return rows, cols, bits, spans
 
     def bits(self, image_bgr: np.ndarray) -> np.ndarray:
         """(H, W) uint8, bit i set where the pixel is in band i."""
@@ -160,6 +171,10 @@ class ColourTable:
         """The bit of ``band`` in :meth:`bits`, None for a band not in the table."""
         i = self._index.get(band)
         return None if i is None else 1 << i
+
+    def index(self, band: Band) -> int | None:
+        """``band``'s place in the table (its bit is 1 << it), None for a band not in the table."""
+        return self._index.get(band)
 
 
 class FrameColours:
@@ -172,7 +187,7 @@ class FrameColours:
     def __init__(self, image_bgr: np.ndarray, table: ColourTable | None = None):
         self.image = image_bgr
         self._table = table
-        self._rows = self._cols = self._bits = None
+        self._rows = self._cols = self._bits = self._spans = None
         self._hsv = self._done = None
         self._hsv_whole = False
         self._masks: dict[Band, np.ndarray] = {}
@@ -212,16 +227,16 @@ class FrameColours:
         counted from ``r0``), or None when those rows have none: a detector need not look there."""
         h = self.image.shape[0]
         r0, r1 = max(int(r0), 0), h if r1 is None else min(int(r1), h)
-        bit = self._table.bit(band) if self._table is not None else None
-        if bit is None:
+        i = self._table.index(band) if self._table is not None else None
+        if i is None:
             m = self.mask(band)[r0:r1]
             if not cv2.countNonZero(m):
                 return None
             x, y, w, h = cv2.boundingRect(m)
             return y, y + h, x, x + w
         if self._rows is None:
-            self._rows, _, self._bits = self._table.scan(self.image)
-        y0, y1, x0, x1 = _extent(self._rows, self._bits, bit, r0, r1)
+            self._rows, _, self._bits, self._spans = self._table.scan_spans(self.image)
+        y0, y1, x0, x1 = _extent(self._rows, self._spans, i, r0, r1)
         return None if y0 < 0 else (y0 - r0, y1 - r0, x0, x1)
 
     def mask(self, band: Band, r0: int = 0, r1: int | None = None) -> np.ndarray:
@@ -291,9 +306,10 @@ def _pretest(s_min: int, v_min: int) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _scan(img, pre, tabs, sdiv, hdiv, rows, cols, bits):
+def _scan(img, pre, tabs, sdiv, hdiv, rows, cols, bits, spans):
     """ColourTable.scan's pass: a first test on every pixel (value and spread; no branch, so the
-    compiler vectorises it), then OpenCV's HSV arithmetic and the bands only where it passed."""
+    compiler vectorises it), then OpenCV's HSV arithmetic and the bands only where it passed.
+    ``spans`` (-1s and 0s on entry): each row's first and past-last column of each band."""
     h, w = img.shape[0], img.shape[1]
     n = h * w
     flat = img.reshape(n * 3)
@@ -320,7 +336,19 @@ def _scan(img, pre, tabs, sdiv, hdiv, rows, cols, bits):
                             bits[y, x] = out
                             cols[x] |= out
                             acc |= out
+                            _span(spans, y, x, out)
         rows[y] = acc
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _span(spans, y, x, out):
+    """Column ``x`` of row ``y`` has the bits ``out``: widen those bands' spans of the row (the
+    columns of a row come in order, so the first one seen is the least)."""
+    for i in range(spans.shape[2]):
+        if (out >> i) & 1:
+            if spans[0, y, i] < 0:
+                spans[0, y, i] = x
+            spans[1, y, i] = x + 1
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -343,7 +371,7 @@ def _hsv_bits(b, g, r, hue_bits, s_bits, v_bits, sdiv, hdiv):
 
 
 @njit(cache=True, nogil=True)
-def _scan_table(img, table, rows, cols, bits):
+def _scan_table(img, table, rows, cols, bits, spans):
     h, w = img.shape[0], img.shape[1]
     for y in range(h):
         acc = np.uint8(0)
@@ -353,29 +381,22 @@ def _scan_table(img, table, rows, cols, bits):
                 bits[y, x] = out
                 cols[x] |= out
                 acc |= out
+                _span(spans, y, x, out)
         rows[y] = acc
 
 
 @njit(cache=True, nogil=True)
-def _extent(rows, bits, bit, r0, r1):
-    """(y0, y1, x0, x1) of the pixels with ``bit`` in rows r0 to r1 (``rows``: each row's OR of
-    ``bits``), -1s for none."""
+def _extent(rows, spans, i, r0, r1):
+    """(y0, y1, x0, x1) of the pixels of band ``i`` in rows r0 to r1 (``rows``: each row's OR of
+    the band bits, ``spans``: each row's columns of each band, as the pass leaves them), -1s for
+    none."""
+    bit = 1 << i
     y0 = y1 = x0 = x1 = -1
     for y in range(r0, r1):
         if rows[y] & bit:
-            y0 = y if y0 < 0 else y0
+            if y0 < 0:
+                y0, x0, x1 = y, spans[0, y, i], spans[1, y, i]
             y1 = y + 1
-    if y0 < 0:
-        return y0, y1, x0, x1
-    x0, x1 = bits.shape[1], 0
-    for y in range(y0, y1):
-        if rows[y] & bit:
-            for x in range(x0):
-                if bits[y, x] & bit:
-                    x0 = x
-                    break
-            for x in range(bits.shape[1] - 1, x1 - 1, -1):
-                if bits[y, x] & bit:
-                    x1 = x + 1
-                    break
+            x0 = min(x0, spans[0, y, i])
+            x1 = max(x1, spans[1, y, i])
     return y0, y1, x0, x1

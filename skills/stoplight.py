@@ -41,6 +41,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from skills import quantiles
 from skills.colour import Band, Box, FrameColours, check_bgr
 from skills.maps import MapError
 
@@ -170,15 +171,15 @@ def _painted(contour: np.ndarray, hsv: np.ndarray, x: int, y: int, w: int, h: in
     edge = cv2.dilate(blob, cross) > inner  # one pixel either side of the contour
     inside = blob > 0
     s, v = win[..., 1], win[..., 2]
-    lit = float(np.percentile(v[inside], 90))
-    sat = float(np.median(s[inside]))
+    lit = quantiles.percentile(v[inside], 90)
+    sat = quantiles.median(s[inside])
     pale = (v >= p.rim_v * lit) & (s <= p.rim_s * sat)
     if np.count_nonzero(pale & edge) > p.rim_max * np.count_nonzero(edge):
         return True
     if not inner.any():
         return False
-    core = float(np.median(v[inner > 0]))
-    return core < p.saturated_v and float(np.median(v[inside & (inner == 0)])) >= core
+    core = quantiles.median(v[inner > 0])
+    return core < p.saturated_v and quantiles.median(v[inside & (inner == 0)]) >= core
 
 
 def _lamp_square(value: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[int, int, int, int]:
@@ -212,7 +213,7 @@ def _judge_lamp(mask: np.ndarray, value: np.ndarray, box: tuple[int, int, int, i
     coloured = v_box[m_box]
     if coloured.size == 0:
         return None
-    lit = float(np.percentile(coloured, 90))
+    lit = quantiles.percentile(coloured, 90)
     k = max(1, int(round(p.ring * size)))
     X0, Y0, X1, Y1 = max(x0 - k, 0), max(y0 - k, 0), min(x1 + k, cols), min(y1 + k, rows)
     outer = value[Y0:Y1, X0:X1]

@@ -36,6 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from skills import quantiles
 from skills.colour import Band, Box, FrameColours, check_bgr
 from skills.homography import Homography
 
@@ -159,7 +160,7 @@ def _edges_subpixel(img: np.ndarray, red: np.ndarray, x: int, y: int, w: int, h:
     inside = red[y_lo:y_hi, c0:c1] > 0
     if not inside.any():
         return float(y), float(y + h)
-    full = float(np.median(redness[inside]))
+    full = quantiles.median(redness[inside])
     if full <= 0:
         return float(y), float(y + h)
     cover = np.clip(redness / full, 0.0, 1.0)
@@ -220,7 +221,7 @@ def _judge_sign(contour: np.ndarray, rect, hsv: np.ndarray, red: np.ndarray,
     if n_ring == 0:
         return None
     red_in = inside_b & (red[Y0:Y1, X0:X1] > 0)
-    red_v = float(np.median(win[..., 2][red_in])) if red_in.any() else 255.0
+    red_v = quantiles.median(win[..., 2][red_in]) if red_in.any() else 255.0
     border = np.count_nonzero(ring & (win[..., 2] >= p.border_rel * red_v)) / n_ring
     if border < p.border_min:
         return None
