@@ -259,8 +259,7 @@ class FrameColours:
             if extent is not None:  # (elsewhere in the rows the band has no pixel: the mask's zeros are right)
                 y0, y1, x0, x1 = extent
                 y0, y1 = y0 + r0, y1 + r0
-                inside = np.bitwise_and(self._bits[y0:y1, x0:x1], np.uint8(self._table.bit(band))) != 0
-                np.multiply(inside.view(np.uint8), np.uint8(255), out=mask[y0:y1, x0:x1])
+                _fill_mask(self._bits, self._table.bit(band), y0, y1, x0, x1, mask)
             done[r0:r1] = True
         return mask
 
@@ -383,6 +382,15 @@ def _scan_table(img, table, rows, cols, bits, spans):
                 acc |= out
                 _span(spans, y, x, out)
         rows[y] = acc
+
+
+@njit(cache=True, nogil=True)
+def _fill_mask(bits, bit, y0, y1, x0, x1, mask):
+    """255 where ``bits`` has ``bit``, 0 elsewhere, over rows y0 to y1 and columns x0 to x1 of
+    ``mask`` (one pass; numpy's and, compare and multiply made two temporaries of the box)."""
+    for y in range(y0, y1):
+        for x in range(x0, x1):
+            mask[y, x] = 255 if bits[y, x] & bit else 0
 
 
 @njit(cache=True, nogil=True)
