@@ -16,8 +16,10 @@ nothing up to t_{k+2} depends on it: the node runs physics, and puts samples and
 hand, the round trip is off the critical path, and the run is bit-for-bit the one strict ordering
 gives (tests/test_sim_node.py checks it); only the scoring waits for each drive. Camera frames
 render and encode on a worker thread beside the physics; a put that has to wait for one (a frame
-still encoding, or anything behind it) stays in a backlog that the wait for the next drive puts
-out, in order, as the frame is done (:meth:`flush` puts it all out at once, e.g. at the end).
+still encoding, or anything behind it) stays in a backlog that the worker itself puts out, in
+order, as the frame is done (:meth:`flush` puts it all out at once, e.g. at the end). A frame is
+due one tick after its capture, so its render is what the service's next clock most often waits
+for: putting it out from the worker spares that clock a wake-up of the main thread.
 
 The node's session is the router (mode router, listening on 127.0.0.1, no multicast scouting), so
 the service connects to it and nothing else is needed on the machine.
@@ -130,6 +132,7 @@ class SimNode:
         self.lookahead = int(math.floor(sim.cfg.car.latency_s / tick_s + 1e-9)) if self.overlap else 0
         self._clocks = 0  # clocks published so far (ticks 0 .. _clocks - 1)
         self._backlog: deque[tuple[str, zenoh.ZBytes | Future]] = deque()  # puts behind a frame, in order
+        self._flushing = threading.Lock()  # the main thread and the camera worker both put out the backlog
         # Samples waiting for their delivery tick (camera frames: capture + latency), by tick.
         self._due: dict[int, list[tuple[Delivery, Future | None]]] = {}
         # Ticks whose drive is not waited for: their clock was withheld or spoiled by a fault
@@ -144,8 +147,11 @@ class SimNode:
         self._codecs = {ch: codec for ch, (_, codec) in self.topics.items()}
         # The key style names the keys (exactly what a bridged car uses); the publishers block
         # rather than drop when a queue fills, since a lost sample would change the run.
+        # The clock is express: it closes what went before it and is what the service waits
+        # for, so Zenoh sends it (and the batch it closes) at once rather than batching it.
         self._pubs = {ch: session.declare_publisher(style.key(topic, codec.typename),
-                                                    congestion_control=zenoh.CongestionControl.BLOCK)
+                                                    congestion_control=zenoh.CongestionControl.BLOCK,
+                                                    express=ch == "clock")
                       for ch, (topic, codec) in self.topics.items() if ch not in ("drive", "safety")}
         if faults is not None:
             faults.matching = lambda channel: self._pubs[channel].matching_status.matching
@@ -223,8 +229,7 @@ class SimNode:
         # (a service that ignores time running back): not worth the long wait.
         wait = 0.0 if n in self._no_clock else self.drive_timeout_s if odd is None else min(self.drive_timeout_s, 2.0)
         deadline = time.perf_counter() + wait
-        while True:  # the frames encoded meanwhile (they wake this wait) go out from here
-            self.flush()
+        while True:
             with self._cond:
                 match = next((k for k in self._drives if abs(k - want) <= 1), None)
                 remaining = deadline - time.perf_counter()
@@ -234,8 +239,7 @@ class SimNode:
                 if match is not None or remaining <= 0 or answered_later or (
                         self.peer_alive is not None and not self.peer_alive()):
                     break
-                if not (self._backlog and self._backlog[0][1].done()):
-                    self._cond.wait(min(remaining, 0.5))
+                self._cond.wait(min(remaining, 0.5))
         with self._cond:
             drive = self._drives.pop(match) if match is not None else None
             self._odd_stamps.pop(n, None)
@@ -324,12 +328,15 @@ class SimNode:
             encoded = None
             if smp.pending:
                 encoded = self._worker.submit(self._encode, smp, d)
-                encoded.add_done_callback(self._wake)  # a wait for a drive puts it out
+                encoded.add_done_callback(self._encoded)
             self._due.setdefault(max(d.tick, k), []).append((d, encoded))
 
-    def _wake(self, _: Future) -> None:
-        with self._cond:
-            self._cond.notify_all()
+    def _encoded(self, _: Future) -> None:
+        """On the worker, as a frame is encoded: put it out with what waits behind it (its clock)
+        from here, not from the main thread. The frame is what the service's next clock waits for,
+        and a wake-up of the main thread (scheduled, then the GIL) cost 1-2 ms of the service's
+        time per tick on a loaded host."""
+        self.flush()
 
     def _publish(self, d: Delivery, encoded: Future | None, t_k: float) -> None:
         channel = d.sample.channel
@@ -349,14 +356,20 @@ class SimNode:
         """Put what the frames still encoding hold back, up to the first that is not done (with
         ``wait``, all of it)."""
         backlog = self._backlog
-        while backlog:
-            channel, payload = backlog[0]
-            if isinstance(payload, Future):
-                if not (wait or payload.done()):
+        while True:
+            with self._flushing:  # one thread at a time, so every put keeps its place
+                while backlog:
+                    channel, payload = backlog[0]
+                    if isinstance(payload, Future):
+                        if not payload.done():
+                            break
+                        payload = payload.result()
+                    backlog.popleft()
+                    self._pubs[channel].put(payload)
+                if not (wait and backlog):
                     return
-                payload = payload.result()
-            backlog.popleft()
-            self._pubs[channel].put(payload)
+                pending = backlog[0][1]
+            pending.result()  # outside the lock: the worker puts it out as it is done
 
     def _encode(self, smp: Sample, d: Delivery | None = None) -> zenoh.ZBytes:
         value = smp.value
