@@ -106,15 +106,16 @@ class SimNode:
     COMMAND_TIMEOUT_S = 0.25  # the car's mux: a command older than this stops the car
 
     def __init__(self, sim: Simulation, session: zenoh.Session, tick_s: float = 0.02, key_style: str = "ros2dds",
-                 drive_timeout_s: float = 30.0, command_timeout_s: float = COMMAND_TIMEOUT_S, safety_fresh_s: float = 0.25,
+                 drive_timeout_s: float = 120.0, command_timeout_s: float = COMMAND_TIMEOUT_S, safety_fresh_s: float = 0.25,
                  realtime: bool = False, topics: dict | None = None, overlap: bool | None = None,
                  peer_alive: Callable[[], bool] | None = None, faults: FaultInjector | None = None):
         self.sim = sim
         self.faults = faults
         self.session = session
         self.tick_s = tick_s
-        # Generous: a slow answer (numba compiling on a cold cache, a loaded machine) must not
-        # change the run; a service that is gone ends the wait at once through ``peer_alive``.
+        # Generous: a slow answer (numba compiling on a cold cache, a loaded machine: a first tick
+        # took 47 s at load 15 on a new machine) must not change the run; a service that is gone
+        # ends the wait at once through ``peer_alive``.
         self.drive_timeout_s = drive_timeout_s
         self.peer_alive = peer_alive
         self.command_timeout_s = command_timeout_s
