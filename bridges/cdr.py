@@ -68,24 +68,16 @@ def _header(stamp: float, frame_id: str):
     return _T["std_msgs/msg/Header"](stamp=_time(stamp), frame_id=frame_id)
 
 
-def _seconds_of(sec: int, nanosec: int) -> float:
-    return sec + nanosec * 1e-9
-
-
 def _seconds(t) -> float:
-    return _seconds_of(t.sec, t.nanosec)
+    return t.sec + t.nanosec * 1e-9
 
 
 def _quat_from_yaw(yaw: float):
     return _T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
 
 
-def _yaw_of(qx: float, qy: float, qz: float, qw: float) -> float:
-    return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-
-
 def yaw_from_quaternion(q) -> float:
-    return _yaw_of(q.x, q.y, q.z, q.w)
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
 
 def serialize(msg: Any, typename: str) -> bytes:
@@ -270,7 +262,7 @@ def _header_at(buf: bytes | memoryview) -> tuple[float, str, int]:
         raise ValueError("not little-endian CDR")
     sec, nanosec = _TIME.unpack_from(buf, 4)
     frame_id, pos = _string_at(buf, 12)
-    return _seconds_of(sec, nanosec), frame_id, pos
+    return sec + nanosec * 1e-9, frame_id, pos  # as _seconds does
 
 
 def decode_odometry(buf: bytes | memoryview) -> Odometry | None:
@@ -285,7 +277,8 @@ def decode_odometry(buf: bytes | memoryview) -> Odometry | None:
         return None
     if pos + 680 != len(buf):
         return None
-    return Odometry(stamp, x, y, _yaw_of(qx, qy, qz, qw), speed, yaw_rate, frame_id, child, covariance)
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))  # yaw_from_quaternion
+    return Odometry(stamp, x, y, yaw, speed, yaw_rate, frame_id, child, covariance)
 
 
 def decode_scan(buf: bytes | memoryview) -> Scan | None:
@@ -307,7 +300,8 @@ def decode_scan(buf: bytes | memoryview) -> Scan | None:
 def decode_clock(buf: bytes | memoryview) -> float | None:
     if len(buf) != 12 or buf[:4] != _CDR_LE:
         return None
-    return _seconds_of(*_TIME.unpack_from(buf, 4))
+    sec, nanosec = _TIME.unpack_from(buf, 4)
+    return sec + nanosec * 1e-9
 
 
 def decode_image(buf: bytes | memoryview) -> Image | None:
