@@ -47,6 +47,8 @@ MIN_VALID_BEAMS = 0.05
 #: stride of the bytes a frame is compared by (a prime, so it does not fall on the same column of
 #: every row): 8 kB of a 758 kB bgr8 frame, a 2 us comparison; a real camera's noise changes them
 FRAME_STRIDE = 97
+#: ticked-leaf sequences whose readers TickedReads keeps (a tree has a handful; bounded all the same)
+READER_PATHS = 256
 
 
 def scan_usable(scan) -> bool:
@@ -96,6 +98,9 @@ class TickedReads:
         self.channels = tuple(channels)
         self.leaves: list[py_trees.behaviour.Behaviour] = []
         self._reads: dict[int, tuple[str, ...]] = {}  # by id(leaf); the tree keeps its leaves alive
+        # The answer per sequence of ticked leaves: a tree ticks the same few paths over and over
+        # (ids, as above: the leaves stay alive as long as this record).
+        self._readers: dict[tuple[int, ...], dict[str, list[str]]] = {}
 
     def start(self) -> None:
         """Before the tree's tick."""
@@ -103,9 +108,19 @@ class TickedReads:
 
     @property
     def readers(self) -> dict[str, list[str]]:
-        """After the tick: channel -> names of the ticked leaves that read it, in tick order."""
+        """After the tick: channel -> names of the ticked leaves that read it, in tick order.
+        The same dict for the same leaves ticked in the same order: do not change it."""
+        path = tuple(map(id, self.leaves))
+        out = self._readers.get(path)
+        if out is None:
+            out = self._readers[path] = self._readers_of(self.leaves)
+            if len(self._readers) > READER_PATHS:  # a tree with more paths than that: keep the newest
+                del self._readers[next(iter(self._readers))]
+        return out
+
+    def _readers_of(self, leaves: list[py_trees.behaviour.Behaviour]) -> dict[str, list[str]]:
         out: dict[str, list[str]] = {}
-        for leaf in self.leaves:
+        for leaf in leaves:
             reads = self._reads.get(id(leaf))
             if reads is None:
                 reads = self._reads[id(leaf)] = sensor_reads(leaf, self.channels)

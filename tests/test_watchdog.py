@@ -103,6 +103,13 @@ def test_only_the_leaves_ticked_count_and_a_freshness_guard_is_not_a_dependency(
     t.tick()
     # the camera branch runs, so the scan branch below it is not ticked
     assert reads.readers == {"image": ["Follow lane"], "odom": ["Follow lane"]}
+    # back to the first path: its readers again (kept per path of ticked leaves, not the last tick's)
+    writer.set("/sensors/image_received", None)
+    t.tick()
+    assert reads.readers == {"odom": ["Obstacle ahead"]}
+    writer.set("/sensors/image_received", 0.0)
+    t.tick()
+    assert reads.readers == {"image": ["Follow lane"], "odom": ["Follow lane"]}
 
 
 def test_sensor_reads_follow_remapping(tree):
