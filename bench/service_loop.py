@@ -11,7 +11,7 @@ service process runs each tick, in-process and without a network:
    leaves on every frame (bench/sim.py's ``traffic_trees()``), every sample through its CDR codec
    as the service decodes it, each tick's inputs and decision kept.
 2. Replay: a real ``racetree.service.Service`` on that tree (profile ``sim``, a Zenoh peer session
-   listening and connecting nowhere: its puts reach no one), each tick's samples handed to its
+   that connects nowhere and scouts no one, so its puts reach no one), each tick's samples handed to its
    receive callback's checks (``_on_sensor``: the scan and frame checks, the inbox), its clock
    sample received, then ``Runner._timed_tick`` (inputs onto the blackboard, the tree, the input
    watchdog, the arbiter, the drive encoded and put, latency and tick statistics, status and
