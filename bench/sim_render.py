@@ -1,12 +1,14 @@
 """The simulator camera's render, by part, on the frames of a real city drive.
 
-    .venv/bin/python bench/sim_render.py [--seconds 20] [--passes 2]
+    .venv/bin/python bench/sim_render.py [--seconds 20] [--passes 2] [--exact]
 
 Drives the city engine (pure pursuit along the lane, seed 0) for ``--seconds`` and records each
 frame's pose, billboards and exposure; then renders those frames again ``--passes`` times in this
 process and prints ``thread_time`` per frame of the whole render and of its parts (the floor warp,
 the walls, the billboards, exposure and noise), and a hash of the frames (equal across trees that
-render the same bytes). Run it from two trees, alternating, to compare them.
+render the same bytes). Run it from two trees, alternating, to compare them. ``--exact`` renders
+with the floor's levels of detail and the interpolated wall columns off (every pixel from the full
+texture, every column cast): the frames of the camera before those (hash f1725b62b2f487be).
 """
 
 from __future__ import annotations
@@ -25,14 +27,15 @@ import cv2  # noqa: E402
 
 import sim.camera as camera_module  # noqa: E402
 from bench.sim import driving_line  # noqa: E402
+from sim.camera import CameraParams  # noqa: E402
 from sim.engine import SimConfig, Simulation  # noqa: E402
 from sim.world import load_world, resolve_world  # noqa: E402
 from skills.pure_pursuit import PurePursuit  # noqa: E402
 
 
-def record(seconds: float) -> tuple[Simulation, list[tuple]]:
+def record(seconds: float, camera: CameraParams | None = None) -> tuple[Simulation, list[tuple]]:
     world = load_world(resolve_world("city"))
-    sim = Simulation(world, SimConfig(seed=0))
+    sim = Simulation(world, SimConfig(seed=0) if camera is None else SimConfig(seed=0, camera=camera))
     cam = sim.camera
     frames = []
     render = cam.render
@@ -58,9 +61,10 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--passes", type=int, default=2)
+    ap.add_argument("--exact", action="store_true", help="levels of detail and wall interpolation off")
     args = ap.parse_args()
     cv2.setNumThreads(1)  # as the simulator's process runs (sim/cli.py)
-    sim, frames = record(args.seconds)
+    sim, frames = record(args.seconds, CameraParams(floor_lod=False, wall_tolerance=0.0) if args.exact else None)
     cam = sim.camera
     parts: dict[str, float] = {}
 

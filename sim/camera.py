@@ -26,6 +26,7 @@ from skills.raycast import RayCaster
 WIDTH, HEIGHT = 672, 376
 WALL_BGR = (70, 72, 75)
 SKY_BGR = (200, 200, 195)
+_LEVELS = 3  # the floor texture's levels of detail: full, half and quarter resolution
 WALL_FACE_BGR = (175, 180, 182)  # upright walls, shaded darker with distance
 
 
@@ -35,10 +36,20 @@ class CameraParams:
     texture_res: float = 0.02  # metres per texture pixel
     max_view: float = 12.0  # metres of floor rendered ahead; beyond is "wall"
     wall_range: float = 30.0  # metres to which upright walls are drawn (the engine's ray range)
+    # A column between two cast columns whose wall ranges agree within this (+ 2 %) takes their
+    # mean instead of a ray of its own (Camera._wall_ranges); 0: every column cast.
+    wall_tolerance: float = 0.05
     noise_std: float = 3.0  # grey levels of per-pixel sensor noise
     gain_std: float = 0.06  # relative std of the per-frame exposure
     bias_std: float = 4.0  # grey levels of per-frame brightness offset
     blur_sigma: float = 0.0  # Gaussian blur in pixels (0: off)
+    # Levels of detail of the floor (see Camera._plan_floor): rows where a pixel spans more than two
+    # (four) texture pixels sample a half (quarter) resolution, area-averaged texture, as a
+    # camera's pixel averages the floor it sees; rows where the texture is magnified so much that
+    # every other pixel lies within ``lod_spacing`` texture pixels of the next are sampled at every
+    # other column (and row) and interpolated. False: every pixel sampled from the full texture.
+    floor_lod: bool = True
+    lod_spacing: float = 0.6
     # Capture to delivery: a frame stamped at capture reaches the service this much later, as a
     # real camera's exposure, readout and transfer take tens of ms (the ZED's are 30-70 ms). The
     # Zenoh node delivers it before the first clock at or after stamp + latency; one tick or more
@@ -147,6 +158,14 @@ class Camera:
         # channel is interpolated on its own, so the BGR result is bit-for-bit the same.
         self._texture = tex
         self._texture_bgra = cv2.cvtColor(np.ascontiguousarray(tex, dtype=np.uint8), cv2.COLOR_BGR2BGRA)
+        # The coarser levels of detail: each pixel the mean of 2x2 of the level above (an odd last
+        # row or column is padded with its own copy), so pixel k's centre is where the formula
+        # for twice the resolution puts it.
+        self._levels = [self._texture_bgra]
+        for _ in range(_LEVELS - 1):
+            t = self._levels[-1]
+            t = np.pad(t, ((0, t.shape[0] % 2), (0, t.shape[1] % 2), (0, 0)), mode="edge")
+            self._levels.append(cv2.resize(t, (t.shape[1] // 2, t.shape[0] // 2), interpolation=cv2.INTER_AREA))
         self._static = None  # the floor-and-walls image of the last pose, stale with the old texture
 
     def world_to_texture(self, x, y) -> np.ndarray:
@@ -202,6 +221,7 @@ class Camera:
         self._v0 = int(rows[0]) if len(rows) else HEIGHT  # rows above never show the floor
         self._not_floor = (~floor).astype(np.uint8)[self._v0:]
         self._floor_bgra = np.empty((HEIGHT - self._v0, WIDTH, 4), dtype=np.uint8)  # reused every frame
+        self._plan_floor(floor)
         bg = np.empty((HEIGHT, WIDTH, 3), dtype=np.uint8)
         horizon = np.array([self.h.horizon_v(x) for x in range(WIDTH)])
         above = v < horizon[None, :] - 25
@@ -209,6 +229,84 @@ class Camera:
         bg[above] = SKY_BGR
         self._background = bg
         self._static_img = np.empty_like(bg)  # the last pose's floor and walls (see _floor_and_walls)
+
+    def _plan_floor(self, floor: np.ndarray) -> None:
+        """Split the floor rows v0.. into strips of one level of detail each: (first row, end row,
+        texture level L (2**-L of the resolution), column step, row step, first and end column,
+        sample buffer or None).
+
+        A pixel's footprint is the ground distance to its neighbour along the row (across) and to
+        the next row (down). Far rows, where every floor pixel's down footprint exceeds 2**L
+        texture pixels, sample level L (up to a quarter resolution): the proper average there, as
+        a GPU's mipmap, and 4-16x less memory where the warp strides through the texture. Rows
+        where every pixel's footprint is at most ``lod_spacing`` / 2 texels of their level are
+        sampled at every other column (and row, for the down footprint) and the rest interpolated
+        between samples: there the texture is magnified 3-20x and bilinear of bilinear differs
+        from it by a grey level or two."""
+        v0, r = self._v0, self.p.texture_res
+        n = HEIGHT - v0
+        if not self.p.floor_lod or n <= 0:
+            self._bands = [(v0, HEIGHT, 0, 1, 1, 0, WIDTH, None)]
+            return
+        u, v = np.meshgrid(np.arange(WIDTH + 1, dtype=np.float64), np.arange(v0, HEIGHT + 1, dtype=np.float64))
+        g = self.h.to_ground(np.column_stack([u.ravel(), v.ravel()])).reshape(n + 1, WIDTH + 1, 2)
+        across = np.linalg.norm(g[:-1, 1:] - g[:-1, :-1], axis=2)
+        down = np.linalg.norm(g[1:, :-1] - g[:-1, :-1], axis=2)
+        seen = floor[v0:]
+        with np.errstate(invalid="ignore"):
+            least = np.where(seen, down, np.inf).min(axis=1)  # the half texture only where all pixels want it
+            across = np.where(seen, across, 0.0).max(axis=1)  # half the samples only where all allow it
+            down = np.where(seen, down, 0.0).max(axis=1)
+        kinds = []
+        for k in range(n):
+            if not np.isfinite(least[k]) or not (np.isfinite(down[k]) and np.isfinite(across[k])):
+                level = _LEVELS - 1
+            elif least[k] > 2 * r:  # level L where every pixel's footprint exceeds 2**L texture pixels
+                level = min(int(math.log2(least[k] / r)), _LEVELS - 1)
+            else:
+                level = 0
+            limit = self.p.lod_spacing * r * 2 ** level / 2  # a pixel's footprint, at most, to skip every other
+            kinds.append((level, 2 if across[k] <= limit else 1, 2 if level == 0 and down[k] <= limit else 1))
+        # Footprints shrink down the image: the kinds come in runs, each warped as one band; a
+        # two-row-step band takes one sample row more than half its rows (the last odd row
+        # interpolates towards the sample one row below the band).
+        bands = []
+        k = 0
+        while k < n:
+            e = k
+            while e < n and kinds[e] == kinds[k]:
+                e += 1
+            bands.append((v0 + k, v0 + e, *kinds[k]))
+            k = e
+        # A far row sees the floor only in a range of columns (the rest is beyond max_view, its
+        # texture samples strewn over metres): such rows are warped in strips of a few rows over
+        # the columns they see, so the warp does not fetch texture that is then thrown away.
+        cols = [(int(np.argmax(row)), WIDTH - int(np.argmax(row[::-1]))) if row.any() else (0, 0) for row in seen]
+        strips = []
+        for a, b, level, cs, rs in bands:
+            c = a
+            while c < b:
+                e = c
+                if cols[c - v0] == (0, WIDTH) or rs > 1:
+                    while e < b and cols[e - v0] == (0, WIDTH):
+                        e += 1
+                    e = b if rs > 1 else e
+                else:
+                    e = min(c + 5, b)
+                lo = min(cols[k - v0][0] for k in range(c, e))
+                hi = max(cols[k - v0][1] for k in range(c, e))
+                lo -= lo % 2  # even: the samples lie on the image's even columns
+                if hi > lo:
+                    strips.append((c, e, level, cs, rs, lo, hi))
+                c = e
+        out = []
+        for a, b, level, cs, rs, lo, hi in strips:
+            buf = None
+            if cs > 1:
+                rows = b - a if rs == 1 else (b - a) // 2 + 1
+                buf = np.empty((rows, (hi - lo) // 2 + 1, 4), dtype=np.uint8)
+            out.append((a, b, level, cs, rs, lo, hi, buf))
+        self._bands = out
 
     def _build_wall_rays(self) -> None:
         """Each image column sees a line on the floor (the homography's preimage of the column). A
@@ -222,13 +320,29 @@ class Camera:
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         self._col_near, self._col_dir = near, d
         self._col_angle = np.arctan2(d[:, 1], d[:, 0])
+        self._cast_cols = np.unique(np.r_[np.arange(0, WIDTH, 2), WIDTH - 1])  # _wall_ranges
         self._wall_mask = np.empty((HEIGHT, WIDTH), dtype=np.uint8)
         self._wall_words = self._wall_mask.view(np.uint64)  # WIDTH is a multiple of 8
+
+    def _wall_ranges(self, x: float, y: float, yaw: float) -> np.ndarray:
+        """Each column's range to its wall (float32). Cast for every other column (and the last);
+        a column between two whose ranges agree (within ``wall_tolerance`` + 2 %) takes their
+        mean, the rest are cast too: a wall's range changes smoothly along the columns that see
+        it, so only its ends and corners need their own ray."""
+        near, angle = self._col_near, self._col_angle
+        if self.p.wall_tolerance <= 0:
+            return self.caster.cast_rigid(x, y, yaw, near, angle)
+        ranges = np.empty(WIDTH, dtype=np.float32)
+        ranges[self._cast_cols] = self.caster.cast_rigid(x, y, yaw, near[self._cast_cols], angle[self._cast_cols])
+        rest = _between(ranges, self.p.wall_tolerance)
+        if rest.size:
+            ranges[rest] = self.caster.cast_rigid(x, y, yaw, near[rest], angle[rest])
+        return ranges
 
     def _draw_walls(self, img: np.ndarray, x: float, y: float, yaw: float) -> None:
         if self.caster is None:
             return
-        ranges = self.caster.cast_rigid(x, y, yaw, self._col_near, self._col_angle)
+        ranges = self._wall_ranges(x, y, yaw)
         # Each column's wall base and top rows, in one compiled call (a dozen array operations in
         # numpy, each of which lets go of the GIL and waits to take it back from the physics).
         dist, hit, v_base, v_top = _wall_geometry(ranges, self._col_near, self._col_dir, self.h.inverse,
@@ -286,9 +400,22 @@ class Camera:
         self._static = None  # the buffer is being redrawn: a failure below must not leave it valid
         img[:v0] = self._background[:v0]  # rows v0.. are all written below, by the floor or the mask
         floor = img[v0:]
-        cv2.warpPerspective(self._texture_bgra, m, (WIDTH, HEIGHT - v0), dst=self._floor_bgra,
-                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                            borderValue=(*WALL_BGR, 255))
+        words = self._floor_bgra.view(np.uint32)[..., 0]
+        for a, b, level, cs, rs, lo, hi, buf in self._bands:
+            mb = m @ np.array([[cs, 0.0, lo], [0.0, rs, a - v0], [0.0, 0.0, 1.0]])
+            tex = self._levels[level]
+            if level:  # texture px -> level px: centres (k + .5) * 2**L - .5
+                f = 0.5 ** level
+                mb = np.array([[f, 0.0, 0.5 * f - 0.5], [0.0, f, 0.5 * f - 0.5], [0.0, 0.0, 1.0]]) @ mb
+            if buf is None:
+                cv2.warpPerspective(tex, mb, (hi - lo, b - a), dst=self._floor_bgra[a - v0:b - v0, lo:hi],
+                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                                    borderValue=(*WALL_BGR, 255))
+            else:
+                cv2.warpPerspective(tex, mb, (buf.shape[1], buf.shape[0]), dst=buf,
+                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                                    borderValue=(*WALL_BGR, 255))
+                _upsample(buf.view(np.uint32)[..., 0], words[a - v0:b - v0, lo:hi], rs)
         cv2.cvtColor(self._floor_bgra, cv2.COLOR_BGRA2BGR, dst=floor)
         cv2.copyTo(self._background[v0:], self._not_floor, floor)
         self._draw_walls(img, x, y, yaw)
@@ -465,6 +592,23 @@ _SPRITES = {"light": _light, "stop": _stop, "pedestrian": _pedestrian}
 
 # --- compiled per-frame kernels (no GIL: the camera renders on a thread beside the physics) --------
 @njit(cache=True, nogil=True)
+def _between(ranges, tolerance):
+    """Odd columns (but the last) whose two neighbours' ranges agree within ``tolerance`` + 2 %
+    get their mean; returns the others, which need a ray of their own."""
+    w = ranges.size
+    rest = np.empty(w // 2, dtype=np.int64)
+    n = 0
+    for c in range(1, w - 1, 2):
+        a, b = ranges[c - 1], ranges[c + 1]
+        if abs(a - b) <= tolerance + 0.02 * min(a, b):
+            ranges[c] = np.float32(0.5 * (np.float64(a) + np.float64(b)))
+        else:
+            rest[n] = c
+            n += 1
+    return rest[:n]
+
+
+@njit(cache=True, nogil=True)
 def _wall_geometry(ranges, near, direction, inverse, limit, focal_height):
     """Per column: the wall's distance along the column's floor line (float64), whether it is
     within ``limit``, and the image rows of its base (the homography's inverse, as
@@ -539,6 +683,36 @@ def _wall_outlines(v_top, v_base, hit):
         r += 1
         starts[r] = p
     return pts, starts
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mean(p, q):
+    """Per byte, the mean of two packed BGRA pixels rounded down (no byte carries into the next)."""
+    return (p & q) + ((p ^ q) >> np.uint32(1) & np.uint32(0x7F7F7F7F))
+
+
+@njit(cache=True, nogil=True)
+def _upsample(src, dst, row_step):
+    """Fill ``dst`` (rows x W packed BGRA) from samples at every other column of each row
+    (``row_step`` 1) or of every other row (2; the sample rows are dst's even rows and one more
+    below): a sample where there is one, the mean of its two or four neighbours between them."""
+    h, w = dst.shape
+    half = w // 2
+    tmp = np.empty(src.shape[1], dtype=np.uint32)
+    for r in range(h):
+        if row_step == 1 or r % 2 == 0:
+            s = src[r // row_step]
+        else:
+            s0, s1 = src[r // 2], src[r // 2 + 1]
+            for j in range(src.shape[1]):
+                tmp[j] = _mean(s0[j], s1[j])
+            s = tmp
+        d = dst[r]
+        for j in range(half):
+            d[2 * j] = s[j]
+            d[2 * j + 1] = _mean(s[j], s[j + 1])
+        if w % 2:
+            d[w - 1] = s[half]
 
 
 @njit(cache=True, nogil=True, inline="always")

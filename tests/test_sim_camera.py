@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -20,11 +21,17 @@ def world(tmp_path_factory):
     return load_world(box_world(tmp_path_factory.mktemp("cam"), size=(12.0, 12.0), start=(3.0, 6.0, 0.0)))
 
 
-def test_ground_point_at_pixel_maps_back_through_the_course_homography(tmp_path):
+@pytest.mark.parametrize("params, worst", [
+    (replace(CLEAN, floor_lod=False), 0.02),  # every pixel from the full texture: within a texel
+    # The floor's levels of detail: 1-3 m ahead partly from the half-resolution texture, whose
+    # texels average positions (rounded to a level); still within 1.5 of its 0.04 m texels.
+    (CLEAN, 0.03),
+])
+def test_ground_point_at_pixel_maps_back_through_the_course_homography(tmp_path, params, worst):
     """Paint a texture whose colours encode each texel's position, render it, decode the ground
     point seen at pixels 1-3 m ahead and compare with what the course homography says."""
     world = load_world(box_world(tmp_path, size=(9.0, 9.0), start=(3.0, 4.5, 0.0)))
-    cam = Camera(world, CLEAN)
+    cam = Camera(world, params)
     rows, cols = cam.texture.shape[:2]
     assert rows <= 512 and cols <= 512
     j, i = np.meshgrid(np.arange(cols), np.arange(rows))
@@ -49,7 +56,8 @@ def test_ground_point_at_pixel_maps_back_through_the_course_homography(tmp_path)
             ex, ey = pose[0] + c * gx - s * gy, pose[1] + s * gx + c * gy
             errors.append(math.hypot(wx - ex, wy - ey))
     assert len(errors) > 1000
-    assert max(errors) <= 0.02
+    assert max(errors) <= worst
+    assert np.median(errors) <= 0.01
 
 
 def test_line_on_the_floor_appears_where_the_homography_puts_it(tmp_path):

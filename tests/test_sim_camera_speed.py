@@ -4,6 +4,9 @@ Runs are compared sample for sample across versions and the track mission's lap 
 these images, so ``_Reference`` below is a frozen copy of the per-frame code as it was (numpy wall
 polygons, per-billboard casts, three fresh OpenCV arrays for exposure and noise, a copied cache):
 every frame along the city lane, with billboards, exposure and noise, must equal it exactly.
+The reference samples every floor pixel from the full texture and casts every wall column: the
+camera's exact mode (``EXACT``); its defaults, the floor's levels of detail and interpolated wall
+columns, change frames on purpose (docs/benchmarks.md, issue 12) and are tested in test_sim_camera.py.
 """
 
 from __future__ import annotations
@@ -20,6 +23,10 @@ from sim.engine import SimConfig, Simulation
 from sim.world import load_world, resolve_world
 from skills.raycast import RayCaster
 from skills.trajectory import offset_polyline
+
+
+def _exact(**kw) -> CameraParams:
+    return CameraParams(floor_lod=False, wall_tolerance=0.0, **kw)
 
 
 class _Reference(Camera):
@@ -157,8 +164,8 @@ def lane_frames(world, sim, n: int, step: float = 0.85, stand_every: int = 0, st
 
 def test_city_lane_frames_are_identical_to_the_reference(city):
     world, sim, caster = city
-    new = Camera(world, CameraParams(), caster=caster, seed=0)
-    ref = _Reference(world, CameraParams(), caster=caster, seed=0)
+    new = Camera(world, _exact(), caster=caster, seed=0)
+    ref = _Reference(world, _exact(), caster=caster, seed=0)
     rng_new, rng_ref = np.random.default_rng(7), np.random.default_rng(7)
     kept, copies = [], []
     drawn = 0
@@ -185,11 +192,11 @@ def test_city_lane_frames_are_identical_to_the_reference(city):
 
 
 @pytest.mark.parametrize("params", [
-    CameraParams(),
-    CameraParams(noise_std=0.0),
-    CameraParams(noise_std=0.0, gain_std=0.0, bias_std=0.0),
-    CameraParams(blur_sigma=1.0),
-    CameraParams(blur_sigma=0.8, noise_std=0.0),
+    _exact(),
+    _exact(noise_std=0.0),
+    _exact(noise_std=0.0, gain_std=0.0, bias_std=0.0),
+    _exact(blur_sigma=1.0),
+    _exact(blur_sigma=0.8, noise_std=0.0),
 ], ids=["default", "no-noise", "clean", "blur", "blur-no-noise"])
 def test_every_kind_of_exposure_matches_the_reference(city, params):
     """Identity and saturating exposures, none at all, noise on and off, blur between exposure
@@ -213,7 +220,7 @@ def test_every_kind_of_exposure_matches_the_reference(city, params):
 
 def test_no_caster_a_caster_that_sees_nothing_and_a_new_texture(city):
     world, sim, caster = city
-    new, ref = Camera(world, caster=caster, seed=1), _Reference(world, caster=caster, seed=1)
+    new, ref = Camera(world, _exact(), caster=caster, seed=1), _Reference(world, _exact(), caster=caster, seed=1)
     poses = lane_frames(world, sim, 6, step=1.0)
     for cam_caster in (None, RayCaster(world.map, 0.01), caster):
         new.caster = ref.caster = cam_caster
@@ -234,7 +241,7 @@ def test_no_caster_a_caster_that_sees_nothing_and_a_new_texture(city):
 def test_billboards_at_the_edge_of_a_wall_are_culled_as_before(city):
     """Sprites just in front of, at and behind the wall a ray meets (the 0.2 m margin)."""
     world, sim, caster = city
-    new, ref = Camera(world, caster=caster, seed=2), _Reference(world, caster=caster, seed=2)
+    new, ref = Camera(world, _exact(), caster=caster, seed=2), _Reference(world, _exact(), caster=caster, seed=2)
     checked = 0
     for x, y, yaw, _ in lane_frames(world, sim, 40, step=2.9):
         for off in (-0.3, 0.0, 0.3):
@@ -248,3 +255,23 @@ def test_billboards_at_the_edge_of_a_wall_are_culled_as_before(city):
             assert np.array_equal(new.render(x, y, yaw, bb, exposure=ex), ref.render(x, y, yaw, bb, exposure=ex))
             checked += 1
     assert checked > 10
+
+
+def test_the_default_levels_of_detail_stay_close_to_the_exact_render(city):
+    """The floor's levels of detail and the interpolated wall columns (the defaults) change frames
+    on purpose, but only by interpolation: near rows by a grey level or so, far rows (the half
+    and quarter resolution texture) by a little more, walls at most a pixel column's edge."""
+    world, sim, caster = city
+    clean = dict(noise_std=0.0, gain_std=0.0, bias_std=0.0)
+    lod = Camera(world, CameraParams(**clean), caster=caster)
+    exact = Camera(world, _exact(**clean), caster=caster)
+    assert len(lod._bands) > 3 and len(exact._bands) == 1
+    diffs = []
+    for x, y, yaw, bb in lane_frames(world, sim, 40):
+        d = np.abs(lod.render(x, y, yaw, bb).astype(np.int16) - exact.render(x, y, yaw, bb).astype(np.int16))
+        diffs.append(d.max(axis=2))
+    d = np.array(diffs)
+    far, near = d[:, lod._v0:195], d[:, 212:]
+    assert d.mean() < 0.3 and np.percentile(d, 99) <= 3
+    assert far.mean() < 1.0 and np.percentile(far, 99) <= 20
+    assert near.mean() < 0.2 and np.percentile(near, 99) <= 2
