@@ -7,8 +7,8 @@ frame's pose, billboards and exposure; then renders those frames again ``--passe
 process and prints ``thread_time`` per frame of the whole render and of its parts (the floor warp,
 the walls, the billboards, exposure and noise), and a hash of the frames (equal across trees that
 render the same bytes). Run it from two trees, alternating, to compare them. ``--exact`` renders
-with the floor's levels of detail and the interpolated wall columns off (every pixel from the full
-texture, every column cast): the frames of the camera before those (hash f1725b62b2f487be).
+with the floor's levels of detail off (every floor pixel from the full texture): the frames of the
+camera before them (hash f1725b62b2f487be).
 """
 
 from __future__ import annotations
@@ -61,10 +61,10 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--passes", type=int, default=2)
-    ap.add_argument("--exact", action="store_true", help="levels of detail and wall interpolation off")
+    ap.add_argument("--exact", action="store_true", help="the floor's levels of detail off")
     args = ap.parse_args()
     cv2.setNumThreads(1)  # as the simulator's process runs (sim/cli.py)
-    sim, frames = record(args.seconds, CameraParams(floor_lod=False, wall_tolerance=0.0) if args.exact else None)
+    sim, frames = record(args.seconds, CameraParams(floor_lod=False) if args.exact else None)
     cam = sim.camera
     parts: dict[str, float] = {}
 

@@ -36,9 +36,6 @@ class CameraParams:
     texture_res: float = 0.02  # metres per texture pixel
     max_view: float = 12.0  # metres of floor rendered ahead; beyond is "wall"
     wall_range: float = 30.0  # metres to which upright walls are drawn (the engine's ray range)
-    # A column between two cast columns whose wall ranges agree within this (+ 2 %) takes their
-    # mean instead of a ray of its own (Camera._wall_ranges); 0: every column cast.
-    wall_tolerance: float = 0.05
     noise_std: float = 3.0  # grey levels of per-pixel sensor noise
     gain_std: float = 0.06  # relative std of the per-frame exposure
     bias_std: float = 4.0  # grey levels of per-frame brightness offset
@@ -320,29 +317,13 @@ class Camera:
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         self._col_near, self._col_dir = near, d
         self._col_angle = np.arctan2(d[:, 1], d[:, 0])
-        self._cast_cols = np.unique(np.r_[np.arange(0, WIDTH, 2), WIDTH - 1])  # _wall_ranges
         self._wall_mask = np.empty((HEIGHT, WIDTH), dtype=np.uint8)
         self._wall_words = self._wall_mask.view(np.uint64)  # WIDTH is a multiple of 8
-
-    def _wall_ranges(self, x: float, y: float, yaw: float) -> np.ndarray:
-        """Each column's range to its wall (float32). Cast for every other column (and the last);
-        a column between two whose ranges agree (within ``wall_tolerance`` + 2 %) takes their
-        mean, the rest are cast too: a wall's range changes smoothly along the columns that see
-        it, so only its ends and corners need their own ray."""
-        near, angle = self._col_near, self._col_angle
-        if self.p.wall_tolerance <= 0:
-            return self.caster.cast_rigid(x, y, yaw, near, angle)
-        ranges = np.empty(WIDTH, dtype=np.float32)
-        ranges[self._cast_cols] = self.caster.cast_rigid(x, y, yaw, near[self._cast_cols], angle[self._cast_cols])
-        rest = _between(ranges, self.p.wall_tolerance)
-        if rest.size:
-            ranges[rest] = self.caster.cast_rigid(x, y, yaw, near[rest], angle[rest])
-        return ranges
 
     def _draw_walls(self, img: np.ndarray, x: float, y: float, yaw: float) -> None:
         if self.caster is None:
             return
-        ranges = self._wall_ranges(x, y, yaw)
+        ranges = self.caster.cast_rigid(x, y, yaw, self._col_near, self._col_angle)
         # Each column's wall base and top rows, in one compiled call (a dozen array operations in
         # numpy, each of which lets go of the GIL and waits to take it back from the physics).
         dist, hit, v_base, v_top = _wall_geometry(ranges, self._col_near, self._col_dir, self.h.inverse,
@@ -591,23 +572,6 @@ _SPRITES = {"light": _light, "stop": _stop, "pedestrian": _pedestrian}
 
 
 # --- compiled per-frame kernels (no GIL: the camera renders on a thread beside the physics) --------
-@njit(cache=True, nogil=True)
-def _between(ranges, tolerance):
-    """Odd columns (but the last) whose two neighbours' ranges agree within ``tolerance`` + 2 %
-    get their mean; returns the others, which need a ray of their own."""
-    w = ranges.size
-    rest = np.empty(w // 2, dtype=np.int64)
-    n = 0
-    for c in range(1, w - 1, 2):
-        a, b = ranges[c - 1], ranges[c + 1]
-        if abs(a - b) <= tolerance + 0.02 * min(a, b):
-            ranges[c] = np.float32(0.5 * (np.float64(a) + np.float64(b)))
-        else:
-            rest[n] = c
-            n += 1
-    return rest[:n]
-
-
 @njit(cache=True, nogil=True)
 def _wall_geometry(ranges, near, direction, inverse, limit, focal_height):
     """Per column: the wall's distance along the column's floor line (float64), whether it is

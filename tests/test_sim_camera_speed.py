@@ -4,9 +4,9 @@ Runs are compared sample for sample across versions and the track mission's lap 
 these images, so ``_Reference`` below is a frozen copy of the per-frame code as it was (numpy wall
 polygons, per-billboard casts, three fresh OpenCV arrays for exposure and noise, a copied cache):
 every frame along the city lane, with billboards, exposure and noise, must equal it exactly.
-The reference samples every floor pixel from the full texture and casts every wall column: the
-camera's exact mode (``EXACT``); its defaults, the floor's levels of detail and interpolated wall
-columns, change frames on purpose (docs/benchmarks.md, issue 12) and are tested in test_sim_camera.py.
+The reference samples every floor pixel from the full texture: the camera's exact mode
+(``_exact``, floor_lod=False); its default, the floor's levels of detail, changes frames on purpose
+(docs/benchmarks.md, issue 12): bounded below and in test_sim_camera.py.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from skills.trajectory import offset_polyline
 
 
 def _exact(**kw) -> CameraParams:
-    return CameraParams(floor_lod=False, wall_tolerance=0.0, **kw)
+    return CameraParams(floor_lod=False, **kw)
 
 
 class _Reference(Camera):
@@ -258,9 +258,9 @@ def test_billboards_at_the_edge_of_a_wall_are_culled_as_before(city):
 
 
 def test_the_default_levels_of_detail_stay_close_to_the_exact_render(city):
-    """The floor's levels of detail and the interpolated wall columns (the defaults) change frames
-    on purpose, but only by interpolation: near rows by a grey level or so, far rows (the half
-    and quarter resolution texture) by a little more, walls at most a pixel column's edge."""
+    """The floor's levels of detail (the default) change frames on purpose, but only by
+    interpolation: near rows by a grey level or so, far rows (the half and quarter resolution
+    texture) by a little more, nothing above the floor."""
     world, sim, caster = city
     clean = dict(noise_std=0.0, gain_std=0.0, bias_std=0.0)
     lod = Camera(world, CameraParams(**clean), caster=caster)
@@ -272,6 +272,6 @@ def test_the_default_levels_of_detail_stay_close_to_the_exact_render(city):
         diffs.append(d.max(axis=2))
     d = np.array(diffs)
     far, near = d[:, lod._v0:195], d[:, 212:]
-    assert d.mean() < 0.3 and np.percentile(d, 99) <= 3
+    assert d.mean() < 0.3 and np.percentile(d, 99) <= 3 and not d[:, :lod._v0].any()
     assert far.mean() < 1.0 and np.percentile(far, 99) <= 20
     assert near.mean() < 0.2 and np.percentile(near, 99) <= 2
