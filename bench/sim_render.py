@@ -1,14 +1,14 @@
 """The simulator camera's render, by part, on the frames of a real city drive.
 
-    .venv/bin/python bench/sim_render.py [--seconds 20] [--passes 2] [--exact]
+    .venv/bin/python bench/sim_render.py [--seconds 20] [--passes 2] [--lod]
 
 Drives the city engine (pure pursuit along the lane, seed 0) for ``--seconds`` and records each
 frame's pose, billboards and exposure; then renders those frames again ``--passes`` times in this
 process and prints ``thread_time`` per frame of the whole render and of its parts (the floor warp,
 the walls, the billboards, exposure and noise), and a hash of the frames (equal across trees that
-render the same bytes). Run it from two trees, alternating, to compare them. ``--exact`` renders
-with the floor's levels of detail off (every floor pixel from the full texture): the frames of the
-camera before them (hash f1725b62b2f487be).
+render the same bytes). Run it from two trees, alternating, to compare them. ``--lod`` renders
+with the floor's levels of detail on (CameraParams.floor_lod; off, the default, every floor pixel
+comes from the full texture: hash f1725b62b2f487be, as before them).
 """
 
 from __future__ import annotations
@@ -61,10 +61,10 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--passes", type=int, default=2)
-    ap.add_argument("--exact", action="store_true", help="the floor's levels of detail off")
+    ap.add_argument("--lod", action="store_true", help="the floor's levels of detail on")
     args = ap.parse_args()
     cv2.setNumThreads(1)  # as the simulator's process runs (sim/cli.py)
-    sim, frames = record(args.seconds, CameraParams(floor_lod=False) if args.exact else None)
+    sim, frames = record(args.seconds, CameraParams(floor_lod=True) if args.lod else None)
     cam = sim.camera
     parts: dict[str, float] = {}
 

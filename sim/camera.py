@@ -45,7 +45,9 @@ class CameraParams:
     # camera's pixel averages the floor it sees; rows where the texture is magnified so much that
     # every other pixel lies within ``lod_spacing`` texture pixels of the next are sampled at every
     # other column (and row) and interpolated. False: every pixel sampled from the full texture.
-    floor_lod: bool = True
+    # Off by default: on, it halves the floor warp but flips test_track_latency's uncompensated
+    # follower at 120 ms (docs/benchmarks.md, issue 12: the camera's floor levels of detail).
+    floor_lod: bool = False
     lod_spacing: float = 0.6
     # Capture to delivery: a frame stamped at capture reaches the service this much later, as a
     # real camera's exposure, readout and transfer take tens of ms (the ZED's are 30-70 ms). The
@@ -159,7 +161,7 @@ class Camera:
         # row or column is padded with its own copy), so pixel k's centre is where the formula
         # for twice the resolution puts it.
         self._levels = [self._texture_bgra]
-        for _ in range(_LEVELS - 1):
+        for _ in range(_LEVELS - 1 if self.p.floor_lod else 0):
             t = self._levels[-1]
             t = np.pad(t, ((0, t.shape[0] % 2), (0, t.shape[1] % 2), (0, 0)), mode="edge")
             self._levels.append(cv2.resize(t, (t.shape[1] // 2, t.shape[0] // 2), interpolation=cv2.INTER_AREA))

@@ -5,8 +5,8 @@ these images, so ``_Reference`` below is a frozen copy of the per-frame code as 
 polygons, per-billboard casts, three fresh OpenCV arrays for exposure and noise, a copied cache):
 every frame along the city lane, with billboards, exposure and noise, must equal it exactly.
 The reference samples every floor pixel from the full texture: the camera's exact mode
-(``_exact``, floor_lod=False); its default, the floor's levels of detail, changes frames on purpose
-(docs/benchmarks.md, issue 12): bounded below and in test_sim_camera.py.
+(``_exact``, floor_lod=False, the default); the floor's levels of detail (floor_lod=True) change
+frames on purpose (docs/benchmarks.md, issue 12): bounded below and in test_sim_camera.py.
 """
 
 from __future__ import annotations
@@ -258,12 +258,12 @@ def test_billboards_at_the_edge_of_a_wall_are_culled_as_before(city):
 
 
 def test_the_default_levels_of_detail_stay_close_to_the_exact_render(city):
-    """The floor's levels of detail (the default) change frames on purpose, but only by
+    """The floor's levels of detail (floor_lod=True) change frames on purpose, but only by
     interpolation: near rows by a grey level or so, far rows (the half and quarter resolution
     texture) by a little more, nothing above the floor."""
     world, sim, caster = city
     clean = dict(noise_std=0.0, gain_std=0.0, bias_std=0.0)
-    lod = Camera(world, CameraParams(**clean), caster=caster)
+    lod = Camera(world, CameraParams(floor_lod=True, **clean), caster=caster)
     exact = Camera(world, _exact(**clean), caster=caster)
     assert len(lod._bands) > 3 and len(exact._bands) == 1
     diffs = []
