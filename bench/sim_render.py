@@ -1,14 +1,17 @@
 """The simulator camera's render, by part, on the frames of a real city drive.
 
-    .venv/bin/python bench/sim_render.py [--seconds 20] [--passes 2] [--lod]
+    .venv/bin/python bench/sim_render.py [--seconds 20] [--passes 2] [--exact]
 
 Drives the city engine (pure pursuit along the lane, seed 0) for ``--seconds`` and records each
 frame's pose, billboards and exposure; then renders those frames again ``--passes`` times in this
 process and prints ``thread_time`` per frame of the whole render and of its parts (the floor warp,
 the walls, the billboards, exposure and noise), and a hash of the frames (equal across trees that
-render the same bytes). Run it from two trees, alternating, to compare them. ``--lod`` renders
-with the floor's levels of detail on (CameraParams.floor_lod; off, the default, every floor pixel
-comes from the full texture: hash f1725b62b2f487be, as before them).
+render the same bytes). Run it from two trees, alternating, to compare them. ``--exact`` renders
+with the floor's levels of detail off (CameraParams.floor_lod=False: every floor pixel from the
+full texture, as before them). The parts: ``warp`` (every cv2.warpPerspective of the floor),
+``upsample`` (the interpolated floor pixels), ``bgr`` (BGRA -> BGR), ``mask`` (the background
+beyond the floor), ``draw_walls``, ``visible_billboards``, ``draw_billboards``, ``degrade``
+(exposure and noise); a tree without a part shows none.
 """
 
 from __future__ import annotations
@@ -61,10 +64,11 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--passes", type=int, default=2)
-    ap.add_argument("--lod", action="store_true", help="the floor's levels of detail on")
+    ap.add_argument("--exact", action="store_true", help="the floor's levels of detail off")
     args = ap.parse_args()
     cv2.setNumThreads(1)  # as the simulator's process runs (sim/cli.py)
-    sim, frames = record(args.seconds, CameraParams(floor_lod=True) if args.lod else None)
+    exact = args.exact and "floor_lod" in CameraParams.__dataclass_fields__
+    sim, frames = record(args.seconds, CameraParams(floor_lod=False) if exact else None)
     cam = sim.camera
     parts: dict[str, float] = {}
 
@@ -78,8 +82,12 @@ def main() -> int:
 
     for name in ("_draw_walls", "_visible_billboards", "_draw_billboards", "_degrade"):
         setattr(cam, name, timed(name.strip("_"), getattr(cam, name)))
-    warp = cv2.warpPerspective
-    camera_module.cv2.warpPerspective = timed("warp", warp)
+    originals = {name: getattr(cv2, name) for name in ("warpPerspective", "cvtColor", "copyTo")}
+    for name, part in (("warpPerspective", "warp"), ("cvtColor", "bgr"), ("copyTo", "mask")):
+        setattr(camera_module.cv2, name, timed(part, originals[name]))
+    upsample = getattr(camera_module, "_upsample", None)
+    if upsample is not None:
+        camera_module._upsample = timed("upsample", upsample)
     try:
         digest = hashlib.sha256()
         for x, y, yaw, billboards, exposure in frames:  # also warms every cache and kernel
@@ -96,7 +104,10 @@ def main() -> int:
             print(f"pass {k}: render {1000 * total / len(frames):.3f} ms a frame; parts {per}; "
                   f"{time.strftime('%H:%M:%S', time.gmtime())} UTC, load {os.getloadavg()[0]:.1f}")
     finally:
-        camera_module.cv2.warpPerspective = warp
+        for name, fn in originals.items():
+            setattr(camera_module.cv2, name, fn)
+        if upsample is not None:
+            camera_module._upsample = upsample
     return 0
 
 

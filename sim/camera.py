@@ -27,6 +27,8 @@ WIDTH, HEIGHT = 672, 376
 WALL_BGR = (70, 72, 75)
 SKY_BGR = (200, 200, 195)
 _LEVELS = 3  # the floor texture's levels of detail: full, half and quarter resolution
+_WARP_FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+_BORDER = (*WALL_BGR, 255)
 WALL_FACE_BGR = (175, 180, 182)  # upright walls, shaded darker with distance
 
 
@@ -40,15 +42,16 @@ class CameraParams:
     gain_std: float = 0.06  # relative std of the per-frame exposure
     bias_std: float = 4.0  # grey levels of per-frame brightness offset
     blur_sigma: float = 0.0  # Gaussian blur in pixels (0: off)
-    # Levels of detail of the floor (see Camera._plan_floor): rows where a pixel spans more than two
-    # (four) texture pixels sample a half (quarter) resolution, area-averaged texture, as a
-    # camera's pixel averages the floor it sees; rows where the texture is magnified so much that
-    # every other pixel lies within ``lod_spacing`` texture pixels of the next are sampled at every
-    # other column (and row) and interpolated. False: every pixel sampled from the full texture.
-    # Off by default: on, it halves the floor warp but flips test_track_latency's uncompensated
-    # follower at 120 ms (docs/benchmarks.md, issue 12: the camera's floor levels of detail).
-    floor_lod: bool = False
+    # Levels of detail of the floor (see Camera._plan_floor): rows where every pixel's footprint
+    # spans more than ``lod_footprint`` (2 * ``lod_footprint``) texture pixels sample a half
+    # (quarter) resolution, area-averaged texture, as a camera's pixel averages the floor it sees
+    # (sqrt 2: a GPU's nearest mipmap, the level log2(footprint) rounds to); rows where the texture
+    # is magnified so much that every other pixel lies within ``lod_spacing`` texture pixels of the
+    # next are sampled at every other column (and row) and interpolated. False: every pixel
+    # sampled from the full texture (the render as it was before, for comparisons).
+    floor_lod: bool = True
     lod_spacing: float = 0.6
+    lod_footprint: float = 2 ** 0.5
     # Capture to delivery: a frame stamped at capture reaches the service this much later, as a
     # real camera's exposure, readout and transfer take tens of ms (the ZED's are 30-70 ms). The
     # Zenoh node delivers it before the first clock at or after stamp + latency; one tick or more
@@ -235,9 +238,10 @@ class Camera:
         sample buffer or None).
 
         A pixel's footprint is the ground distance to its neighbour along the row (across) and to
-        the next row (down). Far rows, where every floor pixel's down footprint exceeds 2**L
-        texture pixels, sample level L (up to a quarter resolution): the proper average there, as
-        a GPU's mipmap, and 4-16x less memory where the warp strides through the texture. Rows
+        the next row (down). Far rows, where every floor pixel's down footprint exceeds
+        ``lod_footprint`` * 2**(L-1) texture pixels, sample level L (up to a quarter resolution):
+        the proper average there, as a GPU's mipmap, and 4-16x less memory where the warp strides
+        through the texture. Rows
         where every pixel's footprint is at most ``lod_spacing`` / 2 texels of their level are
         sampled at every other column (and row, for the down footprint) and the rest interpolated
         between samples: there the texture is magnified 3-20x and bilinear of bilinear differs
@@ -245,7 +249,7 @@ class Camera:
         v0, r = self._v0, self.p.texture_res
         n = HEIGHT - v0
         if not self.p.floor_lod or n <= 0:
-            self._bands = [(v0, HEIGHT, 0, 1, 1, 0, WIDTH, None)]
+            self._set_strips([(v0, HEIGHT, 0, 1, 1, 0, WIDTH)])
             return
         u, v = np.meshgrid(np.arange(WIDTH + 1, dtype=np.float64), np.arange(v0, HEIGHT + 1, dtype=np.float64))
         g = self.h.to_ground(np.column_stack([u.ravel(), v.ravel()])).reshape(n + 1, WIDTH + 1, 2)
@@ -257,11 +261,12 @@ class Camera:
             across = np.where(seen, across, 0.0).max(axis=1)  # half the samples only where all allow it
             down = np.where(seen, down, 0.0).max(axis=1)
         kinds = []
+        f = self.p.lod_footprint
         for k in range(n):
             if not np.isfinite(least[k]) or not (np.isfinite(down[k]) and np.isfinite(across[k])):
                 level = _LEVELS - 1
-            elif least[k] > 2 * r:  # level L where every pixel's footprint exceeds 2**L texture pixels
-                level = min(int(math.log2(least[k] / r)), _LEVELS - 1)
+            elif least[k] > f * r:  # level L where every pixel's footprint exceeds f 2**(L-1) texture pixels
+                level = min(int(math.log2(least[k] / (f * r)) + 1), _LEVELS - 1)
             else:
                 level = 0
             limit = self.p.lod_spacing * r * 2 ** level / 2  # a pixel's footprint, at most, to skip every other
@@ -298,14 +303,29 @@ class Camera:
                 if hi > lo:
                     strips.append((c, e, level, cs, rs, lo, hi))
                 c = e
-        out = []
+        self._set_strips(strips)
+
+    def _set_strips(self, strips: list[tuple]) -> None:
+        """Each strip's warp, ready to run: (level, output size, destination, upsampling or None),
+        and the matrices that take a frame's floor matrix to the strip's (``_floor_and_walls``
+        makes all of them in two stacked products: a dozen small numpy calls a frame less)."""
+        v0 = self._v0
+        words = self._floor_bgra.view(np.uint32)[..., 0]
+        self._bands = strips
+        self._strips = []
+        left, right = [], []
         for a, b, level, cs, rs, lo, hi in strips:
-            buf = None
-            if cs > 1:
+            right.append([[cs, 0.0, lo], [0.0, rs, a - v0], [0.0, 0.0, 1.0]])
+            f = 0.5 ** level  # texture px -> level px: centres (k + .5) * 2**L - .5 (level 0: identity)
+            left.append([[f, 0.0, 0.5 * f - 0.5], [0.0, f, 0.5 * f - 0.5], [0.0, 0.0, 1.0]])
+            if cs == 1:
+                self._strips.append((level, (hi - lo, b - a), self._floor_bgra[a - v0:b - v0, lo:hi], None))
+            else:
                 rows = b - a if rs == 1 else (b - a) // 2 + 1
                 buf = np.empty((rows, (hi - lo) // 2 + 1, 4), dtype=np.uint8)
-            out.append((a, b, level, cs, rs, lo, hi, buf))
-        self._bands = out
+                up = (buf.view(np.uint32)[..., 0], words[a - v0:b - v0, lo:hi], rs)
+                self._strips.append((level, (buf.shape[1], buf.shape[0]), buf, up))
+        self._strip_left, self._strip_right = np.array(left), np.array(right)
 
     def _build_wall_rays(self) -> None:
         """Each image column sees a line on the floor (the homography's preimage of the column). A
@@ -383,22 +403,12 @@ class Camera:
         self._static = None  # the buffer is being redrawn: a failure below must not leave it valid
         img[:v0] = self._background[:v0]  # rows v0.. are all written below, by the floor or the mask
         floor = img[v0:]
-        words = self._floor_bgra.view(np.uint32)[..., 0]
-        for a, b, level, cs, rs, lo, hi, buf in self._bands:
-            mb = m @ np.array([[cs, 0.0, lo], [0.0, rs, a - v0], [0.0, 0.0, 1.0]])
-            tex = self._levels[level]
-            if level:  # texture px -> level px: centres (k + .5) * 2**L - .5
-                f = 0.5 ** level
-                mb = np.array([[f, 0.0, 0.5 * f - 0.5], [0.0, f, 0.5 * f - 0.5], [0.0, 0.0, 1.0]]) @ mb
-            if buf is None:
-                cv2.warpPerspective(tex, mb, (hi - lo, b - a), dst=self._floor_bgra[a - v0:b - v0, lo:hi],
-                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                                    borderValue=(*WALL_BGR, 255))
-            else:
-                cv2.warpPerspective(tex, mb, (buf.shape[1], buf.shape[0]), dst=buf,
-                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                                    borderValue=(*WALL_BGR, 255))
-                _upsample(buf.view(np.uint32)[..., 0], words[a - v0:b - v0, lo:hi], rs)
+        levels = self._levels
+        for (level, size, dst, up), mb in zip(self._strips, self._strip_left @ (m @ self._strip_right), strict=True):
+            cv2.warpPerspective(levels[level], mb, size, dst=dst, flags=_WARP_FLAGS, borderMode=cv2.BORDER_CONSTANT,
+                                borderValue=_BORDER)
+            if up is not None:
+                _upsample(*up)
         cv2.cvtColor(self._floor_bgra, cv2.COLOR_BGRA2BGR, dst=floor)
         cv2.copyTo(self._background[v0:], self._not_floor, floor)
         self._draw_walls(img, x, y, yaw)

@@ -22,10 +22,10 @@ def world(tmp_path_factory):
 
 
 @pytest.mark.parametrize("params, worst", [
-    (CLEAN, 0.02),  # every pixel from the full texture (the default): within a texel
-    # The floor's levels of detail: 1-3 m ahead partly from the half-resolution texture, whose
-    # texels average positions (rounded to a level); still within 1.5 of its 0.04 m texels.
-    (replace(CLEAN, floor_lod=True), 0.03),
+    (replace(CLEAN, floor_lod=False), 0.02),  # every pixel from the full texture: within a texel
+    # The floor's levels of detail (the default): 1-3 m ahead partly from the half-resolution
+    # texture, whose texels average positions (rounded to a level); within 1.5 of its 0.04 m texels.
+    (CLEAN, 0.03),
 ])
 def test_ground_point_at_pixel_maps_back_through_the_course_homography(tmp_path, params, worst):
     """Paint a texture whose colours encode each texel's position, render it, decode the ground

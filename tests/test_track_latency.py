@@ -22,20 +22,25 @@ def _tree(tmp_path: Path, compensate: bool) -> Path:
 
 
 @pytest.mark.slow
-def test_compensation_keeps_the_line_at_120_ms(tmp_path):
-    """120 ms from capture to delivery, the realistic imperfections, the first 26 s (the start,
+def test_compensation_keeps_the_line_at_130_ms(tmp_path):
+    """130 ms from capture to delivery, the realistic imperfections, the first 26 s (the start,
     a straight, the first curve and the back straight). Compensated, the car stays within a few
-    cm of its line; uncompensated, the same gains (those of a loop without delay) swing wider on
-    every curve until the car crosses the line (at 25.0 s, seed 0) and stops.
+    cm of its line; uncompensated, the same gains (those of a loop without delay) swing wider
+    after the step from the lane's middle until the car crosses the line (within 6-9 s) and stops.
 
-    At 80 ms both hold their line on this track (bench/track_latency.py: 100 ms is the largest
-    delay the uncompensated follower stands, 120 ms the compensated one's, for laps <= 51 s);
-    tests/test_lane_follow.py shows the 80 ms difference on the step response."""
+    bench/track_latency.py: 100 ms is the largest delay the uncompensated follower stands, and
+    the compensated one still holds its line, 0 breaches, at 140 ms. At 120 ms (this test's delay
+    until issue 12) the uncompensated follower is marginal: it crossed its line within 26 s on
+    seeds 0 and 2 but not 1 and 3, and how wide it had swung moved with every detail of the frames
+    (docs/benchmarks.md, issue 12: the camera's render made cheaper). At 130 ms it crosses on
+    every seed 0-3, at 3.3-3.9x the compensated swing (0.060-0.069 m), with the floor's levels of
+    detail on and off. Without the compensation both runs cross, so the test fails.
+    tests/test_lane_follow.py shows the difference on the step response."""
     from sim.worldgen import INNER_R, STRAIGHT
 
     procs = {}
     for comp in (True, False):
-        cmd = [sys.executable, "-m", "sim", "--world", "track", "--camera-latency", "0.12", "--imperfections",
+        cmd = [sys.executable, "-m", "sim", "--world", "track", "--camera-latency", "0.13", "--imperfections",
                "realistic", "--seed", "0", "--laps", "3", "--max-time", "26", "--quiet",
                "--tree", str(_tree(tmp_path, comp)), "--trace", str(tmp_path / f"t_{comp}.csv"),
                "--report", str(tmp_path / f"r_{comp}.json")]
@@ -48,7 +53,7 @@ def test_compensation_keeps_the_line_at_120_ms(tmp_path):
         breaches[comp] = json.loads(report.read_text())["infractions"]["lane_breaches"]
         t, x, y = np.loadtxt(tmp_path / f"t_{comp}.csv", delimiter=",", skiprows=1).T
         offset = np.hypot(x - np.clip(x, -STRAIGHT / 2, STRAIGHT / 2), y) - INNER_R  # from the inner line
-        settled = (t > 3.0) & (t < 24.0)  # after the step from the lane's middle, before the crossing
+        settled = (t > 3.0) & (t < 24.0)  # after the step from the lane's middle
         swing[comp] = float(np.abs(offset[settled] - 0.3).max())
     assert breaches[True] == 0 and swing[True] < 0.075, (breaches, swing)
-    assert breaches[False] >= 1 and swing[False] > 1.8 * swing[True], (breaches, swing)
+    assert breaches[False] >= 1 and swing[False] > 2.5 * swing[True], (breaches, swing)
