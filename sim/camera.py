@@ -104,12 +104,12 @@ class Camera:
         self._build_wall_rays()
         self._auto_exposure = None  # (time, gain) of the last frame's auto exposure
         rng = np.random.default_rng(seed)
-        # A small bank of noise frames, each split into its positive and negative part so that
-        # adding it is two saturating uint8 operations (mixed-type cv2.add is 4x slower).
+        # A small bank of noise frames, whole grey levels as int8, added with the exposure in one
+        # compiled pass (_expose).
         self._noise = []
         for _ in range(6 if self.p.noise_std > 0 else 0):
             n = np.rint(rng.normal(0, self.p.noise_std, (HEIGHT, WIDTH, 3)))
-            self._noise.append((np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8)))
+            self._noise.append(np.clip(n, -127, 127).astype(np.int8))
 
     # --- the floor texture ---------------------------------------------------------------------
     def _build_texture(self, world: World) -> None:
@@ -479,7 +479,11 @@ class Camera:
 
     def _degrade(self, img: np.ndarray, exposure: Exposure, owned: bool = True) -> np.ndarray:
         """The frame as the sensor delivers it: exposure, blur, noise. Writes ``img`` in place if
-        ``owned``, else leaves it alone; always returns an array the caller may keep."""
+        ``owned``, else leaves it alone; always returns an array the caller may keep.
+
+        The noise is added before the result is clipped to 0..255, as a sensor's read noise comes
+        before its converter saturates: gain, offset and noise in one compiled pass over the frame
+        (a third of the time of OpenCV's convertScaleAbs, add and subtract, three passes)."""
         p = self.p
         gain, bias = exposure.gain, exposure.bias
         scaled = gain != 1.0 or bias != 0.0
@@ -493,23 +497,22 @@ class Camera:
             if smear:
                 img = cv2.filter2D(img, -1, _smear_kernel(exposure.smear), borderType=cv2.BORDER_REPLICATE)
             if noisy:
-                plus, minus = self._noise[exposure.noise]
-                img = cv2.subtract(cv2.add(img, plus), minus)
+                out = np.empty_like(img)
+                _expose(img.reshape(-1), self._noise[exposure.noise].reshape(-1), out.reshape(-1), np.float32(1.0),
+                        np.float32(0.5))
+                img = out
             return img
         if not (scaled or noisy):
             return img if owned else img.copy()
-        # The same OpenCV calls as three fresh arrays, written into one (in place when it is ours):
-        # each is elementwise, so the bytes are the same, without two 760 kB allocations a frame.
-        # (A compiled pass through a convertScaleAbs table is exact too, but its byte gather is
-        # slower than OpenCV's vector arithmetic.)
         out = img if owned else np.empty_like(img)
-        if scaled:
+        if noisy and owned:
+            _expose_in_place(img.reshape(-1), self._noise[exposure.noise].reshape(-1), np.float32(gain),
+                             np.float32(bias + 0.5))
+        elif noisy:
+            _expose(img.reshape(-1), self._noise[exposure.noise].reshape(-1), out.reshape(-1), np.float32(gain),
+                    np.float32(bias + 0.5))
+        else:
             cv2.convertScaleAbs(img, out, alpha=gain, beta=bias)
-            img = out
-        if noisy:
-            plus, minus = self._noise[exposure.noise]
-            cv2.add(img, plus, dst=out)
-            cv2.subtract(out, minus, dst=out)
         return out
 
 
@@ -689,6 +692,28 @@ def _upsample(src, dst, row_step):
             d[2 * j + 1] = _mean(s[j], s[j + 1])
         if w % 2:
             d[w - 1] = s[half]
+
+
+@njit(cache=True, nogil=True)
+def _expose(src, noise, dst, gain, offset):
+    """``dst = trunc(clip(src * gain + (noise + offset), 0, 255))`` per byte, in float32 (exact:
+    the same as numpy's float32 arithmetic in this order; ``offset`` carries the brightness
+    offset and the 0.5 that makes the truncation a rounding). No fastmath: a fused multiply-add
+    would round differently from the formula."""
+    for i in range(src.size):
+        v = np.float32(src[i]) * gain + (np.float32(noise[i]) + offset)
+        v = min(max(v, np.float32(0.0)), np.float32(255.0))
+        dst[i] = np.uint8(np.int32(v))
+
+
+@njit(cache=True, nogil=True)
+def _expose_in_place(img, noise, gain, offset):
+    """:func:`_expose` with ``img`` as source and destination: written as one array, as LLVM
+    vectorises the loop only when the source and destination cannot overlap (2.5x)."""
+    for i in range(img.size):
+        v = np.float32(img[i]) * gain + (np.float32(noise[i]) + offset)
+        v = min(max(v, np.float32(0.0)), np.float32(255.0))
+        img[i] = np.uint8(np.int32(v))
 
 
 @njit(cache=True, nogil=True, inline="always")

@@ -4,9 +4,11 @@ Runs are compared sample for sample across versions and the track mission's lap 
 these images, so ``_Reference`` below is a frozen copy of the per-frame code as it was (numpy wall
 polygons, per-billboard casts, three fresh OpenCV arrays for exposure and noise, a copied cache):
 every frame along the city lane, with billboards, exposure and noise, must equal it exactly.
-The reference samples every floor pixel from the full texture: the camera's exact mode
-(``_exact``, floor_lod=False, the default); the floor's levels of detail (floor_lod=True) change
-frames on purpose (docs/benchmarks.md, issue 12): bounded below and in test_sim_camera.py.
+Two changes of the frames were made on purpose since (docs/benchmarks.md, issue 12: the camera's
+render made cheaper): the floor's levels of detail (floor_lod=True, the default), bounded below and in
+test_sim_camera.py, while the reference samples every floor pixel from the full texture (the
+camera's exact mode, ``_exact``, floor_lod=False); and the sensor noise added with the exposure
+in one pass, before the clipping, which ``_ref_degrade`` states in numpy.
 """
 
 from __future__ import annotations
@@ -123,13 +125,20 @@ class _Reference(Camera):
     def _ref_degrade(self, img, exposure):
         p = self.p
         gain, bias = exposure.gain, exposure.bias
-        if gain != 1.0 or bias != 0.0:
-            img = cv2.convertScaleAbs(img, alpha=gain, beta=bias)
         if p.blur_sigma > 0:
+            if gain != 1.0 or bias != 0.0:
+                img = cv2.convertScaleAbs(img, alpha=gain, beta=bias)
             img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma)
         if exposure.noise >= 0:
-            plus, minus = self._noise[exposure.noise]
-            img = cv2.subtract(cv2.add(img, plus), minus)
+            # The sensor model since the exposure and noise became one pass (issue 12): the noise is
+            # added before the clipping, after the exposure (or the blur), rounded half up.
+            if p.blur_sigma > 0:
+                gain, bias = 1.0, 0.0
+            v = img.astype(np.float32) * np.float32(gain) + (self._noise[exposure.noise].astype(np.float32)
+                                                            + np.float32(bias + 0.5))
+            return np.clip(v, 0, 255).astype(np.uint8)
+        if p.blur_sigma <= 0 and (gain != 1.0 or bias != 0.0):
+            img = cv2.convertScaleAbs(img, alpha=gain, beta=bias)
         return img
 
 
