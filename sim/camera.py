@@ -222,6 +222,9 @@ class Camera:
         rows = np.flatnonzero(floor.any(axis=1))
         self._v0 = int(rows[0]) if len(rows) else HEIGHT  # rows above never show the floor
         self._not_floor = (~floor).astype(np.uint8)[self._v0:]
+        # Only the far rows (beyond max_view) have pixels that are not floor: the mask is copied there.
+        nf = np.flatnonzero(self._not_floor.any(axis=1))
+        self._not_floor_rows = slice(int(nf[0]), int(nf[-1]) + 1) if len(nf) else slice(0, 0)
         self._floor_bgra = np.empty((HEIGHT - self._v0, WIDTH, 4), dtype=np.uint8)  # reused every frame
         self._plan_floor(floor)
         bg = np.empty((HEIGHT, WIDTH, 3), dtype=np.uint8)
@@ -410,7 +413,9 @@ class Camera:
             if up is not None:
                 _upsample(*up)
         cv2.cvtColor(self._floor_bgra, cv2.COLOR_BGRA2BGR, dst=floor)
-        cv2.copyTo(self._background[v0:], self._not_floor, floor)
+        rows = self._not_floor_rows
+        if rows.stop > rows.start:
+            cv2.copyTo(self._background[v0:][rows], self._not_floor[rows], floor[rows])
         self._draw_walls(img, x, y, yaw)
         self._static = key
         return img
