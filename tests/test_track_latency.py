@@ -33,8 +33,8 @@ def test_compensation_keeps_the_line_at_130_ms(tmp_path):
     until issue 12) the uncompensated follower is marginal: it crossed its line within 26 s on
     seeds 0 and 2 but not 1 and 3, and how wide it had swung moved with every detail of the frames
     (docs/benchmarks.md, issue 12: the camera's render made cheaper). At 130 ms it crosses on
-    every seed 0-3, at 3.3-3.9x the compensated swing (0.060-0.069 m), with the floor's levels of
-    detail on and off. Without the compensation both runs cross, so the test fails.
+    every seed 0-3, at 3.3-3.9x the compensated swing (0.060-0.069 m) with the floor's levels of
+    detail on, 3.7-7.9x (0.063-0.068 m) with them off. Without the compensation both runs cross, so the test fails.
     tests/test_lane_follow.py shows the difference on the step response."""
     from sim.worldgen import INNER_R, STRAIGHT
 
