@@ -26,6 +26,9 @@ from skills.raycast import RayCaster
 WIDTH, HEIGHT = 672, 376
 WALL_BGR = (70, 72, 75)
 SKY_BGR = (200, 200, 195)
+_LEVELS = 3  # the floor texture's levels of detail: full, half and quarter resolution
+_WARP_FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+_BORDER = (*WALL_BGR, 255)
 WALL_FACE_BGR = (175, 180, 182)  # upright walls, shaded darker with distance
 
 
@@ -39,6 +42,16 @@ class CameraParams:
     gain_std: float = 0.06  # relative std of the per-frame exposure
     bias_std: float = 4.0  # grey levels of per-frame brightness offset
     blur_sigma: float = 0.0  # Gaussian blur in pixels (0: off)
+    # Levels of detail of the floor (see Camera._plan_floor): rows where every pixel's footprint
+    # spans more than ``lod_footprint`` (2 * ``lod_footprint``) texture pixels sample a half
+    # (quarter) resolution, area-averaged texture, as a camera's pixel averages the floor it sees
+    # (sqrt 2: a GPU's nearest mipmap, the level log2(footprint) rounds to); rows where the texture
+    # is magnified so much that every other pixel lies within ``lod_spacing`` texture pixels of the
+    # next are sampled at every other column (and row) and interpolated. False: every pixel
+    # sampled from the full texture (the render as it was before, for comparisons).
+    floor_lod: bool = True
+    lod_spacing: float = 0.6
+    lod_footprint: float = 2 ** 0.5
     # Capture to delivery: a frame stamped at capture reaches the service this much later, as a
     # real camera's exposure, readout and transfer take tens of ms (the ZED's are 30-70 ms). The
     # Zenoh node delivers it before the first clock at or after stamp + latency; one tick or more
@@ -91,12 +104,12 @@ class Camera:
         self._build_wall_rays()
         self._auto_exposure = None  # (time, gain) of the last frame's auto exposure
         rng = np.random.default_rng(seed)
-        # A small bank of noise frames, each split into its positive and negative part so that
-        # adding it is two saturating uint8 operations (mixed-type cv2.add is 4x slower).
+        # A small bank of noise frames, whole grey levels as int8, added with the exposure in one
+        # compiled pass (_expose).
         self._noise = []
         for _ in range(6 if self.p.noise_std > 0 else 0):
             n = np.rint(rng.normal(0, self.p.noise_std, (HEIGHT, WIDTH, 3)))
-            self._noise.append((np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8)))
+            self._noise.append(np.clip(n, -127, 127).astype(np.int8))
 
     # --- the floor texture ---------------------------------------------------------------------
     def _build_texture(self, world: World) -> None:
@@ -147,6 +160,14 @@ class Camera:
         # channel is interpolated on its own, so the BGR result is bit-for-bit the same.
         self._texture = tex
         self._texture_bgra = cv2.cvtColor(np.ascontiguousarray(tex, dtype=np.uint8), cv2.COLOR_BGR2BGRA)
+        # The coarser levels of detail: each pixel the mean of 2x2 of the level above (an odd last
+        # row or column is padded with its own copy), so pixel k's centre is where the formula
+        # for twice the resolution puts it.
+        self._levels = [self._texture_bgra]
+        for _ in range(_LEVELS - 1 if self.p.floor_lod else 0):
+            t = self._levels[-1]
+            t = np.pad(t, ((0, t.shape[0] % 2), (0, t.shape[1] % 2), (0, 0)), mode="edge")
+            self._levels.append(cv2.resize(t, (t.shape[1] // 2, t.shape[0] // 2), interpolation=cv2.INTER_AREA))
         self._static = None  # the floor-and-walls image of the last pose, stale with the old texture
 
     def world_to_texture(self, x, y) -> np.ndarray:
@@ -201,7 +222,11 @@ class Camera:
         rows = np.flatnonzero(floor.any(axis=1))
         self._v0 = int(rows[0]) if len(rows) else HEIGHT  # rows above never show the floor
         self._not_floor = (~floor).astype(np.uint8)[self._v0:]
+        # Only the far rows (beyond max_view) have pixels that are not floor: the mask is copied there.
+        nf = np.flatnonzero(self._not_floor.any(axis=1))
+        self._not_floor_rows = slice(int(nf[0]), int(nf[-1]) + 1) if len(nf) else slice(0, 0)
         self._floor_bgra = np.empty((HEIGHT - self._v0, WIDTH, 4), dtype=np.uint8)  # reused every frame
+        self._plan_floor(floor)
         bg = np.empty((HEIGHT, WIDTH, 3), dtype=np.uint8)
         horizon = np.array([self.h.horizon_v(x) for x in range(WIDTH)])
         above = v < horizon[None, :] - 25
@@ -209,6 +234,101 @@ class Camera:
         bg[above] = SKY_BGR
         self._background = bg
         self._static_img = np.empty_like(bg)  # the last pose's floor and walls (see _floor_and_walls)
+
+    def _plan_floor(self, floor: np.ndarray) -> None:
+        """Split the floor rows v0.. into strips of one level of detail each: (first row, end row,
+        texture level L (2**-L of the resolution), column step, row step, first and end column,
+        sample buffer or None).
+
+        A pixel's footprint is the ground distance to its neighbour along the row (across) and to
+        the next row (down). Far rows, where every floor pixel's down footprint exceeds
+        ``lod_footprint`` * 2**(L-1) texture pixels, sample level L (up to a quarter resolution):
+        the proper average there, as a GPU's mipmap, and 4-16x less memory where the warp strides
+        through the texture. Rows
+        where every pixel's footprint is at most ``lod_spacing`` / 2 texels of their level are
+        sampled at every other column (and row, for the down footprint) and the rest interpolated
+        between samples: there the texture is magnified 3-20x and bilinear of bilinear differs
+        from it by a grey level or two."""
+        v0, r = self._v0, self.p.texture_res
+        n = HEIGHT - v0
+        if not self.p.floor_lod or n <= 0:
+            self._set_strips([(v0, HEIGHT, 0, 1, 1, 0, WIDTH)])
+            return
+        u, v = np.meshgrid(np.arange(WIDTH + 1, dtype=np.float64), np.arange(v0, HEIGHT + 1, dtype=np.float64))
+        g = self.h.to_ground(np.column_stack([u.ravel(), v.ravel()])).reshape(n + 1, WIDTH + 1, 2)
+        across = np.linalg.norm(g[:-1, 1:] - g[:-1, :-1], axis=2)
+        down = np.linalg.norm(g[1:, :-1] - g[:-1, :-1], axis=2)
+        seen = floor[v0:]
+        with np.errstate(invalid="ignore"):
+            least = np.where(seen, down, np.inf).min(axis=1)  # the half texture only where all pixels want it
+            across = np.where(seen, across, 0.0).max(axis=1)  # half the samples only where all allow it
+            down = np.where(seen, down, 0.0).max(axis=1)
+        kinds = []
+        f = self.p.lod_footprint
+        for k in range(n):
+            if not np.isfinite(least[k]) or not (np.isfinite(down[k]) and np.isfinite(across[k])):
+                level = _LEVELS - 1
+            elif least[k] > f * r:  # level L where every pixel's footprint exceeds f 2**(L-1) texture pixels
+                level = min(int(math.log2(least[k] / (f * r)) + 1), _LEVELS - 1)
+            else:
+                level = 0
+            limit = self.p.lod_spacing * r * 2 ** level / 2  # a pixel's footprint, at most, to skip every other
+            kinds.append((level, 2 if across[k] <= limit else 1, 2 if level == 0 and down[k] <= limit else 1))
+        # Footprints shrink down the image: the kinds come in runs, each warped as one band; a
+        # two-row-step band takes one sample row more than half its rows (the last odd row
+        # interpolates towards the sample one row below the band).
+        bands = []
+        k = 0
+        while k < n:
+            e = k
+            while e < n and kinds[e] == kinds[k]:
+                e += 1
+            bands.append((v0 + k, v0 + e, *kinds[k]))
+            k = e
+        # A far row sees the floor only in a range of columns (the rest is beyond max_view, its
+        # texture samples strewn over metres): such rows are warped in strips of a few rows over
+        # the columns they see, so the warp does not fetch texture that is then thrown away.
+        cols = [(int(np.argmax(row)), WIDTH - int(np.argmax(row[::-1]))) if row.any() else (0, 0) for row in seen]
+        strips = []
+        for a, b, level, cs, rs in bands:
+            c = a
+            while c < b:
+                e = c
+                if cols[c - v0] == (0, WIDTH) or rs > 1:
+                    while e < b and cols[e - v0] == (0, WIDTH):
+                        e += 1
+                    e = b if rs > 1 else e
+                else:
+                    e = min(c + 5, b)
+                lo = min(cols[k - v0][0] for k in range(c, e))
+                hi = max(cols[k - v0][1] for k in range(c, e))
+                lo -= lo % 2  # even: the samples lie on the image's even columns
+                if hi > lo:
+                    strips.append((c, e, level, cs, rs, lo, hi))
+                c = e
+        self._set_strips(strips)
+
+    def _set_strips(self, strips: list[tuple]) -> None:
+        """Each strip's warp, ready to run: (level, output size, destination, upsampling or None),
+        and the matrices that take a frame's floor matrix to the strip's (``_floor_and_walls``
+        makes all of them in two stacked products: a dozen small numpy calls a frame less)."""
+        v0 = self._v0
+        words = self._floor_bgra.view(np.uint32)[..., 0]
+        self._bands = strips
+        self._strips = []
+        left, right = [], []
+        for a, b, level, cs, rs, lo, hi in strips:
+            right.append([[cs, 0.0, lo], [0.0, rs, a - v0], [0.0, 0.0, 1.0]])
+            f = 0.5 ** level  # texture px -> level px: centres (k + .5) * 2**L - .5 (level 0: identity)
+            left.append([[f, 0.0, 0.5 * f - 0.5], [0.0, f, 0.5 * f - 0.5], [0.0, 0.0, 1.0]])
+            if cs == 1:
+                self._strips.append((level, (hi - lo, b - a), self._floor_bgra[a - v0:b - v0, lo:hi], None))
+            else:
+                rows = b - a if rs == 1 else (b - a) // 2 + 1
+                buf = np.empty((rows, (hi - lo) // 2 + 1, 4), dtype=np.uint8)
+                up = (buf.view(np.uint32)[..., 0], words[a - v0:b - v0, lo:hi], rs)
+                self._strips.append((level, (buf.shape[1], buf.shape[0]), buf, up))
+        self._strip_left, self._strip_right = np.array(left), np.array(right)
 
     def _build_wall_rays(self) -> None:
         """Each image column sees a line on the floor (the homography's preimage of the column). A
@@ -286,11 +406,16 @@ class Camera:
         self._static = None  # the buffer is being redrawn: a failure below must not leave it valid
         img[:v0] = self._background[:v0]  # rows v0.. are all written below, by the floor or the mask
         floor = img[v0:]
-        cv2.warpPerspective(self._texture_bgra, m, (WIDTH, HEIGHT - v0), dst=self._floor_bgra,
-                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
-                            borderValue=(*WALL_BGR, 255))
+        levels = self._levels
+        for (level, size, dst, up), mb in zip(self._strips, self._strip_left @ (m @ self._strip_right), strict=True):
+            cv2.warpPerspective(levels[level], mb, size, dst=dst, flags=_WARP_FLAGS, borderMode=cv2.BORDER_CONSTANT,
+                                borderValue=_BORDER)
+            if up is not None:
+                _upsample(*up)
         cv2.cvtColor(self._floor_bgra, cv2.COLOR_BGRA2BGR, dst=floor)
-        cv2.copyTo(self._background[v0:], self._not_floor, floor)
+        rows = self._not_floor_rows
+        if rows.stop > rows.start:
+            cv2.copyTo(self._background[v0:][rows], self._not_floor[rows], floor[rows])
         self._draw_walls(img, x, y, yaw)
         self._static = key
         return img
@@ -359,7 +484,11 @@ class Camera:
 
     def _degrade(self, img: np.ndarray, exposure: Exposure, owned: bool = True) -> np.ndarray:
         """The frame as the sensor delivers it: exposure, blur, noise. Writes ``img`` in place if
-        ``owned``, else leaves it alone; always returns an array the caller may keep."""
+        ``owned``, else leaves it alone; always returns an array the caller may keep.
+
+        The noise is added before the result is clipped to 0..255, as a sensor's read noise comes
+        before its converter saturates: gain, offset and noise in one compiled pass over the frame
+        (a third of the time of OpenCV's convertScaleAbs, add and subtract, three passes)."""
         p = self.p
         gain, bias = exposure.gain, exposure.bias
         scaled = gain != 1.0 or bias != 0.0
@@ -373,23 +502,22 @@ class Camera:
             if smear:
                 img = cv2.filter2D(img, -1, _smear_kernel(exposure.smear), borderType=cv2.BORDER_REPLICATE)
             if noisy:
-                plus, minus = self._noise[exposure.noise]
-                img = cv2.subtract(cv2.add(img, plus), minus)
+                out = np.empty_like(img)
+                _expose(img.reshape(-1), self._noise[exposure.noise].reshape(-1), out.reshape(-1), np.float32(1.0),
+                        np.float32(0.5))
+                img = out
             return img
         if not (scaled or noisy):
             return img if owned else img.copy()
-        # The same OpenCV calls as three fresh arrays, written into one (in place when it is ours):
-        # each is elementwise, so the bytes are the same, without two 760 kB allocations a frame.
-        # (A compiled pass through a convertScaleAbs table is exact too, but its byte gather is
-        # slower than OpenCV's vector arithmetic.)
         out = img if owned else np.empty_like(img)
-        if scaled:
+        if noisy and owned:
+            _expose_in_place(img.reshape(-1), self._noise[exposure.noise].reshape(-1), np.float32(gain),
+                             np.float32(bias + 0.5))
+        elif noisy:
+            _expose(img.reshape(-1), self._noise[exposure.noise].reshape(-1), out.reshape(-1), np.float32(gain),
+                    np.float32(bias + 0.5))
+        else:
             cv2.convertScaleAbs(img, out, alpha=gain, beta=bias)
-            img = out
-        if noisy:
-            plus, minus = self._noise[exposure.noise]
-            cv2.add(img, plus, dst=out)
-            cv2.subtract(out, minus, dst=out)
         return out
 
 
@@ -539,6 +667,58 @@ def _wall_outlines(v_top, v_base, hit):
         r += 1
         starts[r] = p
     return pts, starts
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mean(p, q):
+    """Per byte, the mean of two packed BGRA pixels rounded down (no byte carries into the next)."""
+    return (p & q) + ((p ^ q) >> np.uint32(1) & np.uint32(0x7F7F7F7F))
+
+
+@njit(cache=True, nogil=True)
+def _upsample(src, dst, row_step):
+    """Fill ``dst`` (rows x W packed BGRA) from samples at every other column of each row
+    (``row_step`` 1) or of every other row (2; the sample rows are dst's even rows and one more
+    below): a sample where there is one, the mean of its two or four neighbours between them."""
+    h, w = dst.shape
+    half = w // 2
+    tmp = np.empty(src.shape[1], dtype=np.uint32)
+    for r in range(h):
+        if row_step == 1 or r % 2 == 0:
+            s = src[r // row_step]
+        else:
+            s0, s1 = src[r // 2], src[r // 2 + 1]
+            for j in range(src.shape[1]):
+                tmp[j] = _mean(s0[j], s1[j])
+            s = tmp
+        d = dst[r]
+        for j in range(half):
+            d[2 * j] = s[j]
+            d[2 * j + 1] = _mean(s[j], s[j + 1])
+        if w % 2:
+            d[w - 1] = s[half]
+
+
+@njit(cache=True, nogil=True)
+def _expose(src, noise, dst, gain, offset):
+    """``dst = trunc(clip(src * gain + (noise + offset), 0, 255))`` per byte, in float32 (exact:
+    the same as numpy's float32 arithmetic in this order; ``offset`` carries the brightness
+    offset and the 0.5 that makes the truncation a rounding). No fastmath: a fused multiply-add
+    would round differently from the formula."""
+    for i in range(src.size):
+        v = np.float32(src[i]) * gain + (np.float32(noise[i]) + offset)
+        v = min(max(v, np.float32(0.0)), np.float32(255.0))
+        dst[i] = np.uint8(np.int32(v))
+
+
+@njit(cache=True, nogil=True)
+def _expose_in_place(img, noise, gain, offset):
+    """:func:`_expose` with ``img`` as source and destination: written as one array, as LLVM
+    vectorises the loop only when the source and destination cannot overlap (2.5x)."""
+    for i in range(img.size):
+        v = np.float32(img[i]) * gain + (np.float32(noise[i]) + offset)
+        v = min(max(v, np.float32(0.0)), np.float32(255.0))
+        img[i] = np.uint8(np.int32(v))
 
 
 @njit(cache=True, nogil=True, inline="always")
