@@ -28,6 +28,7 @@ import os
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -36,7 +37,7 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from bridges.cdr import TYPESTORE
+from bridges.cdr import CLOCK, DRIVE, TYPESTORE
 from bridges.keystyle import in_order
 from racetree.bus import client_config
 from racetree.profile import CHANNELS, Profile
@@ -204,10 +205,63 @@ def _topics_for(keys: Iterable[str] | None, path: str | Path) -> list[str] | Non
     return out
 
 
+#: clocks a lockstep replay puts ahead of the service's last answer (the tick may be a few clocks long)
+LOCKSTEP_AHEAD = 3
+
+
+class _Answers:
+    """The stamp of the newest drive command a service published: the clock time it has ticked to.
+
+    A service on the sim clock publishes one drive command per tick, stamped with the tick's clock
+    time (docs/architecture.md, "Lockstep"), so a stamp at or past a clock's time says that clock
+    was taken (ticked at, or passed over for a later one)."""
+
+    def __init__(self, session: zenoh.Session, key: str):
+        self._cond = threading.Condition()
+        self.stamp_ns: int | None = None
+
+        def on_drive(sample: zenoh.Sample) -> None:
+            try:
+                stamp = DRIVE.decode(sample.payload.to_bytes()).stamp
+            except Exception:  # noqa: BLE001 - not a drive command: not an answer
+                return
+            with self._cond:
+                self.stamp_ns = round(stamp * 1e9)
+                self._cond.notify_all()
+
+        self._sub = session.declare_subscriber(key, on_drive)
+
+    def wait(self, t_ns: int, timeout: float, stop: threading.Event) -> bool:
+        """Until a drive stamped at or after ``t_ns`` came (True), ``stop`` or ``timeout`` (False)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self.stamp_ns is None or self.stamp_ns < t_ns - 1:  # 1 ns: the stamp's float rounding
+                left = deadline - time.monotonic()
+                if left <= 0 or stop.is_set():
+                    return False
+                self._cond.wait(min(left, 0.1))
+            return True
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
+
+
 def replay(path: str | Path, connect: list[str] | None = None, rate: float = 1.0, keys: Iterable[str] | None = None,
            namespace: str | None = None, stop: threading.Event | None = None, listen: list[str] | None = None,
-           wait_for: str | None = None, wait_timeout: float = 60.0) -> int:
-    """Put the recording's messages on Zenoh, spaced by their log times / ``rate``; return how many."""
+           wait_for: str | None = None, wait_timeout: float = 60.0, lockstep: bool = False,
+           lockstep_timeout: float = 120.0) -> int:
+    """Put the recording's messages on Zenoh, spaced by their log times / ``rate``; return how many.
+
+    With ``lockstep`` the replay also waits, before it puts a ``clock``, until the service has
+    answered (published a drive command stamped at or after) the clock :data:`LOCKSTEP_AHEAD`
+    clocks back, as the simulator does; the recorded spacing then resumes from there. At the
+    recorded pace alone a service that ticks slower than the recording was made (a lockstep run
+    on a quiet host goes at twice real time; the replay on a loaded one) falls behind, and past
+    SimClock's 256 waiting clocks it skips some: another run. In lockstep it never falls more
+    than a few clocks behind, so the replay goes through the tree tick for tick at any load
+    (tests/test_recording.py). A clock not answered within ``lockstep_timeout`` s (the sim's wait
+    for a drive: a cold numba compile on a loaded host made one first tick take 47 s) raises."""
     if not rate > 0:
         raise RecordingError(f"rate must be > 0, got {rate}")
     stop = stop or threading.Event()
@@ -225,6 +279,10 @@ def replay(path: str | Path, connect: list[str] | None = None, rate: float = 1.0
     session = zenoh.open(conf)
     publishers: dict[str, zenoh.Publisher] = {}
     sent = 0
+    defaults = Profile()
+    clock_topic = ros_topic(defaults.key("clock"))
+    answers = _Answers(session, defaults.key("drive")) if lockstep else None
+    pending: deque[int] = deque()  # clocks put, not known to be answered (ns)
     try:
         if wait_for:
             _wait_token(session, wait_for, wait_timeout, stop)
@@ -237,14 +295,37 @@ def replay(path: str | Path, connect: list[str] | None = None, rate: float = 1.0
             delay = start_wall + (log_time - start_log) / 1e9 / rate - time.monotonic()
             if delay > 0 and stop.wait(delay):
                 break
+            if answers is not None and topic == clock_topic:
+                t = CLOCK.decode(data)
+                t_ns = round(t * 1e9)
+                if pending and t_ns <= pending[-1]:  # the clock ran back (a reset): earlier answers say nothing
+                    pending.clear()
+                waited = time.monotonic()
+                while len(pending) >= LOCKSTEP_AHEAD:
+                    if not answers.wait(pending[0], lockstep_timeout, stop):
+                        if stop.is_set():
+                            return sent
+                        raise RecordingError(f"lockstep: no drive command on {defaults.key('drive')} answered the "
+                                             f"clock at {pending[0] / 1e9:.3f} s within {lockstep_timeout:g} s "
+                                             "(is a service on the sim profile running?)")
+                    pending.popleft()
+                start_wall += time.monotonic() - waited  # the recorded spacing goes on from here
+                pending.append(t_ns)
             key = topic.strip("/")
             pub = publishers.get(key)
             if pub is None:
                 enc = zenoh.Encoding.APPLICATION_JSON if encoding == "json" else zenoh.Encoding.ZENOH_BYTES
-                pub = publishers[key] = session.declare_publisher(key, encoding=enc)
+                # BLOCK, as the simulator's publishers: Zenoh's default (DROP) loses samples once a
+                # queue fills, which camera frames do as soon as the service (or the router) falls a
+                # little behind on a loaded host, and a lost scan or clock is another run (the
+                # watchdog saw a stale scan). Blocked, the replay waits for the slowest subscriber.
+                pub = publishers[key] = session.declare_publisher(key, encoding=enc,
+                                                                  congestion_control=zenoh.CongestionControl.BLOCK)
             pub.put(data)
             sent += 1
     finally:
+        if answers is not None:
+            answers.close()
         for pub in publishers.values():
             with contextlib.suppress(Exception):
                 pub.undeclare()

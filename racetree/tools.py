@@ -135,7 +135,7 @@ def cmd_replay(args) -> int:
         print(f"racetree replay: waiting for a liveliness token on {args.wait_for}", file=sys.stderr, flush=True)
     try:
         sent = replay(args.file, endpoints, rate=args.rate, keys=_channels(args.keys), namespace=args.namespace,
-                      stop=stop, listen=args.listen or None, wait_for=args.wait_for)
+                      stop=stop, listen=args.listen or None, wait_for=args.wait_for, lockstep=args.lockstep)
     except RecordingError as exc:
         print(f"racetree replay: {exc}", file=sys.stderr)
         return EXIT_INPUT
@@ -226,6 +226,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                    "(sensors, clock, goals), to run the recording through a tree again; default all")
     p.add_argument("--wait-for", metavar="KEY", help="wait for a liveliness token on KEY (e.g. 'racetree/alive/*') "
                    "before the first message")
+    p.add_argument("--lockstep", action="store_true", help="before each clock, wait until the service has answered "
+                   "(a drive command) the clock 3 clocks back, as the simulator does: tick for tick at any load")
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("nodes", help="the catalogue of node types: parameters and blackboard keys")

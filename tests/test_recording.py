@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -57,13 +58,14 @@ def test_a_recorded_mission_replays_through_a_second_service_with_the_same_tree_
     service = subprocess.Popen([sys.executable, "-m", "racetree", "run", "trees/city_driving.yaml", "--profile", "sim",
                                 "--connect", endpoint, "--quiet"], cwd=REPO, stderr=subprocess.PIPE, text=True)
     try:
-        # Through the CLI, as a user would: only what a service reads, at the pace it was recorded.
-        # (The service must keep up: a SimClock holds 256 clocks, and one that falls further behind
-        # skips clocks. The recorded run was lockstep as fast as the host allowed; since the city
-        # tree's traffic leaves read the camera, twice that pace skipped clocks even at load 7.)
+        # Through the CLI, as a user would: only what a service reads, at the pace it was recorded,
+        # in lockstep with the service. (The recorded run was lockstep as fast as the host allowed,
+        # twice real time on a quiet one; at that pace alone a service on a loaded host fell more
+        # than SimClock's 256 clocks behind and skipped some, and samples put with Zenoh's default
+        # congestion control were dropped: 4 of 4 replays differed beside two busy loops.)
         out = subprocess.run([sys.executable, "-m", "racetree", "replay", str(recorded_run), "--connect", endpoint,
-                              "--keys", "inputs", "--rate", "1", "--wait-for", "racetree/alive/*"],
-                             cwd=REPO, capture_output=True, text=True, timeout=120)
+                              "--keys", "inputs", "--rate", "1", "--wait-for", "racetree/alive/*", "--lockstep"],
+                             cwd=REPO, capture_output=True, text=True, timeout=240)
         assert out.returncode == 0, out.stderr
         assert "waiting for a liveliness token on racetree/alive/*" in out.stderr
         deadline = time.monotonic() + 15
@@ -173,3 +175,62 @@ def test_record_then_replay_keeps_order_and_payloads(tmp_path: Path, router_endp
     put.close()
     assert [(("/" + k) if k == "clock" else k, d) for k, d, _ in back] == sent
     assert back[-1][2] - t0 >= 0.15  # the 20 clocks were put over ~0.2 s, and so they come back
+
+
+def test_a_lockstep_replay_waits_for_the_drive_that_answers_each_clock(tmp_path: Path, router_endpoint):
+    """A stand-in service that answers each clock late: the replay never gets more than LOCKSTEP_AHEAD
+    clocks ahead of its answers (without lockstep all 30 are out at once); with no answer it stops."""
+    from bridges.cdr import CLOCK, DRIVE
+    from bridges.types import Drive
+    from racetree.profile import Profile
+    from racetree.recording import LOCKSTEP_AHEAD, Recorder
+
+    path = tmp_path / "clocks.mcap"
+    recorder = Recorder(path, Profile(), [router_endpoint], channels=["clock"])
+    put = zenoh_session("client", connect=[router_endpoint])
+    time.sleep(0.3)
+    for i in range(30):
+        put.put("clock", CLOCK.encode(i * 0.02))
+    time.sleep(0.3)
+    assert recorder.close() == {"clock": 30}
+
+    service = zenoh_session("client", connect=[router_endpoint])
+    drive = service.declare_publisher("drive")
+    clocks: queue.SimpleQueue[float] = queue.SimpleQueue()
+    received = [0]
+
+    def on_clock(sample) -> None:
+        received[0] += 1
+        clocks.put(CLOCK.decode(sample.payload.to_bytes()))
+
+    service.declare_subscriber("clock", on_clock)
+    ahead: list[int] = []  # clocks received and not answered yet, at each answer
+    stop = threading.Event()
+
+    def answer_late() -> None:  # a service whose every tick takes 20 ms of wall time
+        for answered in range(30):
+            while not stop.is_set():
+                try:
+                    t = clocks.get(timeout=0.2)
+                    break
+                except queue.Empty:
+                    continue
+            else:
+                return
+            time.sleep(0.02)
+            ahead.append(received[0] - answered)
+            drive.put(DRIVE.encode(Drive(t, 0.0, 0.0)))
+
+    responder = threading.Thread(target=answer_late, daemon=True)
+    responder.start()
+    try:
+        assert replay(path, [router_endpoint], rate=100.0, lockstep=True, lockstep_timeout=10) == 30
+    finally:
+        stop.set()
+        responder.join(timeout=5)
+    assert ahead and max(ahead) <= LOCKSTEP_AHEAD, ahead
+
+    service.close()  # nobody answers now: the replay says so instead of running ahead
+    with pytest.raises(RecordingError, match="lockstep: no drive command on drive answered the clock at 0.000 s"):
+        replay(path, [router_endpoint], rate=100.0, lockstep=True, lockstep_timeout=0.5)
+    put.close()
