@@ -50,6 +50,18 @@ def driving_line(world: World) -> np.ndarray:
     return np.vstack([line, line[1:]])
 
 
+def drive_lane(sim: Simulation, world: World, seconds: float) -> None:
+    """Drive a started ``sim`` for ``seconds`` at 2 m/s by pure pursuit along :func:`driving_line`,
+    in 20 ms steps, in-process (no Zenoh, no service)."""
+    pp, path = PurePursuit(lookahead=1.0), driving_line(world)
+    t = 0.0
+    while t < seconds - 1e-9:
+        s = sim.car.state
+        sim.command(2.0, pp.step(path, s.x, s.y, s.yaw, s.speed).steering)
+        t = round(t + 0.02, 9)
+        sim.advance(t)
+
+
 def timed(totals: dict[str, float], name: str, fn, clock=time.perf_counter):
     """``fn``, adding the time of each call on ``clock`` (wall by default) to ``totals[name]``."""
     def wrapper(*a, **kw):
@@ -68,16 +80,9 @@ def engine_rtf(world: World, seconds: float) -> dict:
     sim.lidar.scan = timed(parts, "lidar", sim.lidar.scan, time.thread_time)
     sim.camera.render = timed(parts, "camera", sim.camera.render, time.thread_time)
     sim.scorer.update = timed(parts, "score", sim.scorer.update, time.thread_time)
-    pp = PurePursuit(lookahead=1.0)
-    path = driving_line(world)
     sim.start()
     t0, cpu0 = time.perf_counter(), time.process_time()
-    t = 0.0
-    while t < seconds - 1e-9:
-        s = sim.car.state
-        sim.command(2.0, pp.step(path, s.x, s.y, s.yaw, s.speed).steering)
-        t = round(t + 0.02, 9)
-        sim.advance(t)
+    drive_lane(sim, world, seconds)
     wall = time.perf_counter() - t0
     out = {"rtf": seconds / wall, "wall_s": wall, "infractions": sim.scorer.counts(),
            "sim_cpu_ms_per_sim_s": 1000 * (time.process_time() - cpu0) / seconds}

@@ -24,10 +24,9 @@ sys.path.insert(0, str(ROOT))
 import cv2  # noqa: E402
 
 import sim.camera as camera_module  # noqa: E402
-from bench.sim import driving_line  # noqa: E402
+from bench.sim import drive_lane  # noqa: E402
 from sim.engine import SimConfig, Simulation  # noqa: E402
 from sim.world import load_world, resolve_world  # noqa: E402
-from skills.pure_pursuit import PurePursuit  # noqa: E402
 
 
 def record(seconds: float) -> tuple[Simulation, list[tuple]]:
@@ -42,14 +41,8 @@ def record(seconds: float) -> tuple[Simulation, list[tuple]]:
         return render(x, y, yaw, billboards, rng, exposure)
 
     cam.render = recording
-    pp, path = PurePursuit(lookahead=1.0), driving_line(world)
     sim.start()
-    t = 0.0
-    while t < seconds - 1e-9:
-        s = sim.car.state
-        sim.command(2.0, pp.step(path, s.x, s.y, s.yaw, s.speed).steering)
-        t = round(t + 0.02, 9)
-        sim.advance(t)
+    drive_lane(sim, world, seconds)
     cam.render = render
     return sim, frames
 
