@@ -68,16 +68,24 @@ def _header(stamp: float, frame_id: str):
     return _T["std_msgs/msg/Header"](stamp=_time(stamp), frame_id=frame_id)
 
 
+def _seconds_of(sec: int, nanosec: int) -> float:
+    return sec + nanosec * 1e-9
+
+
 def _seconds(t) -> float:
-    return t.sec + t.nanosec * 1e-9
+    return _seconds_of(t.sec, t.nanosec)
 
 
 def _quat_from_yaw(yaw: float):
     return _T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
 
 
+def _yaw_of(qx: float, qy: float, qz: float, qw: float) -> float:
+    return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
 def yaw_from_quaternion(q) -> float:
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+    return _yaw_of(q.x, q.y, q.z, q.w)
 
 
 def serialize(msg: Any, typename: str) -> bytes:
@@ -262,7 +270,7 @@ def _header_at(buf: bytes | memoryview) -> tuple[float, str, int]:
         raise ValueError("not little-endian CDR")
     sec, nanosec = _TIME.unpack_from(buf, 4)
     frame_id, pos = _string_at(buf, 12)
-    return sec + nanosec * 1e-9, frame_id, pos  # as _seconds does
+    return _seconds_of(sec, nanosec), frame_id, pos
 
 
 def decode_odometry(buf: bytes | memoryview) -> Odometry | None:
@@ -277,8 +285,7 @@ def decode_odometry(buf: bytes | memoryview) -> Odometry | None:
         return None
     if pos + 680 != len(buf):
         return None
-    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))  # yaw_from_quaternion
-    return Odometry(stamp, x, y, yaw, speed, yaw_rate, frame_id, child, covariance)
+    return Odometry(stamp, x, y, _yaw_of(qx, qy, qz, qw), speed, yaw_rate, frame_id, child, covariance)
 
 
 def decode_scan(buf: bytes | memoryview) -> Scan | None:
@@ -300,8 +307,7 @@ def decode_scan(buf: bytes | memoryview) -> Scan | None:
 def decode_clock(buf: bytes | memoryview) -> float | None:
     if len(buf) != 12 or buf[:4] != _CDR_LE:
         return None
-    sec, nanosec = _TIME.unpack_from(buf, 4)
-    return sec + nanosec * 1e-9
+    return _seconds_of(*_TIME.unpack_from(buf, 4))
 
 
 def decode_image(buf: bytes | memoryview) -> Image | None:
