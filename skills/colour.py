@@ -142,14 +142,11 @@ class ColourTable:
             for band in self.bands:
                 colours.mask(band)
 
-    def scan(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(rows, cols, bits) of a frame: per row and per column the OR of its pixels' band bits,
-        and the (H, W) uint8 image of them (bit i set where the pixel is in band i)."""
-        return self.scan_spans(image_bgr)[:3]
-
-    def scan_spans(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`scan` and the (2, H, bands) int32 spans: per row and band the first column with
-        the band's bit and one past the last (-1 and 0 in a row without it). A band's box over
+    def scan(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, cols, bits, spans) of a frame: per row and per column the OR of its pixels' band
+        bits, the (H, W) uint8 image of them (bit i set where the pixel is in band i), and the
+        (2, H, bands) int32 spans: per row and band the first column with the band's bit and one
+        past the last (-1 and 0 in a row without it). A band's box over
         some rows is then a pass over those rows (:meth:`FrameColours.extent`), not over the
         pixels of each: the yellow centre line is in the amber lamp band and in half the rows."""
         img = np.ascontiguousarray(image_bgr)
@@ -163,12 +160,8 @@ class ColourTable:
             _scan_table(img, self._table, rows, cols, bits, spans)
         return rows, cols, bits, spans
 
-    def bits(self, image_bgr: np.ndarray) -> np.ndarray:
-        """(H, W) uint8, bit i set where the pixel is in band i."""
-        return self.scan(image_bgr)[2]
-
     def bit(self, band: Band) -> int | None:
-        """The bit of ``band`` in :meth:`bits`, None for a band not in the table."""
+        """The bit of ``band`` in :meth:`scan`'s bits, None for a band not in the table."""
         i = self._index.get(band)
         return None if i is None else 1 << i
 
@@ -235,7 +228,7 @@ class FrameColours:
             x, y, w, h = cv2.boundingRect(m)
             return y, y + h, x, x + w
         if self._rows is None:
-            self._rows, _, self._bits, self._spans = self._table.scan_spans(self.image)
+            self._rows, _, self._bits, self._spans = self._table.scan(self.image)
         y0, y1, x0, x1 = _extent(self._rows, self._spans, i, r0, r1)
         return None if y0 < 0 else (y0 - r0, y1 - r0, x0, x1)
 

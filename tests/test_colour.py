@@ -61,8 +61,8 @@ def test_the_pass_computes_the_tables_bits_and_bounds_each_band(table):
     img = rng.integers(0, 256, (40, 300, 3), dtype=np.uint8)
     img[:, 150:] = 128  # grey: no band
     img[5, 200] = (0, 0, 255)  # one red pixel there
-    rows, cols, bits = table.scan(img)
-    assert all(np.array_equal(a, b) for a, b in zip((rows, cols, bits), looked_up.scan(img), strict=True))
+    rows, cols, bits, spans = table.scan(img)
+    assert all(np.array_equal(a, b) for a, b in zip((rows, cols, bits, spans), looked_up.scan(img), strict=True))
     colours = FrameColours(img, table)
     for band in table.bands:
         bit = table.bit(band)
