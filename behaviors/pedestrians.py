@@ -101,8 +101,8 @@ class YieldToPedestrian(RaceBehaviour):
         """The lane ahead of the car, map frame, starting at the car's nearest point on the route."""
         path = self.read("path")
         route = self.routes.of(path) if path is not None and len(path) >= 2 else None
-        if route is not None and not route.degenerate():
-            cum = route.arc_lengths()
+        if route is not None and not route.degenerate:
+            cum = route.arc_lengths
             s = nearest_point(path, (pose.x, pose.y)).arc_length
             ahead = slice_by_arc(path, s, min(float(cum[-1]), s + self.p.look_ahead), cum)
             if not is_degenerate(ahead):

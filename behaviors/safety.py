@@ -118,10 +118,10 @@ class ObstacleAhead(RaceBehaviour):
         if path is None or pose is None or len(path) < 2:
             return 0.0
         route = self.routes.of(path)
-        if route.degenerate():
+        if route.degenerate:
             return 0.0
         self.pursuit.lookahead = self.pursuit.max_lookahead = reach
-        steer = self.pursuit.step(route.clean(), pose.x, pose.y, pose.yaw, cleaned=True).steering
+        steer = self.pursuit.step(route.clean, pose.x, pose.y, pose.yaw, cleaned=True).steering
         return arc_curvature(steer, self.p.wheelbase)
 
     def update(self) -> Status:

@@ -18,6 +18,7 @@ Sums whose order numpy chooses (pairwise) stay numpy calls.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -324,30 +325,22 @@ class Route:
     these over the whole route every tick. The route is held, so its identity stays its own; a
     route is never changed in place (PlanPath writes a new array), and the kept arrays are read,
     never written, by their users. A computation that raises is not kept: it raises again on the
-    next call, as it did when it ran every tick."""
-
-    __slots__ = ("points", "_cum", "_clean", "_degenerate")
+    next use, as it did when it ran every tick."""
 
     def __init__(self, points: np.ndarray):
         self.points = points
-        self._cum: np.ndarray | None = None
-        self._clean: np.ndarray | None = None
-        self._degenerate: bool | None = None
 
+    @functools.cached_property
     def arc_lengths(self) -> np.ndarray:
-        if self._cum is None:
-            self._cum = arc_lengths(self.points)
-        return self._cum
+        return arc_lengths(self.points)
 
+    @functools.cached_property
     def clean(self) -> np.ndarray:
-        if self._clean is None:
-            self._clean = clean_polyline(self.points)
-        return self._clean
+        return clean_polyline(self.points)
 
+    @functools.cached_property
     def degenerate(self) -> bool:
-        if self._degenerate is None:
-            self._degenerate = is_degenerate(self.points)
-        return self._degenerate
+        return is_degenerate(self.points)
 
 
 class RouteCache:

@@ -240,18 +240,18 @@ def test_route_cache_keeps_a_routes_quantities_and_drops_them_for_another_route(
     path = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [1.0, 2.0]])
     route = cache.of(path)
     assert cache.of(path) is route
-    np.testing.assert_array_equal(route.arc_lengths(), arc_lengths(path))
-    assert route.arc_lengths() is route.arc_lengths()
-    np.testing.assert_array_equal(route.clean(), clean_polyline(path))
-    assert route.degenerate() is False
+    np.testing.assert_array_equal(route.arc_lengths, arc_lengths(path))
+    assert route.arc_lengths is route.arc_lengths
+    np.testing.assert_array_equal(route.clean, clean_polyline(path))
+    assert route.degenerate is False
     same = path.copy()  # equal, but another route object: computed afresh
     assert cache.of(same) is not route and cache.of(same).points is same
     point = np.array([[1.0, 1.0], [1.0, 1.0]])
-    assert cache.of(point).degenerate() is True and is_degenerate(point)
+    assert cache.of(point).degenerate is True and is_degenerate(point)
     bad = np.array([[0.0, 0.0], [np.nan, 1.0]])
     for _ in range(2):  # a failure is not kept: it fails again
         with pytest.raises(ValueError):
-            cache.of(bad).clean()
+            _ = cache.of(bad).clean
 
 
 def test_the_nearest_points_arc_length_sums_as_numpy_does():
