@@ -72,7 +72,9 @@ def test_the_supervisor_restarts_on_failure_and_stops_on_sigterm(tmp_path):
         child = st["pid"]
         assert agent._alive(child)
         sup.terminate()
+        t = time.monotonic()
         assert sup.wait(10) == 0
+        assert time.monotonic() - t < 4.0  # at once: not after the 5 s SIGKILL timeout its child did not need
         assert not agent._alive(child) and json.loads((state / "flaky.json").read_text())["state"] == "inactive"
     finally:
         if sup.poll() is None:

@@ -47,8 +47,12 @@ def supervise(unit_file: Path, state_dir: Path) -> int:
         stopping.set()
         if child and child[0].poll() is None:
             child[0].terminate()
-            # TimeoutStopSec=5, as the unit says: then SIGKILL
-            threading.Timer(5.0, lambda p=child[0]: p.poll() is None and p.kill()).start()
+            # TimeoutStopSec=5, as the unit says: then SIGKILL. A daemon thread: the supervisor
+            # returns once the child is gone, and a waiting timer held its exit the full 5 s (the
+            # deploy test's every stop of three units took 15 s).
+            killer = threading.Timer(5.0, lambda p=child[0]: p.poll() is None and p.kill())
+            killer.daemon = True
+            killer.start()
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
