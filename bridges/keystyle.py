@@ -14,6 +14,7 @@ profile switches styles without touching the service.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import struct
 import threading
@@ -49,7 +50,33 @@ def in_order(on_payload: Callable[[bytes], None]) -> zenoh.handlers.Callback:
     simulator needs "every sample published before clock t is seen by the tick at t", so every
     subscriber here is direct; callbacks only decode and store, which keeps the receive thread fast.
     """
-    return zenoh.handlers.Callback(lambda sample: on_payload(sample.payload.to_bytes()), indirect=False)
+    def handle(sample: zenoh.Sample) -> None:
+        if threading.get_native_id() not in _KEPT:
+            _keep_thread_state()
+        on_payload(sample.payload.to_bytes())
+
+    return zenoh.handlers.Callback(handle, indirect=False)
+
+
+_KEPT: set[int] = set()  # native ids of Zenoh threads whose Python thread state is kept
+_KEEPING = threading.Lock()
+
+
+def _keep_thread_state() -> None:
+    """Keep the calling Zenoh thread's Python thread state for its next callbacks.
+
+    A Zenoh receive thread is not a Python thread: for each sample, zenoh-python (pyo3) takes the
+    GIL with ``PyGILState_Ensure`` and gives it back with ``PyGILState_Release``, which, the count
+    back at zero, deletes the thread state it had made, and with it the frame stack Python maps
+    for the first call (mmap and munmap, every sample). One more ``Ensure``, never released, keeps
+    the count above zero: the next callbacks reuse the state and only take and drop the GIL.
+    The receive threads live as long as the session (each keeps one thread state, a few kB).
+    """
+    with _KEEPING:
+        tid = threading.get_native_id()
+        if tid not in _KEPT:
+            ctypes.pythonapi.PyGILState_Ensure()
+            _KEPT.add(tid)
 
 
 def ros_name(topic: str) -> str:

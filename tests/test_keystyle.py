@@ -222,3 +222,32 @@ def test_ros2dds_style_with_session_namespace(sessions):
     pub.put(b"\x00\x01\x00\x00cdr")
     assert _wait(lambda: len(got) == 1)
     assert got[0].payload.to_bytes() == b"\x00\x01\x00\x00cdr" and got[0].attachment is None
+
+
+def test_in_order_keeps_the_receive_threads_python_state(sessions):
+    """The callbacks of a direct subscriber run on Zenoh's receive threads; each such thread keeps
+    one Python thread state across samples (bridges.keystyle._keep_thread_state), so a
+    ``threading.local`` set by one sample is still there for the next one on that thread (with
+    a fresh state per sample, as zenoh-python makes it, every sample would find it empty)."""
+    router, client = sessions
+    seen = threading.local()
+    counts: list[tuple[int, int]] = []  # (native thread id, samples this thread's state has seen)
+
+    def on_payload(payload: bytes) -> None:
+        seen.n = getattr(seen, "n", 0) + 1
+        counts.append((threading.get_native_id(), seen.n))
+
+    sub = Ros2ddsStyle().subscriber(router, "drive", DRIVE, on_payload)
+    pub = client().declare_publisher("drive")
+    time.sleep(0.3)
+    for k in range(20):
+        pub.put(cdr.DRIVE.encode(Drive(k * 0.02, 1.0, 0.0)))
+        time.sleep(0.005)
+    assert _wait(lambda: len(counts) == 20)
+    assert threading.get_native_id() not in {tid for tid, _ in counts}  # on Zenoh's threads, not this one
+    per_thread: dict[int, int] = {}
+    for tid, _ in counts:
+        per_thread[tid] = per_thread.get(tid, 0) + 1
+    assert max(n for _, n in counts) > 1
+    assert {tid: max(n for t, n in counts if t == tid) for tid in per_thread} == per_thread
+    sub.undeclare()
