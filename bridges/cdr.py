@@ -168,7 +168,9 @@ _F8 = np.dtype("<f8")
 # when the pages are new. tests/test_cdr.py checks each against rosbags' bytes, paddings included.
 
 
-def encode_image(image: Image) -> bytes:
+def image_parts(image: Image) -> tuple[bytearray, np.ndarray]:
+    """A frame's CDR in two parts: every byte before the pixels, and the pixels (contiguous bgr8),
+    which follow them as they are; so a writer can put both into a buffer of its own."""
     pixels = np.ascontiguousarray(image.pixels, dtype=np.uint8)
     if pixels.ndim != 3 or pixels.shape[2] != 3:
         raise ValueError(f"a bgr8 frame is (height, width, 3), not {pixels.shape}")
@@ -181,7 +183,12 @@ def encode_image(image: Image) -> bytes:
     out.buf.append(0)  # is_bigendian
     out.pack(_U32, 4, w * 3)  # step
     out.pack(_U32, 4, pixels.nbytes)
-    return b"".join((out.buf, pixels.data))
+    return out.buf, pixels
+
+
+def encode_image(image: Image) -> bytes:
+    head, pixels = image_parts(image)
+    return b"".join((head, pixels.data))
 
 
 def encode_scan(scan: Scan) -> bytes:

@@ -39,9 +39,10 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
+import numpy as np
 import zenoh
 
-from bridges.cdr import CLOCK, DRIVE, IMAGE, ODOMETRY, POSE_COV, SCAN, DecodeError
+from bridges.cdr import CLOCK, DRIVE, IMAGE, ODOMETRY, POSE_COV, SCAN, DecodeError, image_parts
 from bridges.keystyle import make_style
 from bridges.types import Drive
 from sim.engine import Sample, Simulation
@@ -88,6 +89,58 @@ def client_config(port: int | str) -> zenoh.Config:
         conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
     conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
+
+
+class FrameWriter:
+    """Camera frames' CDR written straight into Zenoh shared memory: the bytes a put sends, with one
+    copy of the pixels fewer.
+
+    A frame put as ``ZBytes(bytes)`` is copied three times in this process: joined behind its
+    header, copied into the ZBytes, then into the transport's shared memory (Zenoh sends payloads
+    over 3 kB that way to a peer on the same machine). Here the pixels go once into a staging
+    buffer kept from frame to frame (still warm in the cache), which one copy puts into a buffer of
+    the node's own shared-memory pool; the transport sends that buffer as it is (the every-frame
+    city run: 11.9 -> 10.2 ms of CPU per simulated second for the frames' encodes and puts). A peer that
+    cannot map it (another machine) gets the same bytes inline, as Zenoh converts them. When the
+    pool is full (subscribers still holding frames), :meth:`payload` returns None and the frame
+    goes the usual way: the same bytes either way.
+    """
+
+    POOL_BYTES = 16 << 20  # 22 frames of 672x376, as Zenoh's own transport pool
+
+    def __init__(self, pool_bytes: int = POOL_BYTES):
+        self._pool_bytes = pool_bytes
+        self._pool = None  # made with the first frame: a run without a camera maps no pool
+        self._usable = True
+        self._stage = bytearray()
+        self._lock = threading.Lock()  # one staging buffer; frames encode on the camera worker
+
+    def payload(self, image) -> zenoh.ZBytes | None:
+        """The frame's CDR in a shared-memory buffer, or None (pool full, or no shared memory)."""
+        head, pixels = image_parts(image)
+        n = len(head) + pixels.nbytes
+        with self._lock:
+            if self._pool is None and self._usable:
+                try:
+                    from zenoh import shm
+
+                    self._policy = shm.GarbageCollect()
+                    self._pool = shm.ShmProvider.default_backend(self._pool_bytes)
+                except Exception:  # noqa: BLE001  (no shared memory on this machine: frames go as bytes)
+                    self._usable = False
+            if self._pool is None:
+                return None
+            try:
+                buf = self._pool.alloc(n, self._policy)
+            except zenoh.ZError:
+                return None
+            if len(self._stage) != n:
+                self._stage = bytearray(n)
+            stage = self._stage
+            stage[:len(head)] = head
+            np.frombuffer(stage, np.uint8, pixels.nbytes, len(head))[:] = pixels.reshape(-1)
+            buf[0:n] = stage
+        return zenoh.ZBytes(buf)
 
 
 @dataclass
@@ -165,6 +218,7 @@ class SimNode:
         ]
         # The camera renders (and its frames encode) on one worker thread beside physics, the
         # LiDAR and the wait for the drive; the frames' order and random draws do not change.
+        self._frames = FrameWriter()
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-camera")
         sim.render_on(self._worker)
         self._last_cmd: tuple[float, float, float] = (-1e9, 0.0, 0.0)  # (sim time, speed, steer)
@@ -376,6 +430,10 @@ class SimNode:
         value = smp.value
         if d is not None and d.transform is not None:
             value = d.transform(value)
+        if smp.channel == "image" and (d is None or d.mangle is None) and self._codecs["image"] is IMAGE:
+            shared = self._frames.payload(value)
+            if shared is not None:
+                return shared
         payload = self._codecs[smp.channel].encode(value)
         if d is not None and d.mangle is not None:
             payload = d.mangle(payload)

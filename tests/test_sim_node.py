@@ -6,11 +6,13 @@ import math
 import threading
 import time
 
+import numpy as np
 import pytest
 import zenoh
 
+from bridges import cdr
 from bridges.cdr import CLOCK, DRIVE, IMAGE, ODOMETRY, SCAN
-from bridges.types import Drive
+from bridges.types import Drive, Image
 from sim.camera import CameraParams
 from sim.engine import SimConfig, Simulation
 from sim.node import SimNode, client_config, free_port, router_config
@@ -206,3 +208,42 @@ def test_overlapped_stepping_is_the_strictly_ordered_run(setup):
         finals.append((s.x, s.y, s.yaw, s.speed, s.steer, list(sim.scorer.path), upto))
     assert finals[0] == finals[1]
     assert finals[0][4] != 0.0  # the pose-dependent steering did act
+
+
+def test_frames_from_shared_memory_are_the_encoded_bytes():
+    """A frame the node writes into its shared-memory pool is byte for byte IMAGE's CDR, over a
+    real link to another session too; a full pool hands the frame back to the usual route."""
+    from sim.node import FrameWriter
+
+    rng = np.random.default_rng(3)
+    frames = [Image(t, rng.integers(0, 256, shape, dtype=np.uint8), "zed_left_camera_optical_frame")
+              for t, shape in ((0.0, (376, 672, 3)), (1.033333, (376, 672, 3)), (2.5, (5, 7, 3)))]
+    port = free_port()
+    router = zenoh.open(router_config(port))
+    client = zenoh.open(client_config(port))
+    got: list[bytes] = []
+    client.declare_subscriber("frame", zenoh.handlers.Callback(lambda s: got.append(s.payload.to_bytes()),
+                                                               indirect=False))
+    pub = router.declare_publisher("frame", congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        writer = FrameWriter()
+        deadline = time.monotonic() + 3
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for f in frames:
+            payload = writer.payload(f)
+            assert payload is not None and payload.as_shm() is not None
+            assert payload.to_bytes() == cdr.encode_image(f)
+            pub.put(payload)
+        deadline = time.monotonic() + 3
+        while len(got) < len(frames) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert got == [cdr.encode_image(f) for f in frames]
+        small = FrameWriter(pool_bytes=1 << 20)  # one 760 kB frame at a time
+        held = small.payload(frames[0])
+        assert held is not None and small.payload(frames[1]) is None
+        del held
+        assert small.payload(frames[1]).to_bytes() == cdr.encode_image(frames[1])
+    finally:
+        client.close()
+        router.close()
