@@ -109,4 +109,6 @@ def test_wall_inbox_passes_samples_straight_through():
     before = clock.now()
     inbox.put("scan", "scan")
     (value, received), = inbox.take().values()
-    assert value == "scan" and before <= received <= clock.now()
+    # ``received`` is the wall clock at the take less the monotonic time since the put: two clocks,
+    # and a float at 1.8e9 s resolves 0.24 us, so it may land that much past a later now()
+    assert value == "scan" and before - 1e-6 <= received <= clock.now() + 1e-6

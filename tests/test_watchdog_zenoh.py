@@ -83,11 +83,12 @@ def test_stale_scan_stop_a_reset_and_a_silent_clock(sim_service):
         t = round(t + 0.02, 4)
         speeds[round(t - last_scan, 4)] = sim.step(t, scan=False)
     assert speeds[0.14] == 1.0 and speeds[0.16] == 0.0, speeds
-    stale = next(e for e in sim.events if e["type"] == "input_stale")
+    stale = wait_for(lambda: next((e for e in sim.events if e["type"] == "input_stale"), None), timeout=2.0)
     assert stale["channel"] == "scan" and stale["reason"] == "stale scan: 0.16 s old (max 0.15 s)"
     t = round(t + 0.02, 4)
     assert sim.step(t) == 1.0  # the scan is back: driving at the same tick
-    assert any(e["type"] == "input_fresh" and e["channel"] == "scan" for e in sim.events)
+    # the event goes out after the tick's drive: it may land a moment after the drive did
+    wait_for(lambda: any(e["type"] == "input_fresh" and e["channel"] == "scan" for e in sim.events), timeout=2.0)
 
     # the simulation restarts at 0: the next tick is there at once, and the scan received 0.02 s
     # before the restart is 0.02 s old after it (not stamped 100 s in the future: a stop); the
@@ -96,7 +97,7 @@ def test_stale_scan_stop_a_reset_and_a_silent_clock(sim_service):
     leaf = next(n for n in service.tree.root.iterate() if n.name == "Drive")
     leaf.clock_jumped = told.append
     assert sim.step(0.0, scan=False) == 1.0
-    jump = next(e for e in sim.events if e["type"] == "clock_jump")
+    jump = wait_for(lambda: next((e for e in sim.events if e["type"] == "clock_jump"), None), timeout=2.0)
     assert jump["step_s"] == pytest.approx(-t) and jump["clock"] == "sim"
     assert told == [pytest.approx(-t)]
     assert sim.step(0.02) == 1.0
