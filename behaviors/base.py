@@ -233,6 +233,12 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         yield); an exception becomes FAILURE through :meth:`fault` instead of leaving the tree's
         tick half done. Without this one leaf's bug aborted the whole tick and the car stopped
         for every branch at once, with nothing in the tree saying which node it was."""
+        self.tick_now()
+        yield self
+
+    def tick_now(self) -> None:
+        """:meth:`tick`'s work without the generator: racetree.ticking's tick of a whole tree calls
+        this (and a generator per leaf per tick is what it saves)."""
         if self._ticked is not None:
             self._ticked.append(self)
         t0 = time.perf_counter()
@@ -254,7 +260,6 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         if new_status != py_trees.common.Status.RUNNING:
             self.stop(new_status)
         self.status = new_status
-        yield self
 
     def stop(self, new_status: py_trees.common.Status) -> None:
         """py_trees' ``Behaviour.stop`` (terminate, set the status, reset the iterator) without

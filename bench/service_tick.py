@@ -16,11 +16,12 @@ of the simulator's real-time factor. This measures that tick without Zenoh:
    behaviors.recovery where the revision has them, as of git revision ``--baseline-rev``, loaded
    from git into modules of their own, their sources written under /tmp/racetree-frozen/<commit>
    so numba can compile and cache their kernels) and ``current`` (the working tree). Each tick, both are fed, ticked
-   and decided, interleaved, each on a blackboard of its own. A tick's time is what the service's
+   and decided, interleaved, each on a blackboard of its own; ``baseline`` ticks through py_trees' own
+   BehaviourTree, ``current`` through racetree.service.Tree (its generator-free tick, racetree.ticking). A tick's time is what the service's
    ``_tick`` spends on it: the blackboard writes of the inputs, ``tree.tick()`` and
    ``arbiter.decide()``.
 3. Proof: every tick, both trees' drive decisions (float bits via ``float.hex``), the arbiter's live
-   proposals, every node's status and feedback message and the whole blackboard must be identical;
+   proposals, every node's status, feedback message and current child and the whole blackboard must be identical;
    the baseline must also reproduce the recording's decisions. Any difference stops the bench.
 
 Prints the median tick (over all ticks, and over the ticks each leaf's proposal won), per variant,
@@ -50,7 +51,7 @@ from bridges.cdr import ODOMETRY, SCAN  # noqa: E402
 from racetree.arbiter import Arbiter, Decision  # noqa: E402
 from racetree.clock import SimClock  # noqa: E402
 from racetree.loader import load  # noqa: E402
-from racetree.service import input_writer  # noqa: E402
+from racetree.service import Tree, input_writer  # noqa: E402
 from sim.cli import mission_goals  # noqa: E402
 from sim.engine import SimConfig, Simulation  # noqa: E402
 from sim.world import load_world, resolve_world  # noqa: E402
@@ -120,13 +121,14 @@ class Rig:
     py_trees' blackboard is one class-level dict; each rig keeps its own and puts it in place while
     it ticks, so two trees can run side by side in one process."""
 
-    def __init__(self, registry: dict[str, type] | None, leaves: bool = False):
+    def __init__(self, registry: dict[str, type] | None, leaves: bool = False,
+                 tree_class: type = py_trees.trees.BehaviourTree):
         self.storage: dict = {}
         py_trees.blackboard.Blackboard.storage = self.storage
         self.clock = SimClock()
         self.clock.set(0.0)
         self.arbiter = Arbiter(self.clock)  # the sim profile's limits are the defaults
-        self.tree = py_trees.trees.BehaviourTree(load(TREE, registry).build())
+        self.tree = tree_class(load(TREE, registry).build())
         self.writer = input_writer()
         self.tree.setup(timeout=300.0, clock=self.clock, arbiter=self.arbiter, events=None, profile=None)
         self.goals_version = 0
@@ -164,7 +166,8 @@ class Rig:
     def fingerprint(self) -> tuple:
         """Everything a tick leaves behind that the next tick or the service reads."""
         board = tuple((k, _value_key(v)) for k, v in sorted(self.storage.items()))
-        nodes = tuple((n.name, n.status.value, n.feedback_message) for n in self.tree.root.iterate())
+        nodes = tuple((n.name, n.status.value, n.feedback_message, getattr(getattr(n, "current_child", None), "name", None))
+                      for n in self.tree.root.iterate())
         props = tuple(sorted((p.source, p.speed.hex(), p.steering_angle.hex(), p.priority, p.reason, p.stamp.hex())
                              for p in self.arbiter._latest.values()))
         return board, nodes, props
@@ -219,7 +222,7 @@ def record(registry: dict[str, type], seconds: float, seed: int) -> list[Tick]:
 # --- replay ---------------------------------------------------------------------------------------
 def replay(recording: list[Tick], baseline: dict[str, type], current: dict[str, type] | None,
            leaves: bool = False) -> dict:
-    rigs = {"baseline": Rig(baseline, leaves), "current": Rig(current, leaves)}
+    rigs = {"baseline": Rig(baseline, leaves), "current": Rig(current, leaves, Tree)}
     times: dict[str, list[float]] = {name: [] for name in rigs}
     winners: list[str] = []
     gc.collect()

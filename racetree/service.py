@@ -27,6 +27,7 @@ from py_trees.common import Access, Status
 from behaviors.proposals import Priority, Proposal
 from bridges.types import Drive
 from racetree import goals as goal_msgs
+from racetree import ticking
 from racetree import watchdog as wd
 from racetree.arbiter import Arbiter, Decision
 from racetree.bus import Bus, Events, SensorInbox
@@ -77,10 +78,46 @@ INPUT_KEYS = {ch: (f"/sensors/{ch}", f"/sensors/{ch}_received") for ch in SENSOR
 
 
 class Tree(py_trees.trees.BehaviourTree):
-    """py_trees' BehaviourTree, ticked the same way, without walking every node of the tree after
-    the tick when no visitor asks for it (a "full" visitor): the service's snapshot visitor sees
-    only the ticked nodes, and the walk (a generator through all ~45 nodes and a list built per
-    node) cost more than the visitor itself. With a full visitor the tick is py_trees' own."""
+    """py_trees' BehaviourTree, ticked the same way, with two cuts that change no state:
+
+    * no walk of every node after the tick when no visitor asks for it (a "full" visitor): the
+      service's snapshot visitor sees only the ticked nodes, and the walk (a generator through
+      all ~45 nodes and a list built per node) cost more than the visitor itself;
+    * the tick itself without a generator per node (:mod:`racetree.ticking`: the same calls in
+      the same order, ~11 ms of CPU per simulated second in the city tree was py_trees' generator
+      machinery), when every node is of a class it re-states and every visitor only records which
+      nodes were ticked (:class:`~racetree.snapshot.TreeSnapshots`), which it is then given after
+      the tick in the order py_trees would have yielded them.
+
+    Otherwise (a full visitor, another visitor, py_trees logging at debug level, a node class
+    racetree.ticking does not know) the tick is py_trees' own. A tree whose structure is changed
+    through :meth:`insert_subtree`, :meth:`replace_subtree` or :meth:`prune_subtree` is checked
+    again; a change made to a composite directly needs :meth:`structure_changed`."""
+
+    def __init__(self, root: py_trees.behaviour.Behaviour) -> None:
+        super().__init__(root)
+        self._known: bool | None = None  # every node's tick re-stated in racetree.ticking (asked once)
+
+    def structure_changed(self) -> None:
+        self._known = None
+
+    def insert_subtree(self, *args, **kwargs) -> bool:
+        self._known = None
+        return super().insert_subtree(*args, **kwargs)
+
+    def replace_subtree(self, *args, **kwargs) -> bool:
+        self._known = None
+        return super().replace_subtree(*args, **kwargs)
+
+    def prune_subtree(self, *args, **kwargs) -> bool:
+        self._known = None
+        return super().prune_subtree(*args, **kwargs)
+
+    def _fast(self) -> bool:
+        if self._known is None:
+            self._known = ticking.known(self.root)
+        return self._known and all(type(v) is TreeSnapshots for v in self.visitors) \
+            and not ticking.debug_logging()
 
     def tick(self, pre_tick_handler=None, post_tick_handler=None) -> None:
         visitors = self.visitors
@@ -93,9 +130,16 @@ class Tree(py_trees.trees.BehaviourTree):
             handler(self)
         for visitor in visitors:
             visitor.initialise()
-        for node in self.root.tick():
-            for visitor in visitors:
-                node.visit(visitor)
+        if self._fast():
+            ticked: list[py_trees.behaviour.Behaviour] = []
+            ticking.tick(self.root, ticked)
+            for node in ticked:
+                for visitor in visitors:
+                    node.visit(visitor)
+        else:
+            for node in self.root.tick():
+                for visitor in visitors:
+                    node.visit(visitor)
         for visitor in visitors:
             visitor.finalise()
         for handler in self.post_tick_handlers:
