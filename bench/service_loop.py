@@ -121,14 +121,19 @@ def _timer(acc: dict, label: str, fn):
     return timed
 
 
-def replay(tree: Path, ticks: list[dict], parts: bool, leaves: bool) -> tuple[float, dict, dict]:
-    """(thread CPU s of the ticks, the parts' CPU s, the leaves' CPU s)."""
+def replay(tree: Path, ticks: list[dict], parts: bool, leaves: bool,
+           snapshots: list | None = None) -> tuple[float, dict, dict]:
+    """(thread CPU s of the ticks, the parts' CPU s, the leaves' CPU s); each snapshot the service
+    publishes on racetree/tree appended to ``snapshots`` (with its tick) if given."""
     from racetree.loader import load
     from racetree.profile import load_profile
     from racetree.service import Service
 
     svc = Service(load(tree), load_profile("sim"), connect=[], listen=[], mode="peer")
     svc.state = "running"
+    if snapshots is not None:
+        publish = svc._publish_tree
+        svc._publish_tree = lambda text: (snapshots.append((svc.runner.stats.count, text)), publish(text))
     part_cpu: dict[str, float] = {}
     leaf_cpu: dict[str, float] = {}
     if parts:
@@ -169,6 +174,8 @@ def main() -> None:
     ap.add_argument("--recording", type=Path, help="load this recording, or save the new one there")
     ap.add_argument("--parts", action="store_true", help="the service's parts around the tree")
     ap.add_argument("--leaves", action="store_true", help="each leaf's update")
+    ap.add_argument("--snapshots", type=Path, help="write the tree snapshots the service published (racetree/tree), "
+                    "one a line with its tick, to compare two trees' streams")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(dir=ROOT, prefix=".service-loop-") as tmp:  # the tree's ../maps resolve
         tree = every_frame_tree(Path(tmp))
@@ -179,7 +186,11 @@ def main() -> None:
             if args.recording is not None:
                 args.recording.write_bytes(pickle.dumps(ticks))
         load0 = os.getloadavg()[0]
-        cpu, part_cpu, leaf_cpu = replay(tree, ticks, args.parts, args.leaves)
+        snaps: list | None = [] if args.snapshots is not None else None
+        cpu, part_cpu, leaf_cpu = replay(tree, ticks, args.parts, args.leaves, snaps)
+    if snaps is not None:
+        args.snapshots.write_text("".join(f"{k} {text}\n" for k, text in snaps))
+        print(f"{len(snaps)} snapshots written to {args.snapshots}")
     sim_s = len(ticks) * TICK_S
     print(f"{len(ticks)} ticks, every decision the recording's; load {load0:.1f}-{os.getloadavg()[0]:.1f}, "
           f"{time.strftime('%H:%M', time.gmtime())} UTC")
