@@ -14,7 +14,10 @@ racetree's ``RaceBehaviour`` leaf (its :meth:`~behaviors.base.RaceBehaviour.tick
 what py_trees' generator does, in the same order: ``initialise`` when not RUNNING, the children
 ticked, ``update``, ``stop()`` of the node and of its preempted children (which calls their
 ``terminate``), ``current_child``, ``status``, ``feedback_message`` (a decorator's ``update`` sets it),
-``iterator`` (reset by ``stop`` as in py_trees). Instead of yielding, each appends the node
+``iterator`` (reset by ``stop`` as in py_trees). The stops these make (of the node, of the
+children it preempts, and the stops those cascade into) are py_trees' ``stop`` of these classes
+re-stated too, without the debug line each formats (two enums) before it looks at the log level.
+Instead of yielding, each appends the node
 to ``visited`` where py_trees' root generator would yield it (post-order: a node after its ticked
 children), so visitors can be run over that list after the tick.
 
@@ -25,8 +28,8 @@ no visitor or such visitors, and only when every node of the tree is of a class 
 (:func:`known`); otherwise it ticks py_trees' way. With py_trees logging at debug level it ticks
 py_trees' way too (its debug lines are then wanted).
 
-On a py_trees upgrade: compare ``Behaviour.tick``, ``Decorator.tick``, ``Selector.tick``,
-``Sequence.tick`` and ``Composite.stop`` with the functions below (they follow 2.6.0 line by
+On a py_trees upgrade: compare ``Behaviour.tick``/``stop``, ``Decorator.tick``/``stop``,
+``Selector.tick``/``stop``, ``Sequence.tick``/``stop`` and ``Composite.stop`` with the functions below (they follow 2.6.0 line by
 line) and update both; :data:`PY_TREES_TICKS` pins the functions this was written against, and
 tests/test_ticking.py fails if they change, and ticks trees both ways over scripted leaf
 statuses comparing every node's state each tick.
@@ -52,6 +55,46 @@ _STATUSES = tuple(Status)  # py_trees checks ``new_status not in list(common.Sta
 Visited = list  # the ticked nodes, in the order py_trees' root generator yields them
 
 
+# --- stops: py_trees' ``stop`` of these classes without their debug lines ----------------------
+# (Selector.stop, Sequence.stop, Decorator.stop and Behaviour.stop each format a debug line with
+# two enums before anything else, whether py_trees logs it or not: in the city tree most of a
+# stop's cost. The state they leave is the same; the fast tick only runs when debug is off.)
+def _leaf_stop(node: Behaviour, new_status: Status) -> None:
+    """``Behaviour.stop``."""
+    node.terminate(new_status)
+    node.status = new_status
+    node.iterator = node.tick()
+
+
+def _composite_stop(node: Selector | Sequence, new_status: Status) -> None:
+    """``Selector.stop`` / ``Sequence.stop``, i.e. ``Composite.stop``: on INVALID forget the
+    current child and stop every child not INVALID, then terminate."""
+    if new_status == INVALID:
+        node.current_child = None
+        stops = _STOPS
+        for child in node.children:
+            if child.status != INVALID:
+                stops.get(type(child), _method_stop)(child, new_status)
+    node.terminate(new_status)
+    node.status = new_status
+    node.iterator = node.tick()
+
+
+def _decorator_stop(node: Decorator, new_status: Status) -> None:
+    """``Decorator.stop`` (which, unlike the others, does not reset ``iterator``)."""
+    node.terminate(new_status)
+    child = node.decorated
+    if new_status == INVALID:
+        _STOPS.get(type(child), _method_stop)(child, new_status)
+    if child.status == RUNNING:
+        _STOPS.get(type(child), _method_stop)(child, INVALID)
+    node.status = new_status
+
+
+def _method_stop(node: Behaviour, new_status: Status) -> None:
+    node.stop(new_status)
+
+
 def _leaf(node: Behaviour, visited: Visited) -> None:
     """``Behaviour.tick``."""
     if node.status != RUNNING:
@@ -61,7 +104,7 @@ def _leaf(node: Behaviour, visited: Visited) -> None:
         node.logger.error(f"A behaviour returned an invalid status, setting to INVALID [{new_status}][{node.name}]")
         new_status = INVALID
     if new_status != RUNNING:
-        node.stop(new_status)
+        _STOPS[type(node)](node, new_status)
     node.status = new_status
     visited.append(node)
 
@@ -83,7 +126,7 @@ def _decorator(node: Decorator, visited: Visited) -> None:
         node.logger.error(f"A behaviour returned an invalid status, setting to INVALID [{new_status}][{node.name}]")
         new_status = INVALID
     if new_status != RUNNING:
-        node.stop(new_status)
+        _STOPS[type(node)](node, new_status)
     node.status = new_status
     visited.append(node)
 
@@ -97,14 +140,14 @@ def _selector(node: Selector, visited: Visited) -> None:
         node.initialise()
     if not children:
         node.current_child = None
-        node.stop(FAILURE)
+        _STOPS[type(node)](node, FAILURE)
         visited.append(node)
         return
     if node.memory:
         index = children.index(node.current_child)
         for child in children[:index]:  # clear out preceding statuses
             if child.status != INVALID:
-                child.stop(INVALID)
+                _STOPS.get(type(child), _method_stop)(child, INVALID)
     else:
         index = 0
     previous = node.current_child
@@ -119,16 +162,16 @@ def _selector(node: Selector, visited: Visited) -> None:
                 passed = False
                 for other in children:
                     if passed and other.status != INVALID:
-                        other.stop(INVALID)
+                        _STOPS.get(type(other), _method_stop)(other, INVALID)
                     passed = True if other == child else passed
             if status == SUCCESS:
-                node.stop(status)
+                _STOPS[type(node)](node, status)
             else:
                 node.status = status
             visited.append(node)
             return
     # all children failed: FAILURE, the current child the last one
-    node.stop(FAILURE)
+    _STOPS[type(node)](node, FAILURE)
     node.current_child = children[-1]
     visited.append(node)
 
@@ -142,7 +185,7 @@ def _sequence(node: Sequence, visited: Visited) -> None:
         node.current_child = children[0] if children else None
         for child in children:
             if child.status != INVALID:
-                child.stop(INVALID)
+                _STOPS.get(type(child), _method_stop)(child, INVALID)
         node.initialise()
     elif node.memory and node.current_child is not None:
         index = children.index(node.current_child)
@@ -150,7 +193,7 @@ def _sequence(node: Sequence, visited: Visited) -> None:
         node.current_child = children[0] if children else None
     if not children:
         node.current_child = None
-        node.stop(SUCCESS)
+        _STOPS[type(node)](node, SUCCESS)
         visited.append(node)
         return
     ticks = _TICKS
@@ -162,9 +205,9 @@ def _sequence(node: Sequence, visited: Visited) -> None:
             if not node.memory:  # kill dangling runners after it
                 for other in children[index + 1:]:
                     if other.status != INVALID:
-                        other.stop(INVALID)
+                        _STOPS.get(type(other), _method_stop)(other, INVALID)
             if status != RUNNING:
-                node.stop(status)
+                _STOPS[type(node)](node, status)
             else:
                 node.status = status
             visited.append(node)
@@ -172,7 +215,7 @@ def _sequence(node: Sequence, visited: Visited) -> None:
         if index < last:  # advance to the next sibling
             node.current_child = children[index + 1]
             index += 1
-    node.stop(SUCCESS)
+    _STOPS[type(node)](node, SUCCESS)
     visited.append(node)
 
 
@@ -182,8 +225,21 @@ def _generic(node: Behaviour, visited: Visited) -> None:
     visited.extend(node.tick())
 
 
-#: the tick of each class re-stated here, by exact class (filled by :func:`known`)
+#: the tick and the stop of each class re-stated here, by exact class (filled by :func:`known`)
 _TICKS: dict[type, Callable[[Behaviour, Visited], None]] = {}
+_STOPS: dict[type, Callable[[Behaviour, Status], None]] = {}
+
+
+def _stop_of(cls: type) -> Callable[[Behaviour, Status], None]:
+    """The function re-stating ``cls``'s stop, or its own ``stop`` (called as py_trees calls it)."""
+    stop = cls.stop
+    if stop is Behaviour.stop:
+        return _leaf_stop
+    if stop is Decorator.stop:
+        return _decorator_stop
+    if stop is Selector.stop or stop is Sequence.stop:
+        return _composite_stop
+    return stop
 
 
 def _fast_tick_of(cls: type) -> Callable[[Behaviour, Visited], None] | None:
@@ -208,13 +264,14 @@ def known(root: Behaviour) -> bool:
     ``tick`` of its own set on the instance)."""
     for node in root.iterate():
         cls = type(node)
-        if "tick" in vars(node):
+        if "tick" in vars(node) or "stop" in vars(node):
             return False
         if cls not in _TICKS:
             fast = _fast_tick_of(cls)
             if fast is None:
                 return False
             _TICKS[cls] = fast
+            _STOPS[cls] = _stop_of(cls)
     return True
 
 
