@@ -9,7 +9,8 @@ queued and actually put, each drive's arrival, each tick, each frame's render an
 put; in the service: each clock received, each tick's start and end, its drive put. The stamps go
 to DIR/node.txt and DIR/svc.txt (``event arg time`` lines). Then every interval the service sat
 idle between two ticks is laid over the path of the clock it waited for, segment by segment: what
-kept the service waiting, in ms per tick. Instrumented from outside (wrappers), so the code
+kept the service waiting, in ms per tick; and the service's receive callbacks, timed by kind
+(DIR/svc.txt.rx). Instrumented from outside (wrappers), so the code
 measured is the tree's own.
 """
 
@@ -51,11 +52,23 @@ def service_main(argv: list[str]) -> int:
     clock.SimClock.receive = stamp("recv", clock.SimClock.receive, lambda self, t: round(t * 50))
     runner.Runner._timed_tick = stamp("tick", runner.Runner._timed_tick, tick_of)
     service.Service._send = stamp("send", service.Service._send, tick_of)
+    import bridges.keystyle as keystyle
+    in_order = keystyle.in_order
+    rx: list[str] = []
+
+    def stamped_in_order(on_payload):
+        def timed(payload):
+            t0 = pc()
+            on_payload(payload)
+            rx.append(f"{len(payload)} {t0} {pc()}")
+        return in_order(timed)
+    keystyle.in_order = stamped_in_order
     sys.argv = ["racetree", *argv]
     try:
         return main()
     finally:
         Path(os.environ["RT_TRACE_SVC"]).write_text("\n".join(lines[:]) + "\n")
+        Path(os.environ["RT_TRACE_SVC"] + ".rx").write_text("\n".join(rx[:]) + "\n")
 
 
 def traced_run(seconds: float, out: Path) -> dict:
@@ -170,6 +183,23 @@ def analyse(out: Path) -> dict[str, float]:
     return {k: round(1000 * v / len(ticks), 3) for k, v in share.items()}
 
 
+def rx_callbacks(out: Path) -> dict[str, list[float]]:
+    """The service's receive callbacks (decode and store, after ``to_bytes``), by kind: count and
+    the median and 90th percentile in ms. They run one after another on the thread that then
+    hands the service its clock, so a tick's samples delay its clock."""
+    by: dict[str, list[float]] = defaultdict(list)
+    path = out / "svc.txt.rx"
+    if not path.exists():
+        return {}
+    for line in path.read_text().split("\n"):
+        if line:
+            n, t0, t1 = line.split()
+            kind = "frame" if int(n) > 100_000 else "scan" if int(n) > 2000 else f"{n} B"
+            by[kind].append(float(t1) - float(t0))
+    return {k: [len(v), round(1000 * sorted(v)[len(v) // 2], 3), round(1000 * sorted(v)[len(v) * 9 // 10], 3)]
+            for k, v in sorted(by.items())}
+
+
 def main() -> int:
     if sys.argv[1:2] == ["--service"]:
         return service_main(sys.argv[2:])
@@ -190,6 +220,7 @@ def main() -> int:
                           **{k: round(v, 3) if isinstance(v, float) else v for k, v in r.items()}}))
     print("service idle per tick, ms, by what its clock was doing:",
           json.dumps(analyse(args.analyse or args.out)))
+    print("service receive callbacks [count, median ms, p90 ms]:", json.dumps(rx_callbacks(args.analyse or args.out)))
     return 0
 
 
