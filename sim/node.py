@@ -434,7 +434,11 @@ class SimNode:
             entries.pop(0)
             if not entries:
                 del self._due[k]
-            self._put("image", encoded)  # behind clock k - 1 in the backlog, before all of tick k
+            with self._flushing:  # behind clock k - 1 in the backlog, before all of tick k
+                published = self.stats.published
+                published["image"] = published.get("image", 0) + 1
+                self._backlog.append(("image", encoded))
+        self.flush()  # the put itself outside the lock the main thread's fill takes
 
     def _publish(self, d: Delivery, encoded: Future | None, t_k: float) -> None:
         channel = d.sample.channel
