@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import bisect
 import contextlib
-import functools
 import json
 import math
 import socket
@@ -190,14 +189,6 @@ class SimNode:
         self._flushing = threading.Lock()  # the main thread and the camera worker both put out the backlog
         # Samples waiting for their delivery tick (camera frames: capture + latency), by tick.
         self._due: dict[int, list[tuple[Delivery, Future | None]]] = {}
-        # A frame due at tick k goes out as soon as it is encoded once clock k - 1 is out (it is
-        # the first of tick k's puts either way), not at tick k's fill: the same stream, sooner.
-        # Not with faults (they route and reorder samples) nor paced to the wall.
-        self._early = threading.Lock()  # _due's lists and _clocks, between the main thread and the worker
-        self._send_early = faults is None and not realtime
-        # The last tick whose fill is sure to come: tick n, once begun, fills to n + 1 + lookahead.
-        # A frame is put early only up to it, so a run that stops puts no frame more than before.
-        self._committed = -1
         # Ticks whose drive is not waited for: their clock was withheld or spoiled by a fault
         # (False), or put while the service was away (True: a missed tick).
         self._no_clock: dict[int, bool] = {}
@@ -285,10 +276,6 @@ class SimNode:
             self._fill(self.lookahead)
         n = self.stats.ticks
         t = self._t
-        if self._send_early:
-            with self._early:
-                self._committed = n + 1 + self.lookahead
-            self._put_early(self._committed)
         with self._cond:
             odd = self._odd_stamps.get(n)  # kept until its drive is taken: the callback looks for it
         want = round(t * 1e9) if odd is None else odd
@@ -358,15 +345,10 @@ class SimNode:
                 delay = self._wall0 + t_k - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
-            with self._early:
-                due = self._due.pop(k, ())
-            for delivery, encoded in due:
+            for delivery, encoded in self._due.pop(k, ()):
                 self._publish(delivery, encoded, t_k)
             self._put_clock(k, t_k)
-            with self._early:
-                self._clocks += 1
-            if self._send_early:
-                self._put_early(k + 1)
+            self._clocks += 1
 
     def _put_clock(self, k: int, t_k: float) -> None:
         payload = CLOCK.encode(t_k)
@@ -401,44 +383,15 @@ class SimNode:
             encoded = None
             if smp.pending:
                 encoded = self._worker.submit(self._encode, smp, d)
-                encoded.add_done_callback(functools.partial(self._encoded, max(d.tick, k)))
-            with self._early:
-                self._due.setdefault(max(d.tick, k), []).append((d, encoded))
+                encoded.add_done_callback(self._encoded)
+            self._due.setdefault(max(d.tick, k), []).append((d, encoded))
 
-    def _encoded(self, due: int, _: Future) -> None:
+    def _encoded(self, _: Future) -> None:
         """On the worker, as a frame is encoded: put it out with what waits behind it (its clock)
         from here, not from the main thread. The frame is what the service's next clock waits for,
         and a wake-up of the main thread (scheduled, then the GIL) cost 1-2 ms of the service's
-        time per tick on a loaded host. A frame whose tick's fill has not begun goes out now if
-        every clock before its tick is out (:meth:`_put_early`)."""
-        if self._send_early:
-            self._put_early(due)
+        time per tick on a loaded host."""
         self.flush()
-
-    def _put_early(self, k: int) -> None:
-        """Put the first of tick k's samples now if it is an encoded frame, clock k - 1 is out and
-        tick k's fill is sure to come (:attr:`_committed`):
-        it goes right behind that clock either way (tick k's fill puts its due samples first, and
-        the frame, scheduled a fill earlier, heads them), so the stream is the same, but the
-        frame's transport and the service's decode of it (~0.3 ms: the copy out of shared memory,
-        on the receive thread that then hands the service clock k) happen while the service
-        still ticks k - 1, not between clock k and its tick (the service's inbox shows a tick only
-        what came before its own clock, so tick k - 1 does not see it)."""
-        with self._early:
-            entries = self._due.get(k)
-            if self._clocks != k or k > self._committed or not entries:
-                return
-            d, encoded = entries[0]
-            if encoded is None or not encoded.done() or d.sample.channel != "image":
-                return
-            entries.pop(0)
-            if not entries:
-                del self._due[k]
-            with self._flushing:  # behind clock k - 1 in the backlog, before all of tick k
-                published = self.stats.published
-                published["image"] = published.get("image", 0) + 1
-                self._backlog.append(("image", encoded))
-        self.flush()  # the put itself outside the lock the main thread's fill takes
 
     def _publish(self, d: Delivery, encoded: Future | None, t_k: float) -> None:
         channel = d.sample.channel
@@ -449,10 +402,9 @@ class SimNode:
     def _put(self, channel: str, payload: zenoh.ZBytes | Future) -> None:
         """Put now, or, behind a frame still encoding, as soon as it is: every put keeps its
         place in the stream."""
-        with self._flushing:  # the main thread and the worker (an early frame) both put
-            published = self.stats.published
-            published[channel] = published.get(channel, 0) + 1
-            self._backlog.append((channel, payload))
+        published = self.stats.published
+        published[channel] = published.get(channel, 0) + 1
+        self._backlog.append((channel, payload))
         self.flush()
 
     def flush(self, wait: bool = False) -> None:
