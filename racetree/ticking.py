@@ -95,11 +95,9 @@ def _method_stop(node: Behaviour, new_status: Status) -> None:
     node.stop(new_status)
 
 
-def _leaf(node: Behaviour, visited: Visited) -> None:
-    """``Behaviour.tick``."""
-    if node.status != RUNNING:
-        node.initialise()
-    new_status = node.update()
+def _settle(node: Behaviour, new_status: Status, visited: Visited) -> None:
+    """The end of ``Behaviour.tick`` and ``Decorator.tick`` once ``update`` has answered: an
+    invalid answer logged and made INVALID, the node stopped unless RUNNING, then listed."""
     if new_status not in _STATUSES:
         node.logger.error(f"A behaviour returned an invalid status, setting to INVALID [{new_status}][{node.name}]")
         new_status = INVALID
@@ -107,6 +105,13 @@ def _leaf(node: Behaviour, visited: Visited) -> None:
         _STOPS[type(node)](node, new_status)
     node.status = new_status
     visited.append(node)
+
+
+def _leaf(node: Behaviour, visited: Visited) -> None:
+    """``Behaviour.tick``."""
+    if node.status != RUNNING:
+        node.initialise()
+    _settle(node, node.update(), visited)
 
 
 def _race_leaf(node: Behaviour, visited: Visited) -> None:
@@ -121,14 +126,7 @@ def _decorator(node: Decorator, visited: Visited) -> None:
         node.initialise()
     child = node.decorated
     _TICKS.get(type(child), _generic)(child, visited)
-    new_status = node.update()
-    if new_status not in _STATUSES:
-        node.logger.error(f"A behaviour returned an invalid status, setting to INVALID [{new_status}][{node.name}]")
-        new_status = INVALID
-    if new_status != RUNNING:
-        _STOPS[type(node)](node, new_status)
-    node.status = new_status
-    visited.append(node)
+    _settle(node, node.update(), visited)
 
 
 def _selector(node: Selector, visited: Visited) -> None:
