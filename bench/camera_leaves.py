@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 def record(seconds: float, out: Path, seed: int) -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from service_tick import CODECS, TICK_S, Rig, _decision_key  # noqa: F401
+    from service_tick import Rig, lockstep_inputs
 
     from sim.cli import mission_goals
     from sim.engine import SimConfig, Simulation
@@ -43,17 +43,9 @@ def record(seconds: float, out: Path, seed: int) -> None:
     sim = Simulation(world, SimConfig(seed=seed, goals=tuple(goals)))
     rig = Rig(None)
     frames = []
-    samples = sim.start()
-    for k in range(int(round(seconds / TICK_S))):
-        t = round(k * TICK_S, 9)
-        if k:
-            samples = sim.advance(t)
-        inputs = {}
-        for smp in samples:
-            codec = CODECS.get(smp.channel)
-            inputs[smp.channel] = codec.decode(codec.encode(smp.value)) if codec else smp.value
-            if smp.channel == "image":
-                frames.append(np.array(smp.value.pixels))
+    for k, t, inputs in lockstep_inputs(sim, seconds):
+        if "image" in inputs:  # at most one a tick (30 Hz frames, 50 Hz ticks)
+            frames.append(np.array(inputs["image"].pixels))
         decision, _ = rig.tick(t, inputs, goals if k == 0 else None)
         sim.command(decision.speed, decision.steering_angle, at=t)
     np.save(out, np.stack(frames))

@@ -64,6 +64,7 @@ def record(tree: Path, seconds: float) -> list[dict]:
     """Each tick: its time, the decoded samples the service's inbox hands it, the goals, the decision."""
     import py_trees
 
+    from bench.service_tick import lockstep_inputs
     from racetree.arbiter import Arbiter
     from racetree.clock import SimClock
     from racetree.loader import load
@@ -83,15 +84,7 @@ def record(tree: Path, seconds: float) -> list[dict]:
     writer = input_writer()
     bt.setup(timeout=300.0, clock=clock, arbiter=arbiter, events=None, profile=None)
     ticks = []
-    samples = sim.start()
-    for k in range(int(round(seconds / TICK_S))):
-        t = round(k * TICK_S, 9)
-        if k:
-            samples = sim.advance(t)
-        inputs = {}
-        for smp in samples:  # the newest of each channel wins, as in the inbox
-            codec = CODECS.get(smp.channel)
-            inputs[smp.channel] = codec.decode(codec.encode(smp.value)) if codec else smp.value
+    for k, t, inputs in lockstep_inputs(sim, seconds, CODECS):
         clock.set(t)
         for channel, value in inputs.items():
             writer.set(f"/sensors/{channel}", value)

@@ -186,6 +186,22 @@ def _decision_key(d: Decision) -> tuple:
 
 
 # --- recording ------------------------------------------------------------------------------------
+def lockstep_inputs(sim, seconds: float, codecs: dict = CODECS):
+    """``(k, t, inputs)`` for each 50 Hz tick of a new ``sim`` (started here): the newest sample of
+    each channel since the last tick, decoded from its CDR bytes as the service's inbox hands it.
+    The caller commands the car before asking for the next tick."""
+    samples = sim.start()
+    for k in range(int(round(seconds / TICK_S))):
+        t = round(k * TICK_S, 9)
+        if k:
+            samples = sim.advance(t)
+        inputs = {}
+        for smp in samples:  # the newest of each channel wins, as in the inbox
+            codec = codecs.get(smp.channel)
+            inputs[smp.channel] = codec.decode(codec.encode(smp.value)) if codec else smp.value
+        yield k, t, inputs
+
+
 @dataclass
 class Tick:
     t: float
@@ -200,16 +216,8 @@ def record(registry: dict[str, type], seconds: float, seed: int) -> list[Tick]:
     sim = Simulation(world, SimConfig(seed=seed, camera_enabled=False, goals=tuple(goals)))
     rig = Rig(registry)
     ticks: list[Tick] = []
-    samples = sim.start()
     n = int(round(seconds / TICK_S))
-    for k in range(n):
-        t = round(k * TICK_S, 9)
-        if k:
-            samples = sim.advance(t)
-        inputs = {}
-        for smp in samples:  # the newest of each channel wins, as in the inbox
-            codec = CODECS.get(smp.channel)
-            inputs[smp.channel] = codec.decode(codec.encode(smp.value)) if codec else smp.value
+    for k, t, inputs in lockstep_inputs(sim, seconds):
         decision, _ = rig.tick(t, inputs, goals if k == 0 else None)
         sim.command(decision.speed, decision.steering_angle, at=t)
         ticks.append(Tick(t, inputs, goals if k == 0 else None, _decision_key(decision)))
