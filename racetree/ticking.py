@@ -71,10 +71,9 @@ def _composite_stop(node: Selector | Sequence, new_status: Status) -> None:
     current child and stop every child not INVALID, then terminate."""
     if new_status == INVALID:
         node.current_child = None
-        stops = _STOPS
         for child in node.children:
             if child.status != INVALID:
-                stops.get(type(child), _method_stop)(child, new_status)
+                _stop(child, new_status)
     node.terminate(new_status)
     node.status = new_status
     node.iterator = node.tick()
@@ -85,14 +84,19 @@ def _decorator_stop(node: Decorator, new_status: Status) -> None:
     node.terminate(new_status)
     child = node.decorated
     if new_status == INVALID:
-        _STOPS.get(type(child), _method_stop)(child, new_status)
+        _stop(child, new_status)
     if child.status == RUNNING:
-        _STOPS.get(type(child), _method_stop)(child, INVALID)
+        _stop(child, INVALID)
     node.status = new_status
 
 
 def _method_stop(node: Behaviour, new_status: Status) -> None:
     node.stop(new_status)
+
+
+def _stop(node: Behaviour, new_status: Status) -> None:
+    """``node.stop(new_status)``: re-stated for the classes known, the node's own otherwise."""
+    _STOPS.get(type(node), _method_stop)(node, new_status)
 
 
 def _settle(node: Behaviour, new_status: Status, visited: Visited) -> None:
@@ -145,7 +149,7 @@ def _selector(node: Selector, visited: Visited) -> None:
         index = children.index(node.current_child)
         for child in children[:index]:  # clear out preceding statuses
             if child.status != INVALID:
-                _STOPS.get(type(child), _method_stop)(child, INVALID)
+                _stop(child, INVALID)
     else:
         index = 0
     previous = node.current_child
@@ -160,7 +164,7 @@ def _selector(node: Selector, visited: Visited) -> None:
                 passed = False
                 for other in children:
                     if passed and other.status != INVALID:
-                        _STOPS.get(type(other), _method_stop)(other, INVALID)
+                        _stop(other, INVALID)
                     passed = True if other == child else passed
             if status == SUCCESS:
                 _STOPS[type(node)](node, status)
@@ -183,7 +187,7 @@ def _sequence(node: Sequence, visited: Visited) -> None:
         node.current_child = children[0] if children else None
         for child in children:
             if child.status != INVALID:
-                _STOPS.get(type(child), _method_stop)(child, INVALID)
+                _stop(child, INVALID)
         node.initialise()
     elif node.memory and node.current_child is not None:
         index = children.index(node.current_child)
@@ -203,7 +207,7 @@ def _sequence(node: Sequence, visited: Visited) -> None:
             if not node.memory:  # kill dangling runners after it
                 for other in children[index + 1:]:
                     if other.status != INVALID:
-                        _STOPS.get(type(other), _method_stop)(other, INVALID)
+                        _stop(other, INVALID)
             if status != RUNNING:
                 _STOPS[type(node)](node, status)
             else:
