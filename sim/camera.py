@@ -699,6 +699,13 @@ def _upsample(src, dst, row_step):
             d[w - 1] = s[half]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _exposed(pixel, noise, gain, offset):
+    """One byte of :func:`_expose`, written once for it and :func:`_expose_in_place`."""
+    v = np.float32(pixel) * gain + (np.float32(noise) + offset)
+    return np.uint8(np.int32(min(max(v, np.float32(0.0)), np.float32(255.0))))
+
+
 @njit(cache=True, nogil=True)
 def _expose(src, noise, dst, gain, offset):
     """``dst = trunc(clip(src * gain + (noise + offset), 0, 255))`` per byte, in float32 (exact:
@@ -706,9 +713,7 @@ def _expose(src, noise, dst, gain, offset):
     offset and the 0.5 that makes the truncation a rounding). No fastmath: a fused multiply-add
     would round differently from the formula."""
     for i in range(src.size):
-        v = np.float32(src[i]) * gain + (np.float32(noise[i]) + offset)
-        v = min(max(v, np.float32(0.0)), np.float32(255.0))
-        dst[i] = np.uint8(np.int32(v))
+        dst[i] = _exposed(src[i], noise[i], gain, offset)
 
 
 @njit(cache=True, nogil=True)
@@ -716,9 +721,7 @@ def _expose_in_place(img, noise, gain, offset):
     """:func:`_expose` with ``img`` as source and destination: written as one array, as LLVM
     vectorises the loop only when the source and destination cannot overlap (2.5x)."""
     for i in range(img.size):
-        v = np.float32(img[i]) * gain + (np.float32(noise[i]) + offset)
-        v = min(max(v, np.float32(0.0)), np.float32(255.0))
-        img[i] = np.uint8(np.int32(v))
+        img[i] = _exposed(img[i], noise[i], gain, offset)
 
 
 @njit(cache=True, nogil=True, inline="always")
