@@ -342,8 +342,6 @@ class Camera:
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         self._col_near, self._col_dir = near, d
         self._col_angle = np.arctan2(d[:, 1], d[:, 0])
-        self._wall_mask = np.empty((HEIGHT, WIDTH), dtype=np.uint8)
-        self._wall_words = self._wall_mask.view(np.uint64)  # WIDTH is a multiple of 8
 
     def _draw_walls(self, img: np.ndarray, x: float, y: float, yaw: float) -> None:
         if self.caster is None:
@@ -358,12 +356,10 @@ class Camera:
         # One polygon per run of columns that see a wall: along the tops, back along the bases.
         # Built, filled and painted in compiled code: as numpy calls per run they cost a frame
         # 0.3 ms of the GIL that the physics thread beside the camera wants.
+        # Filled and painted as cv2.fillPoly(mask, ..., cv2.LINE_8, shift=4) and a paint of the
+        # mask would: one pass straight into the frame, without the mask to clear, fill and scan.
         pts, starts = _wall_outlines(v_top, v_base, hit)
-        wall = self._wall_mask
-        wall[:] = 0
-        cv2.fillPoly(wall, [pts[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)], 1, cv2.LINE_8,
-                     shift=4)
-        _paint_walls(img, wall, self._wall_words, pts, dist, v_base, hit)
+        _fill_walls(img, pts, starts, dist, v_base, hit)
 
     def render(self, x: float, y: float, yaw: float, billboards: list[Billboard] = (),
                rng: np.random.Generator | None = None, exposure: Exposure | None = None) -> np.ndarray:
@@ -731,47 +727,176 @@ def _copy(dst, src, a, b):
         d[j] = s[j]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _tdiv(a, b):
+    """C's integer division (truncated towards zero), which OpenCV's drawing code uses."""
+    q = abs(a) // abs(b)
+    return -q if (a < 0) != (b < 0) else q
+
+
 @njit(cache=True, nogil=True)
-def _paint_walls(img, wall, words, pts, dist, v_base, hit):
-    """Wall faces where ``wall`` is set, shaded by each column's distance, then the skirting line.
-    ``words`` is ``wall`` seen as uint64: runs of set pixels are found 8 at a time and copied
-    from one row of face colours as contiguous bytes (a per-pixel branch costs twice as much)."""
-    h, w = wall.shape
+def _clip_segment(w, h, x1, y1, x2, y2):
+    """cv2.clipLine's integer rule for a w x h image: (inside, the clipped end points)."""
+    right, bottom = w - 1, h - 1
+    c1 = (x1 < 0) + (x1 > right) * 2 + (y1 < 0) * 4 + (y1 > bottom) * 8
+    c2 = (x2 < 0) + (x2 > right) * 2 + (y2 < 0) * 4 + (y2 > bottom) * 8
+    if (c1 & c2) == 0 and (c1 | c2) != 0:
+        if c1 & 12:
+            e = 0 if c1 < 8 else bottom
+            x1 += _tdiv((e - y1) * (x2 - x1), y2 - y1)
+            y1 = e
+            c1 = (x1 < 0) + (x1 > right) * 2
+        if c2 & 12:
+            e = 0 if c2 < 8 else bottom
+            x2 += _tdiv((e - y2) * (x2 - x1), y2 - y1)
+            y2 = e
+            c2 = (x2 < 0) + (x2 > right) * 2
+        if (c1 & c2) == 0 and (c1 | c2) != 0:
+            if c1:
+                e = 0 if c1 == 1 else right
+                y1 += _tdiv((e - x1) * (y2 - y1), x2 - x1)
+                x1 = e
+                c1 = 0
+            if c2:
+                e = 0 if c2 == 1 else right
+                y2 += _tdiv((e - x2) * (y2 - y1), x2 - x1)
+                x2 = e
+                c2 = 0
+    return (c1 | c2) == 0, x1, y1, x2, y2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _put(flat, colors, x, y):
+    flat[y, 3 * x] = colors[3 * x]
+    flat[y, 3 * x + 1] = colors[3 * x + 1]
+    flat[y, 3 * x + 2] = colors[3 * x + 2]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _segment(flat, colors, w, h, x1, y1, x2, y2):
+    """The pixels cv2.line's 8-connected Bresenham walk (LineIterator, left to right) sets between
+    two pixel centres, each painted its column's colour."""
+    if not (0 <= x1 < w and 0 <= x2 < w and 0 <= y1 < h and 0 <= y2 < h):
+        inside, x1, y1, x2, y2 = _clip_segment(w, h, x1, y1, x2, y2)
+        if not inside:
+            return
+    dx, dy = x2 - x1, y2 - y1
+    if dx < 0:
+        x1, y1, dx, dy = x2, y2, -dx, -dy
+    sy = 1
+    if dy < 0:
+        dy, sy = -dy, -1
+    if dy > dx:  # y the major axis
+        dx, dy = dy, dx
+        mx, my, nx, ny = 0, sy, 1, 0
+    else:
+        mx, my, nx, ny = 1, 0, 0, sy
+    err = dx - 2 * dy
+    x, y = x1, y1
+    for _ in range(dx + 1):
+        _put(flat, colors, x, y)
+        if err < 0:
+            err += 2 * dx - 2 * dy
+            x += mx + nx
+            y += my + ny
+        else:
+            err -= 2 * dy
+            x += mx
+            y += my
+
+
+@njit(cache=True, nogil=True)
+def _fill_walls(img, pts, starts, dist, v_base, hit):
+    """The wall faces, shaded by each column's distance, then the skirting line: the pixels
+    ``cv2.fillPoly(mask, polygons, 1, cv2.LINE_8, shift=4)`` sets for the outlines ``pts`` (runs
+    split by ``starts``) painted straight into ``img``, with no mask to clear, fill and scan.
+
+    OpenCV's rule, stated again: every edge's end points rounded to pixels are joined by the
+    8-connected line (clipped to the image), and each row y is filled between consecutive edge
+    crossings in x order, from ceil to floor of their 16.16 fixed-point x, an edge from its upper
+    end row (inclusive) to its lower (exclusive), its start moved along itself where the line was
+    clipped. A pixel's colour is its column's, so painting in any order gives the mask's paint."""
+    h, w = img.shape[0], img.shape[1]
     flat = img.reshape(h, 3 * w)
     colors = np.empty(3 * w, dtype=np.uint8)
     for c in range(w):
         shade = min(max(1.0 - 0.045 * dist[c], 0.45), 1.0)
         for ch in range(3):
             colors[3 * c + ch] = np.uint8(int(WALL_FACE_BGR[ch] * shade))
-    ones = np.uint64(0x0101010101010101)
-    # Only the rows the polygons span can be set (fillPoly's 1/16-pixel units, with a row to spare).
-    lo, hi = h, 0
-    for k in range(pts.shape[0]):
-        yq = pts[k, 0, 1]
-        lo = min(lo, (yq >> 4) - 1)
-        hi = max(hi, (yq >> 4) + 2)
-    for r in range(max(lo, 0), min(hi, h)):
-        row, dst = wall[r], flat[r]
-        start = -1
-        for i in range(words.shape[1]):
-            word = words[r, i]
-            if word == 0:
-                if start >= 0:
-                    _copy(dst, colors, 3 * start, 24 * i)
-                    start = -1
-            elif word == ones:
-                if start < 0:
-                    start = 8 * i
-            else:
-                for c in range(8 * i, 8 * i + 8):
-                    if row[c]:
-                        if start < 0:
-                            start = c
-                    elif start >= 0:
-                        _copy(dst, colors, 3 * start, 3 * c)
-                        start = -1
-        if start >= 0:
-            _copy(dst, colors, 3 * start, 3 * w)
+    one = np.int64(1) << 16
+    n = pts.shape[0]
+    ey0 = np.empty(n, dtype=np.int64)
+    ey1 = np.empty(n, dtype=np.int64)
+    ex = np.empty(n, dtype=np.int64)
+    edx = np.empty(n, dtype=np.int64)
+    total = 0
+    for s in range(starts.size - 1):
+        a, b = starts[s], starts[s + 1]
+        px0 = np.int64(pts[b - 1, 0, 0]) << 12
+        py0 = (np.int64(pts[b - 1, 0, 1]) + 8) >> 4
+        for i in range(a, b):
+            px1 = np.int64(pts[i, 0, 0]) << 12
+            py1 = (np.int64(pts[i, 0, 1]) + 8) >> 4
+            tx0, ty0 = (px0 + (one >> 1)) >> 16, py0
+            tx1, ty1 = (px1 + (one >> 1)) >> 16, py1
+            _segment(flat, colors, w, h, tx0, ty0, tx1, ty1)
+            cy0, cy1 = py0, py1
+            if not (0 <= tx0 < w and 0 <= tx1 < w and 0 <= ty0 < h and 0 <= ty1 < h):
+                _, tx0, ty0, tx1, ty1 = _clip_segment(w, h, tx0, ty0, tx1, ty1)
+                if ty0 != ty1:
+                    cy0, cy1 = ty0, ty1
+            cx0, cx1 = tx0 << 16, tx1 << 16
+            if py0 != py1:
+                d = _tdiv(cx1 - cx0, cy1 - cy0)
+                edx[total] = d
+                if py0 < py1:
+                    ey0[total], ey1[total] = py0, py1
+                    ex[total] = cx0 + (py0 - cy0) * d
+                else:
+                    ey0[total], ey1[total] = py1, py0
+                    ex[total] = cx1 + (py1 - cy1) * d
+                total += 1
+            px0, py0 = px1, py1
+    if total >= 2:
+        y_min, y_max = ey0[0], ey1[0]
+        x_min = x_max = ex[0]
+        for k in range(total):
+            x1 = ex[k] + (ey1[k] - ey0[k]) * edx[k]
+            y_min, y_max = min(y_min, ey0[k]), max(y_max, ey1[k])
+            x_min, x_max = min(x_min, ex[k], x1), max(x_max, ex[k], x1)
+        if not (y_max < 0 or y_min >= h or x_max < 0 or x_min >= (np.int64(w) << 16)):
+            order = np.argsort(ey0[:total], kind="mergesort")
+            act = np.empty(total, dtype=np.int64)  # the active edges, kept in x order
+            na = 0
+            nxt = 0
+            for y in range(ey0[order[0]], min(y_max, h)):
+                k = 0
+                for j in range(na):  # drop the edges whose lower end is this row
+                    if ey1[act[j]] != y:
+                        act[k] = act[j]
+                        k += 1
+                na = k
+                while nxt < total and ey0[order[nxt]] == y:  # add those whose upper end is
+                    act[na] = order[nxt]
+                    na += 1
+                    nxt += 1
+                for j in range(1, na):  # insertion sort by x (the list is nearly sorted)
+                    e = act[j]
+                    q = j - 1
+                    while q >= 0 and ex[act[q]] > ex[e]:
+                        act[q + 1] = act[q]
+                        q -= 1
+                    act[q + 1] = e
+                if y >= 0:
+                    row = flat[y]
+                    for j in range(0, na - 1, 2):
+                        x1 = (ex[act[j]] + one - 1) >> 16
+                        x2 = ex[act[j + 1]] >> 16
+                        if x1 < w and x2 >= 0:
+                            x1, x2 = max(x1, 0), min(x2, w - 1)
+                            _copy(row, colors, 3 * x1, 3 * x2 + 3)
+                for j in range(na - na % 2):
+                    ex[act[j]] += edx[act[j]]
     for c in range(w):
         vb = v_base[c]
         if hit[c] and np.isfinite(vb) and vb >= 0.0:
@@ -779,4 +904,3 @@ def _paint_walls(img, wall, words, pts, dist, v_base, hit):
             img[row_i, c, 0] = 40
             img[row_i, c, 1] = 40
             img[row_i, c, 2] = 42
-

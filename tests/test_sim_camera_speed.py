@@ -284,3 +284,45 @@ def test_the_default_levels_of_detail_stay_close_to_the_exact_render(city):
     assert d.mean() < 0.3 and np.percentile(d, 99) <= 3 and not d[:, :lod._v0].any()
     assert far.mean() < 1.0 and np.percentile(far, 99) <= 20
     assert near.mean() < 0.2 and np.percentile(near, 99) <= 2
+
+
+def test_the_walls_one_pass_paints_what_fillpoly_and_a_mask_paint_do():
+    """``_fill_walls`` restates cv2.fillPoly's LINE_8 rule (Bresenham outlines, scanline spans in
+    16.16 fixed point, clipping at the image's edges): random outlines, with tops above the image,
+    bases below it, runs at both side edges, tall and flat walls, must paint exactly what OpenCV's
+    fillPoly into a mask and the face colours copied through it paint."""
+    from sim.camera import WIDTH, _fill_walls, _wall_outlines
+
+    rng = np.random.default_rng(3)
+    for k in range(120):
+        kind = k % 4
+        cols = np.arange(WIDTH)
+        if kind == 0:  # anything, tops and bases off the image
+            v_base = rng.uniform(-50, 500, WIDTH)
+            v_top = v_base - rng.uniform(0, 400, WIDTH)
+        elif kind == 1:  # smooth walls, as a corridor's
+            v_base = 250 + 100 * np.sin(cols / rng.uniform(5, 100) + rng.uniform(0, 6))
+            v_top = v_base - rng.uniform(20, 300) * (1 + 0.5 * np.cos(cols / 50))
+        elif kind == 2:  # low walls a pixel or two tall
+            v_base = rng.uniform(150, 400, WIDTH)
+            v_top = v_base - rng.uniform(0, 5, WIDTH)
+        else:  # steps between neighbouring columns
+            v_base = np.repeat(rng.uniform(160, 380, WIDTH // 16 + 1), 16)[:WIDTH]
+            v_top = np.repeat(rng.uniform(-30, 300, WIDTH // 8 + 1), 8)[:WIDTH]
+        hit = rng.random(WIDTH) < (0.7 if kind == 0 else 0.97)
+        v_base[rng.random(WIDTH) < 0.02] = np.nan
+        dist = rng.uniform(0, 20, WIDTH)
+        pts, starts = _wall_outlines(v_top, v_base, hit)
+        img = np.full((HEIGHT, WIDTH, 3), 7, dtype=np.uint8)  # no wall colour or skirting is 7
+        want = img.copy()
+        if starts.size > 1:
+            mask = np.zeros((HEIGHT, WIDTH), dtype=np.uint8)
+            cv2.fillPoly(mask, [pts[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)], 1, cv2.LINE_8,
+                         shift=4)
+            shade = np.clip(1.0 - 0.045 * dist, 0.45, 1.0)
+            colors = (np.array(WALL_FACE_BGR, dtype=np.float64)[None, :] * shade[:, None]).astype(np.uint8)
+            want[mask > 0] = np.broadcast_to(colors, (HEIGHT, WIDTH, 3))[mask > 0]
+            ok = hit & np.isfinite(v_base) & (v_base >= 0)
+            want[np.clip(np.rint(v_base[ok]).astype(int), 0, HEIGHT - 1), cols[ok]] = (40, 40, 42)
+        _fill_walls(img, pts, starts, dist, v_base, hit)
+        assert np.array_equal(img, want), f"case {k} (kind {kind}) differs"
