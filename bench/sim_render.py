@@ -10,7 +10,8 @@ render the same bytes). Run it from two trees, alternating, to compare them. ``-
 with the floor's levels of detail off (CameraParams.floor_lod=False: every floor pixel from the
 full texture, as before them). The parts: ``warp`` (every cv2.warpPerspective of the floor),
 ``upsample`` (the interpolated floor pixels), ``bgr`` (BGRA -> BGR), ``mask`` (the background
-beyond the floor), ``draw_walls``, ``visible_billboards``, ``draw_billboards``, ``degrade``
+beyond the floor), ``draw_walls``, ``visible_billboards``, ``place_billboards`` (their image
+positions, in ``draw_billboards`` before it), ``draw_billboards``, ``degrade``
 (exposure and noise); a tree without a part shows none.
 """
 
@@ -73,8 +74,9 @@ def main() -> int:
             return out
         return wrapper
 
-    for name in ("_draw_walls", "_visible_billboards", "_draw_billboards", "_degrade"):
-        setattr(cam, name, timed(name.strip("_"), getattr(cam, name)))
+    for name in ("_draw_walls", "_visible_billboards", "_place_billboards", "_draw_billboards", "_degrade"):
+        if hasattr(cam, name):
+            setattr(cam, name, timed(name.strip("_"), getattr(cam, name)))
     originals = {name: getattr(cv2, name) for name in ("warpPerspective", "cvtColor", "copyTo")}
     for name, part in (("warpPerspective", "warp"), ("cvtColor", "bgr"), ("copyTo", "mask")):
         setattr(camera_module.cv2, name, timed(part, originals[name]))

@@ -234,6 +234,8 @@ class Camera:
         bg[above] = SKY_BGR
         self._background = bg
         self._static_img = np.empty_like(bg)  # the last pose's floor and walls (see _floor_and_walls)
+        self._sprite_img = np.empty_like(bg)  # a frame's sprites' rows (see render)
+        self._wall_top = 0  # _static_img's rows above this and v0 are the background's
 
     def _plan_floor(self, floor: np.ndarray) -> None:
         """Split the floor rows v0.. into strips of one level of detail each: (first row, end row,
@@ -343,23 +345,25 @@ class Camera:
         self._col_near, self._col_dir = near, d
         self._col_angle = np.arctan2(d[:, 1], d[:, 0])
 
-    def _draw_walls(self, img: np.ndarray, x: float, y: float, yaw: float) -> None:
+    def _draw_walls(self, img: np.ndarray, x: float, y: float, yaw: float) -> int:
+        """The walls, on the pose's floor; returns the first row they may have painted (HEIGHT:
+        none)."""
         if self.caster is None:
-            return
+            return HEIGHT
         ranges = self.caster.cast_rigid(x, y, yaw, self._col_near, self._col_angle)
         # Each column's wall base and top rows, in one compiled call (a dozen array operations in
         # numpy, each of which lets go of the GIL and waits to take it back from the physics).
         dist, hit, v_base, v_top = _wall_geometry(ranges, self._col_near, self._col_dir, self.h.inverse,
                                                   self.caster.max_range - 1e-3, self.focal * self.world.wall_height)
         if not hit.any():
-            return
+            return HEIGHT
         # One polygon per run of columns that see a wall: along the tops, back along the bases.
         # Built, filled and painted in compiled code: as numpy calls per run they cost a frame
         # 0.3 ms of the GIL that the physics thread beside the camera wants.
         # Filled and painted as cv2.fillPoly(mask, ..., cv2.LINE_8, shift=4) and a paint of the
         # mask would: one pass straight into the frame, without the mask to clear, fill and scan.
         pts, starts = _wall_outlines(v_top, v_base, hit)
-        _fill_walls(img, pts, starts, dist, v_base, hit)
+        return _fill_walls(img, pts, starts, dist, v_base, hit)
 
     def render(self, x: float, y: float, yaw: float, billboards: list[Billboard] = (),
                rng: np.random.Generator | None = None, exposure: Exposure | None = None) -> np.ndarray:
@@ -377,8 +381,19 @@ class Camera:
         # are drawn on it; otherwise the exposure pass reads it and writes the new frame.
         img = None
         if items:
+            placed = self._place_billboards(x, y, yaw, items)
+            rows = self._sprite_rows(placed) if exposure is not None and self._one_pass(exposure) else None
+            if rows is not None:
+                # Only the rows the sprites can touch are copied and drawn on (in a full-size
+                # scratch frame, so that OpenCV clips at the same edges); the exposure pass reads
+                # them from there and the rest from the pose's image.
+                r0, r1 = rows
+                scratch = self._sprite_img
+                scratch[r0:r1] = static[r0:r1]
+                self._draw_billboards(scratch, placed)
+                return self._degrade(static, exposure, owned=False, rows=(scratch, r0, r1))
             img = static.copy()
-            self._draw_billboards(img, x, y, yaw, items)
+            self._draw_billboards(img, placed)
         if exposure is not None:
             return self._degrade(static if img is None else img, exposure, owned=img is not None)
         return static.copy() if img is None else img
@@ -400,7 +415,11 @@ class Camera:
         shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])  # render rows v0.. only
         m = world_to_tex @ car_to_world @ self.h.matrix @ shift
         self._static = None  # the buffer is being redrawn: a failure below must not leave it valid
-        img[:v0] = self._background[:v0]  # rows v0.. are all written below, by the floor or the mask
+        # Rows v0.. are all written below, by the floor or the mask; above, the last pose's walls
+        # are wiped from the first row they reached.
+        top = self._wall_top
+        img[top:v0] = self._background[top:v0]
+        self._wall_top = 0  # until the walls are drawn: a failure below leaves every row to wipe
         floor = img[v0:]
         levels = self._levels
         for (level, size, dst, up), mb in zip(self._strips, self._strip_left @ (m @ self._strip_right), strict=True):
@@ -412,7 +431,7 @@ class Camera:
         rows = self._not_floor_rows
         if rows.stop > rows.start:
             cv2.copyTo(self._background[v0:][rows], self._not_floor[rows], floor[rows])
-        self._draw_walls(img, x, y, yaw)
+        self._wall_top = min(self._draw_walls(img, x, y, yaw), v0)
         self._static = key
         return img
 
@@ -437,13 +456,37 @@ class Camera:
             items = [it for it, f in zip(items, free.tolist(), strict=True) if not f < it[2] - 0.2]
         return [it[:4] for it in items]
 
-    def _draw_billboards(self, img, x, y, yaw, items) -> None:
+    def _place_billboards(self, x, y, yaw, items) -> list:
+        """Where each visible billboard stands in the image, farthest first: (u, v, pixels per
+        metre, kind, facing)."""
+        placed = []
         for fx, fy, _, b in sorted(items, key=lambda it: -it[2]):
             uv = self.h.to_image(np.array([[fx, fy]]))[0]
             if not np.isfinite(uv).all():
                 continue
             facing = math.cos(b.yaw) * (x - b.x) + math.sin(b.yaw) * (y - b.y) > 0
-            _SPRITES[b.kind.split("_")[0]](img, float(uv[0]), float(uv[1]), self.focal / fx, b.kind, facing)
+            placed.append((float(uv[0]), float(uv[1]), self.focal / fx, b.kind, facing))
+        return placed
+
+    @staticmethod
+    def _sprite_rows(placed) -> tuple[int, int] | None:
+        """The image rows the sprites can touch, with room to spare: a sprite stands on its base
+        row v and reaches at most 1.01 m up (the pedestrian's head; a disc is at least a pixel),
+        and antialiasing adds a pixel around it. None: no row."""
+        lo, hi = float(HEIGHT), 0.0
+        for _, v, ppm, _, _ in placed:
+            lo = min(lo, v - 1.1 * ppm - 4.0)
+            hi = max(hi, v + 5.0)
+        r0, r1 = max(int(math.floor(max(lo, 0.0))), 0), min(int(math.ceil(min(hi, float(HEIGHT)))), HEIGHT)
+        return (r0, r1) if r1 > r0 else None
+
+    def _one_pass(self, exposure: Exposure) -> bool:
+        """Whether ``_degrade`` takes ``exposure`` in its one compiled pass (no blur, no smear)."""
+        return exposure.noise >= 0 and self.p.blur_sigma <= 0 and exposure.smear < 0.25
+
+    def _draw_billboards(self, img, placed) -> None:
+        for u, v, ppm, kind, facing in placed:
+            _SPRITES[kind.split("_")[0]](img, u, v, ppm, kind, facing)
 
     def draw_exposure(self, rng: np.random.Generator) -> Exposure:
         """One frame's gain, brightness offset and noise frame, drawn from ``rng`` in a fixed order."""
@@ -478,13 +521,16 @@ class Camera:
             return exposure
         return Exposure(gain, exposure.bias, exposure.noise, smear)
 
-    def _degrade(self, img: np.ndarray, exposure: Exposure, owned: bool = True) -> np.ndarray:
+    def _degrade(self, img: np.ndarray, exposure: Exposure, owned: bool = True,
+                 rows: tuple[np.ndarray, int, int] | None = None) -> np.ndarray:
         """The frame as the sensor delivers it: exposure, blur, noise. Writes ``img`` in place if
         ``owned``, else leaves it alone; always returns an array the caller may keep.
 
         The noise is added before the result is clipped to 0..255, as a sensor's read noise comes
         before its converter saturates: gain, offset and noise in one compiled pass over the frame
-        (a third of the time of OpenCV's convertScaleAbs, add and subtract, three passes)."""
+        (a third of the time of OpenCV's convertScaleAbs, add and subtract, three passes).
+        ``rows`` (src, r0, r1): rows r0..r1 are read from ``src`` instead (the sprites' rows; only
+        with :meth:`_one_pass`'s exposures, and ``owned`` False)."""
         p = self.p
         gain, bias = exposure.gain, exposure.bias
         scaled = gain != 1.0 or bias != 0.0
@@ -506,7 +552,14 @@ class Camera:
         if not (scaled or noisy):
             return img if owned else img.copy()
         out = img if owned else np.empty_like(img)
-        if noisy and owned:
+        if rows is not None:
+            src, r0, r1 = rows
+            noise = self._noise[exposure.noise]
+            g, o = np.float32(gain), np.float32(bias + 0.5)
+            for a, b, s in ((0, r0, img), (r0, r1, src), (r1, HEIGHT, img)):
+                if b > a:
+                    _expose(s[a:b].reshape(-1), noise[a:b].reshape(-1), out[a:b].reshape(-1), g, o)
+        elif noisy and owned:
             _expose_in_place(img.reshape(-1), self._noise[exposure.noise].reshape(-1), np.float32(gain),
                              np.float32(bias + 0.5))
         elif noisy:
@@ -815,7 +868,8 @@ def _fill_walls(img, pts, starts, dist, v_base, hit):
     8-connected line (clipped to the image), and each row y is filled between consecutive edge
     crossings in x order, from ceil to floor of their 16.16 fixed-point x, an edge from its upper
     end row (inclusive) to its lower (exclusive), its start moved along itself where the line was
-    clipped. A pixel's colour is its column's, so painting in any order gives the mask's paint."""
+    clipped. A pixel's colour is its column's, so painting in any order gives the mask's paint.
+    Returns the first row painted (``h``: none)."""
     h, w = img.shape[0], img.shape[1]
     flat = img.reshape(h, 3 * w)
     colors = np.empty(3 * w, dtype=np.uint8)
@@ -824,6 +878,7 @@ def _fill_walls(img, pts, starts, dist, v_base, hit):
         for ch in range(3):
             colors[3 * c + ch] = np.uint8(int(WALL_FACE_BGR[ch] * shade))
     one = np.int64(1) << 16
+    top = h  # the first row painted
     n = pts.shape[0]
     ey0 = np.empty(n, dtype=np.int64)
     ey1 = np.empty(n, dtype=np.int64)
@@ -837,6 +892,7 @@ def _fill_walls(img, pts, starts, dist, v_base, hit):
         for i in range(a, b):
             px1 = np.int64(pts[i, 0, 0]) << 12
             py1 = (np.int64(pts[i, 0, 1]) + 8) >> 4
+            top = min(top, max(py1, 0))  # every outline and span row is some vertex's or below
             tx0, ty0 = (px0 + (one >> 1)) >> 16, py0
             tx1, ty1 = (px1 + (one >> 1)) >> 16, py1
             _segment(flat, colors, w, h, tx0, ty0, tx1, ty1)
@@ -904,3 +960,5 @@ def _fill_walls(img, pts, starts, dist, v_base, hit):
             img[row_i, c, 0] = 40
             img[row_i, c, 1] = 40
             img[row_i, c, 2] = 42
+            top = min(top, row_i)
+    return top

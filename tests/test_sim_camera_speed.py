@@ -324,5 +324,9 @@ def test_the_walls_one_pass_paints_what_fillpoly_and_a_mask_paint_do():
             want[mask > 0] = np.broadcast_to(colors, (HEIGHT, WIDTH, 3))[mask > 0]
             ok = hit & np.isfinite(v_base) & (v_base >= 0)
             want[np.clip(np.rint(v_base[ok]).astype(int), 0, HEIGHT - 1), cols[ok]] = (40, 40, 42)
-        _fill_walls(img, pts, starts, dist, v_base, hit)
+        top = _fill_walls(img, pts, starts, dist, v_base, hit)
         assert np.array_equal(img, want), f"case {k} (kind {kind}) differs"
+        # The first row it reports painting is the first that changed (the camera wipes the last
+        # pose's walls above the floor from there).
+        changed = np.flatnonzero((want != 7).any(axis=(1, 2)))
+        assert top == (changed[0] if changed.size else HEIGHT), f"case {k}: top {top}"
