@@ -240,10 +240,20 @@ def encode_odometry(odom: Odometry) -> bytes:
 
 
 def encode_drive(d: Drive) -> bytes:
-    out = _Writer()
-    out.header(d.stamp, d.frame_id)
-    out.pack(_DRIVE_FLOATS, 4, d.steering_angle, d.steering_angle_velocity, d.speed, d.acceleration, d.jerk)
-    return bytes(out.buf)
+    # Once a tick from the service: the frame name and its padding from a cache, one join
+    # (what _Writer writes, byte for byte; tests/test_cdr.py checks it against rosbags).
+    mid = _DRIVE_FRAMES.get(d.frame_id)
+    if mid is None:
+        out = _Writer()
+        out.header(0.0, d.frame_id)
+        out.align(4)
+        mid = _DRIVE_FRAMES[d.frame_id] = bytes(out.buf[12:])
+    return b"".join((b"\x00\x01\x00\x00", _TIME.pack(*_sec_nanosec(d.stamp)), mid,
+                     _DRIVE_FLOATS.pack(d.steering_angle, d.steering_angle_velocity, d.speed, d.acceleration,
+                                        d.jerk)))
+
+
+_DRIVE_FRAMES: dict[str, bytes] = {}
 
 
 def encode_clock(t: float) -> bytes:
@@ -280,19 +290,49 @@ def _header_at(buf: bytes | memoryview) -> tuple[float, str, int]:
     return _seconds_of(sec, nanosec), frame_id, pos
 
 
+def _odometry_names(buf: bytes | memoryview) -> tuple[str, str, int]:
+    """Both frame names of an odometry and where its pose starts; the bytes from the header's
+    name to the pose depend on the names alone, so a stream's few layouts are read once
+    (:data:`_ODOM_NAMES`) and the next samples only compare their bytes."""
+    if type(buf) is bytes:
+        (n,) = _U32.unpack_from(buf, 12)
+        pos = 16 + n
+        pos += -(pos - 4) % 4
+        (n,) = _U32.unpack_from(buf, pos)
+        pos += 4 + n
+        pos += -(pos - 4) % 8
+        known = _ODOM_NAMES.get(buf[12:pos])
+        if known is not None:
+            return known
+    _, frame_id, pos = _header_at(buf)
+    child, pos = _string_at(buf, pos)
+    pos += -(pos - 4) % 8
+    if type(buf) is bytes:
+        if len(_ODOM_NAMES) >= 64:  # a stream has one layout; bounded all the same
+            _ODOM_NAMES.clear()
+        _ODOM_NAMES[buf[12:pos]] = (frame_id, child, pos)
+    return frame_id, child, pos
+
+
+_ODOM_NAMES: dict[bytes, tuple[str, str, int]] = {}
+#: pose (7 doubles), its covariance skipped, twist (6 doubles): one unpack
+_POSE_TWIST = struct.Struct("<7d288x6d")
+
+
 def decode_odometry(buf: bytes | memoryview) -> Odometry | None:
     try:
-        stamp, frame_id, pos = _header_at(buf)
-        child, pos = _string_at(buf, pos)
-        pos += -(pos - 4) % 8
-        x, y, _, qx, qy, qz, qw = _POSE.unpack_from(buf, pos)
-        covariance = np.frombuffer(buf, "<f8", 36, pos + 56)
-        speed, _, _, _, _, yaw_rate = _TWIST.unpack_from(buf, pos + 344)
+        if buf[:4] != _CDR_LE:
+            return None
+        frame_id, child, pos = _odometry_names(buf)
+        if pos + 680 != len(buf):
+            return None
+        x, y, _, qx, qy, qz, qw, speed, _, _, _, _, yaw_rate = _POSE_TWIST.unpack_from(buf, pos)
+        covariance = np.frombuffer(buf, _F8, 36, pos + 56)
+        sec, nanosec = _TIME.unpack_from(buf, 4)
     except (ValueError, struct.error, IndexError, UnicodeDecodeError):
         return None
-    if pos + 680 != len(buf):
-        return None
-    return Odometry(stamp, x, y, _yaw_of(qx, qy, qz, qw), speed, yaw_rate, frame_id, child, covariance)
+    return Odometry(sec + nanosec * 1e-9, x, y, _yaw_of(qx, qy, qz, qw), speed, yaw_rate, frame_id, child,
+                    covariance)
 
 
 def decode_scan(buf: bytes | memoryview) -> Scan | None:
@@ -331,6 +371,11 @@ def decode_image(buf: bytes | memoryview) -> Image | None:
         data = np.frombuffer(buf, np.uint8, n, pos + 8)
         if pos + 8 + n != len(buf):
             return None
+        if encoding == "bgr8" and step == width * 3 and n == height * step:
+            # what image_from_ros makes of an unpadded bgr8 frame (a camera's and the simulator's):
+            # a view on the payload, its checks passed; without the message objects it reads
+            sec, nanosec = _TIME.unpack_from(buf, 4)
+            return Image(sec + nanosec * 1e-9, data.reshape(height, width, 3), frame_id)
         stamp = _StampFields(*_TIME.unpack_from(buf, 4))
         return image_from_ros(_ImageFields(_HeaderFields(stamp, frame_id), height, width, encoding, is_bigendian,
                                            step, data))
@@ -516,6 +561,18 @@ class Codec:
 
 def _check_finite(value: Any, typename: str) -> None:
     """Reject NaN/inf where a number must be finite (ranges may legitimately be inf)."""
+    kind = type(value)
+    # The sensor stream's values first, by one sum: finite numbers sum to a finite one unless it
+    # overflows, and a NaN or an infinity makes the sum one; only a sum that is not finite is
+    # looked at number by number.
+    if kind is Odometry:
+        if math.isfinite(value.x + value.y + value.yaw + value.speed + value.yaw_rate):
+            return
+    elif kind is Scan:
+        if math.isfinite(value.angle_min + value.angle_increment):
+            return
+    elif kind is Image or kind is float:
+        return
     numbers = []
     if isinstance(value, Odometry):
         numbers = [value.x, value.y, value.yaw, value.speed, value.yaw_rate]
