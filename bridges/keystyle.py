@@ -50,8 +50,8 @@ def in_order(on_payload: Callable[[bytes], None]) -> zenoh.handlers.Callback:
     simulator needs "every sample published before clock t is seen by the tick at t", so every
     subscriber here is direct; callbacks only decode and store, which keeps the receive thread fast.
     """
-    def handle(sample: zenoh.Sample) -> None:
-        if threading.get_native_id() not in _KEPT:
+    def handle(sample: zenoh.Sample, on_payload=on_payload, kept=_KEPT, native_id=threading.get_native_id) -> None:
+        if native_id() not in kept:
             _keep_thread_state()
         on_payload(sample.payload.to_bytes())
 

@@ -194,12 +194,12 @@ class Bus:
     def subscribe_ros(self, channel: str, on_value: Callable[[Any], None], on_error: Callable[[str], None]) -> None:
         """Decode each sample of a ROS channel; a malformed one goes to ``on_error``, never raises."""
         typename = self.profile.typename(channel)
-        codec = cdr.codec_for(typename)
+        decode = cdr.codec_for(typename).decode
 
-        def handle(payload: bytes) -> None:
+        def handle(payload: bytes, decode=decode, on_value=on_value, error=cdr.DecodeError) -> None:
             try:
-                value = codec.decode(payload)
-            except cdr.DecodeError as exc:
+                value = decode(payload)
+            except error as exc:
                 on_error(str(exc))
                 return
             on_value(value)

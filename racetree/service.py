@@ -13,6 +13,7 @@ racetree/reload.py and racetree/mission.py use it): the session, the inputs and 
 
 from __future__ import annotations
 
+import functools
 import logging
 import queue
 import threading
@@ -171,6 +172,7 @@ class Service:
                                profile.limits.max_steering)
         self.inbox = SensorInbox(self.clock, stamp_age=profile.clock == "sim" or profile.limits.stamp_age)
         self._frames = wd.FrameRepeat()
+        wd.warm_kernels()
         self.latency = LatencyRecorder()  # sensor arrival -> the drive command that first used it
         self._goal_queue: queue.SimpleQueue[goal_msgs.GoalCommand] = queue.SimpleQueue()
         self.goals: list[tuple[float, float]] = []
@@ -230,7 +232,7 @@ class Service:
         stays subscribed for the service's life: a later tree may read it again)."""
         for ch in channels_read():
             if ch not in self.sensors:
-                self.bus.subscribe_ros(ch, lambda v, ch=ch: self._on_sensor(ch, v),
+                self.bus.subscribe_ros(ch, self._sensor_callback(ch),
                                        lambda reason, ch=ch: self._sensor_dropped(ch, reason))
                 self.sensors = tuple(c for c in SENSOR_CHANNELS if c in (*self.sensors, ch))
 
@@ -241,6 +243,8 @@ class Service:
         self._between_ticks.put(action)
 
     def _run_between_ticks(self) -> bool:
+        if self._between_ticks.empty():  # the runner's thread is the one taker: not empty stays so
+            return False
         sent = False
         while True:
             try:
@@ -300,14 +304,31 @@ class Service:
         """A decoded sample to the inbox, unless it carries no news: a scan with no usable return
         or a frame identical to the last (a frozen driver) is counted and does not make the input
         fresh, so the watchdog stops the car at its deadline as if it were silent."""
-        why = None
-        if channel == "scan" and not wd.scan_usable(value):
-            why = "invalid"
-        elif channel == "image" and self._frames.repeated(value.pixels):
-            why = "frozen"
-        if why is None:
-            self.inbox.put(channel, value)
-            return
+        self._sensor_callback(channel)(value)
+
+    def _sensor_callback(self, channel: str) -> Callable[[Any], None]:
+        """What :meth:`_on_sensor` does for ``channel``, as one callable for its subscriber: ~210
+        samples a simulated second go through it on the receive thread in front of each clock, so
+        the channel's checks are chosen here, once, and the rest go straight to the inbox."""
+        if channel == "scan":
+            return self._on_scan
+        if channel == "image":
+            return self._on_image
+        return functools.partial(self.inbox.put, channel)
+
+    def _on_scan(self, value) -> None:
+        if wd.scan_usable(value):
+            self.inbox.put("scan", value)
+        else:
+            self._sensor_rejected("scan", "invalid")
+
+    def _on_image(self, value) -> None:
+        if self._frames.repeated(value.pixels):
+            self._sensor_rejected("image", "frozen")
+        else:
+            self.inbox.put("image", value)
+
+    def _sensor_rejected(self, channel: str, why: str) -> None:
         n = self.inbox.reject(channel, why)
         if n == 1 or n % 100 == 0:  # say it once, then every hundredth
             self.events.emit("sensor_rejected", channel=channel, why=why, count=n)
@@ -350,7 +371,7 @@ class Service:
             else:
                 storage[keys[0]] = value
                 storage[keys[1]] = received
-        while True:
+        while not self._goal_queue.empty():  # the runner's thread is the one taker (an Empty raised costs more)
             try:
                 command = self._goal_queue.get_nowait()
             except queue.Empty:

@@ -49,6 +49,52 @@ def test_a_repeated_frame_is_told_from_a_noisy_one():
     assert not frames.repeated(Image(0.0, frame).pixels)
 
 
+def _gathered_scan_usable(s: Scan) -> bool:
+    """scan_usable as numpy says it (the expression the compiled count must agree with)."""
+    ok = np.count_nonzero((s.ranges >= s.range_min) & (s.ranges <= s.range_max))
+    return bool(ok >= max(1, wd.MIN_VALID_BEAMS * len(s.ranges)))
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast")  # numpy's, at the 1e39 limits
+def test_the_compiled_scan_count_agrees_with_numpy_at_the_range_limits():
+    # float32 ranges against Python float limits compare in float32, as numpy does: a beam at
+    # float32(0.06) (below the double 0.06) is within range_min 0.06
+    edge = np.float32(0.06)
+    rng = np.random.default_rng(3)
+    for lo, hi in ((0.06, 10.0), (0.1, 0.3), (float(edge), 5.0), (0.0, 1e39), (-1e39, 2.0), (np.nan, 10.0)):
+        for _ in range(200):
+            r = rng.choice(np.array([edge, np.nextafter(edge, 0), 10.0, np.nextafter(np.float32(10), 20), 2.0,
+                                     np.nan, np.inf, -np.inf, 0.3], np.float32), int(rng.integers(0, 120)))
+            s = Scan(0.0, 0.0, 0.01, lo, hi, np.frombuffer(r.tobytes(), np.float32))  # read-only, as decoded
+            assert wd.scan_usable(s) is _gathered_scan_usable(s), (lo, hi, r)
+    one = Scan(0.0, 0.0, 0.01, 0.06, 10.0, np.array([edge], np.float32))
+    assert wd.scan_usable(one) and _gathered_scan_usable(one)
+
+
+def test_a_frame_on_its_payload_is_kept_and_compared_at_the_sampled_bytes():
+    """Frames as decoded (read-only views on the payload's bytes) are kept, not sampled into a copy:
+    the answers are those of comparing the sampled bytes, mixed with writable frames too."""
+    rng = np.random.default_rng(2)
+    frame = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+
+    def received(pixels: np.ndarray) -> np.ndarray:  # as bridges.cdr.decode_image gives it: after a header
+        return np.frombuffer(b"header" + pixels.tobytes(), np.uint8, pixels.size, 6).reshape(pixels.shape)
+
+    frames = wd.FrameRepeat()
+    assert not frames.repeated(received(frame))
+    assert frames.repeated(received(frame))  # the same bytes again
+    unsampled = frame.copy()
+    unsampled.reshape(-1)[1] ^= 1  # not one of the sampled bytes: as before, still the same
+    assert frames.repeated(received(unsampled))
+    sampled = frame.copy()
+    sampled.reshape(-1)[wd.FRAME_STRIDE * 40] ^= 1
+    assert not frames.repeated(received(sampled))
+    assert frames.repeated(sampled.copy())  # a writable frame against the kept one
+    assert frames.repeated(received(sampled))  # and the kept one against a sample taken from a writable one
+    assert not frames.repeated(received(frame[:47]))  # fewer samples
+    assert not frames.repeated(frame)
+
+
 def test_refused_samples_are_counted_do_not_refresh_and_are_in_the_reason():
     clock = SimClock()
     inbox = SensorInbox(clock, stamp_age=True)  # the sim clock's: its stamps are sim time
