@@ -141,6 +141,9 @@ class ColourTable:
             colours = FrameColours(frame, self)
             for band in self.bands:
                 colours.mask(band)
+                colours.box_mask(band)
+            colours = FrameColours(frame, self)
+            colours.box_mask(self.bands[0])  # (a box the band shares with others: filled)
 
     def scan(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(rows, cols, bits, spans) of a frame: per row and per column the OR of its pixels' band
@@ -231,6 +234,30 @@ class FrameColours:
             self._rows, _, self._bits, self._spans = self._table.scan(self.image)
         y0, y1, x0, x1 = _extent(self._rows, self._spans, i, r0, r1)
         return None if y0 < 0 else (y0 - r0, y1 - r0, x0, x1)
+
+    def box_mask(self, band: Band, r0: int = 0, r1: int | None = None
+                 ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+        """(mask, (y0, y1, x0, x1)): :meth:`extent`'s box of ``band``'s pixels in rows ``r0`` to
+        ``r1`` (rows counted from ``r0``) and a uint8 array of that box, nonzero exactly where the
+        band's pixels are (not always 255); None when those rows have none. Do not write it.
+
+        A detector that reads its mask only inside the box (contours, a blob's pixels) pays for no
+        frame-sized zeros. Where no other band has a pixel in the box's rows, as in most frames'
+        amber (the yellow centre line), the mask is the pass's own bit image over the box, not
+        even filled."""
+        extent = self.extent(band, r0, r1)
+        if extent is None:
+            return None
+        y0, y1, x0, x1 = extent
+        r0 = max(int(r0), 0)
+        bit = self._table.bit(band) if self._table is not None else None
+        if bit is None:
+            return self.mask(band, r0, r1)[r0 + y0:r0 + y1, x0:x1], extent
+        if _rows_only(self._rows, bit, r0 + y0, r0 + y1):
+            return self._bits[r0 + y0:r0 + y1, x0:x1], extent
+        box = np.empty((y1 - y0, x1 - x0), np.uint8)
+        _fill_box(self._bits, bit, r0 + y0, x0, box)
+        return box, extent
 
     def mask(self, band: Band, r0: int = 0, r1: int | None = None) -> np.ndarray:
         """``hue_mask`` of the frame for ``band`` (255 set), right at least in rows ``r0`` to ``r1``
@@ -384,6 +411,23 @@ def _fill_mask(bits, bit, y0, y1, x0, x1, mask):
     for y in range(y0, y1):
         for x in range(x0, x1):
             mask[y, x] = 255 if bits[y, x] & bit else 0
+
+
+@njit(cache=True, nogil=True)
+def _rows_only(rows, bit, y0, y1):
+    """Whether rows y0 to y1 hold no band bit but ``bit`` (``rows``: each row's OR of the bits)."""
+    for y in range(y0, y1):  # noqa: SIM110 (numba compiles the loop, not all() of a generator)
+        if rows[y] & ~bit:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _fill_box(bits, bit, y0, x0, out):
+    """255 where ``bits`` has ``bit``, 0 elsewhere, into ``out``: the box of ``bits`` from row y0, column x0."""
+    for y in range(out.shape[0]):
+        for x in range(out.shape[1]):
+            out[y, x] = 255 if bits[y0 + y, x0 + x] & bit else 0
 
 
 @njit(cache=True, nogil=True)

@@ -97,6 +97,10 @@ def light_bands(params: LightParams | None = None) -> tuple[Band, Band, Band]:
     return Band(p.red_hue, p.s_min, p.v_min), Band(p.amber_hue, p.s_min, p.v_min), Band(p.green_hue, p.s_min, p.v_min)
 
 
+_DEFAULTS = LightParams()
+_DEFAULT_BANDS = light_bands(_DEFAULTS)
+
+
 def read_light(image_bgr: np.ndarray, params: LightParams | None = None,
                colours: FrameColours | None = None) -> LightReading:
     """The lit lamp in a BGR frame: red, green or none, with a score and the lamp's box.
@@ -104,7 +108,7 @@ def read_light(image_bgr: np.ndarray, params: LightParams | None = None,
     ``colours``: the frame's shared colour work (a FrameColours of this very image), when other
     detectors read the frame too; the verdict is the same with or without it.
     Raises ValueError for anything that is not an HxWx3 uint8 image of at least 16 px a side."""
-    p = params or LightParams()
+    p = params or _DEFAULTS  # (frozen: the defaults' one instance, and its bands, made once)
     img = check_bgr(image_bgr, "read_light")
     if colours is None:
         colours = FrameColours(img)
@@ -112,12 +116,12 @@ def read_light(image_bgr: np.ndarray, params: LightParams | None = None,
     r0, r1 = int(p.band[0] * h), max(int(p.band[1] * h), int(p.band[0] * h) + 1)
     max_px = max(p.min_px, int(p.max_px_frac * h))
     best = LightReading(NONE, 0.0, None)
-    for (state, lit_v), band in zip(((RED, p.lit_v), (AMBER, p.amber_lit_v), (GREEN, p.lit_v)), light_bands(p),
-                                    strict=True):
-        extent = colours.extent(band, r0, r1)
-        if extent is None:  # no pixel of the band in the rows: no blob
+    bands = _DEFAULT_BANDS if p is _DEFAULTS else light_bands(p)
+    for (state, lit_v), band in zip(((RED, p.lit_v), (AMBER, p.amber_lit_v), (GREEN, p.lit_v)), bands, strict=True):
+        boxed = colours.box_mask(band, r0, r1)
+        if boxed is None:  # no pixel of the band in the rows: no blob
             continue
-        mask = colours.mask(band, r0, r1)[r0:r1]  # (per pixel: the band's rows of the frame's mask)
+        mask, extent = boxed  # (the band's pixels over their box in the rows: all a lamp's tests read of it)
         found = _best_lamp(mask, extent, lambda y0, y1: colours.hsv_rows(r0 + y0, r0 + y1)[r0:r1], max_px, p, lit_v)
         if found is not None and found[0] > best.score:
             score, (x0, y0, x1, y1) = found
@@ -133,13 +137,14 @@ def find_red_light(image_bgr: np.ndarray, params: LightParams | None = None) -> 
 
 def _best_lamp(mask: np.ndarray, extent: tuple[int, int, int, int], hsv_of: Callable[[int, int], np.ndarray],
                max_px: int, p: LightParams, lit_v: int):
-    """(score, (x0, y0, x1, y1)) of the best lamp-like blob of ``mask``, or None. ``extent`` (y0,
-    y1, x0, x1) holds all of the mask's pixels: the contours are traced there (the same contours,
-    at a fraction of the frame's cost). ``hsv_of(y0, y1)`` gives the HSV image with at least
+    """(score, (x0, y0, x1, y1)) of the best lamp-like blob, or None. ``mask`` is the band's
+    pixels (nonzero) over ``extent`` (y0, y1, x0, x1), the box of all of them in the searched
+    rows: the contours are traced there (the same contours as in the rows' whole mask, at a
+    fraction of its cost). ``hsv_of(y0, y1)`` gives the HSV image with at least
     those rows converted, asked for only once a blob is worth judging, for the rows its tests read
     (the housing ring is at most ``ring`` of the lamp outside it)."""
     y0, y1, x0, x1 = extent
-    contours, _ = cv2.findContours(mask[y0:y1, x0:x1], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x0, y0))
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x0, y0))
     best = None
     for c in contours:
         x, y, w, h = cv2.boundingRect(c)
@@ -149,7 +154,7 @@ def _best_lamp(mask: np.ndarray, extent: tuple[int, int, int, int], hsv_of: Call
         hsv = hsv_of(y - k, y + h + k)
         value = hsv[..., 2]
         box = _lamp_square(value, x, y, w, h)
-        found = _judge_lamp(mask, value, box, p, lit_v)
+        found = _judge_lamp(mask, (y0, x0), value, box, p, lit_v)
         if found is not None and (best is None or found > best[0]) and not _painted(c, hsv, x, y, w, h, p):
             best = (found, box)
     return best
@@ -199,14 +204,16 @@ def _lamp_square(value: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[int
     return x0, y0, x0 + s, y0 + s
 
 
-def _judge_lamp(mask: np.ndarray, value: np.ndarray, box: tuple[int, int, int, int], p: LightParams,
-                lit_v: int) -> float | None:
-    """The lamp score of ``box`` (fill times housing darkness), None when a test fails."""
+def _judge_lamp(mask: np.ndarray, origin: tuple[int, int], value: np.ndarray, box: tuple[int, int, int, int],
+                p: LightParams, lit_v: int) -> float | None:
+    """The lamp score of ``box`` (fill times housing darkness), None when a test fails. ``mask``:
+    the band's pixels (nonzero) over a box from row and column ``origin`` that holds ``box``;
+    ``value``: the V channel of the searched rows."""
     x0, y0, x1, y1 = box
-    rows, cols = mask.shape
+    rows, cols = value.shape
     size = x1 - x0
     v_box = value[y0:y1, x0:x1]
-    m_box = mask[y0:y1, x0:x1] > 0
+    m_box = mask[y0 - origin[0]:y1 - origin[0], x0 - origin[1]:x1 - origin[1]] > 0
     fill = float(np.count_nonzero(m_box | (v_box >= p.core_v))) / v_box.size
     if fill < p.fill_min:
         return None

@@ -98,6 +98,10 @@ def sign_band(params: SignParams | None = None) -> Band:
     return Band(p.red_hue, p.s_min, p.v_min)
 
 
+_DEFAULTS = SignParams()
+_DEFAULT_BAND = sign_band(_DEFAULTS)
+
+
 def detect_stop_signs(image_bgr: np.ndarray, model: YoloOnnx | None = None,
                       params: SignParams | None = None, colours: FrameColours | None = None) -> list[Detection]:
     """Stop signs in a BGR frame, best first: the classical backend, or ``model``'s when given.
@@ -108,13 +112,14 @@ def detect_stop_signs(image_bgr: np.ndarray, model: YoloOnnx | None = None,
     if model is not None:
         return model.detect(image_bgr)
     img = check_bgr(image_bgr, "detect_stop_signs")
-    p = params or SignParams()
+    p = params or _DEFAULTS  # (frozen: the defaults' one instance, and its band, made once)
     if colours is None:
         colours = FrameColours(img)
-    extent = colours.extent(sign_band(p))
+    band = _DEFAULT_BAND if p is _DEFAULTS else sign_band(p)
+    extent = colours.extent(band)
     if extent is None:  # not a red pixel: no sign
         return []
-    red = colours.mask(sign_band(p))
+    red = colours.mask(band)
     y0, y1, x0, x1 = extent  # (all the red: its contours traced there are the frame's)
     contours, _ = cv2.findContours(red[y0:y1, x0:x1], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x0, y0))
     out = []

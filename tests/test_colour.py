@@ -102,3 +102,30 @@ def test_contours_traced_in_the_masks_extent_are_the_frames():
         whole, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         crop, _ = cv2.findContours(mask[y:y + h, x:x + w], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x, y))
         assert len(whole) == len(crop) and all(np.array_equal(a, b) for a, b in zip(whole, crop, strict=True))
+
+
+def test_box_mask_is_the_masks_box_whether_viewed_or_filled(table):
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (48, 96, 3), dtype=np.uint8)
+    img[:, 48:], img[24:] = 128, 128  # grey on the right and below ...
+    img[30:40, 60:70] = (0, 200, 230)  # ... but for an amber patch, alone in its rows
+    amber = light_bands()[1]
+    viewed = filled = 0
+    for colours in (FrameColours(img, table), FrameColours(img)):
+        for band in table.bands:
+            for r0, r1 in ((0, None), (30, 40), (28, 45), (0, 20), (41, 48)):
+                boxed, extent = colours.box_mask(band, r0, r1), colours.extent(band, r0, r1)
+                if extent is None:
+                    assert boxed is None
+                    continue
+                mask, box = boxed
+                y0, y1, x0, x1 = box
+                assert box == extent
+                whole = colours.mask(band)[max(r0, 0):r1]
+                assert np.array_equal(mask > 0, whole[y0:y1, x0:x1] > 0), (band, r0, r1)
+                assert np.count_nonzero(whole) == np.count_nonzero(mask)  # the box holds them all
+                is_view = mask.base is not None and colours._bits is not None and np.shares_memory(mask, colours._bits)
+                viewed += is_view
+                filled += not is_view
+    assert FrameColours(img, table).box_mask(amber, 30, 40)[0].base is not None  # alone in its rows: a view
+    assert viewed and filled
