@@ -111,7 +111,7 @@ class ColourTable:
         self._pre = _pretest(min(b.s_min for b in self.bands), min(b.v_min for b in self.bands))
         table = np.zeros(1 << 24, dtype=np.uint8)
         same = arithmetic
-        rows, cols, mine = np.zeros(1024, np.uint8), np.zeros(1024, np.uint8), np.zeros((1024, 1024), np.uint8)
+        rows, cols, mine = np.zeros(1024, np.uint8), np.zeros(1024, np.uint8), np.empty(1024 * 1024, np.uint8)
         spans = np.empty((2, 1024, len(self.bands)), np.int32)
         chunk = 1 << 20  # 16 slices of the colour cube: a few MB at a time, not 200
         for start in range(0, 1 << 24, chunk):
@@ -124,10 +124,9 @@ class ColourTable:
                 bit = hue_mask(hsv, band.hue, band.s_min, band.v_min).reshape(-1)
                 part |= (bit >> 7) << i  # 255 -> 1 << i
             if same:
-                mine[:] = 0
                 spans[0], spans[1] = -1, 0
                 _scan(every, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, mine, spans)
-                same = np.array_equal(mine.reshape(-1), part)
+                same = np.array_equal(mine, part)
         self.arithmetic = same  # whether the pass computes the bits (else it looks them up)
         self._table = None if same else table
         self._index = {band: i for i, band in enumerate(self.bands)}
@@ -154,12 +153,16 @@ class ColourTable:
         pixels of each: the yellow centre line is in the amber lamp band and in half the rows."""
         img = np.ascontiguousarray(image_bgr)
         h, w = img.shape[:2]
-        rows, cols, bits = np.zeros(h, np.uint8), np.zeros(w, np.uint8), np.zeros((h, w), np.uint8)
+        rows, cols = np.zeros(h, np.uint8), np.zeros(w, np.uint8)
         spans = np.empty((2, h, len(self.bands)), np.int32)
         spans[0], spans[1] = -1, 0
         if self._table is None:
-            _scan(img, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, bits, spans)
+            # (the pass writes every pixel of the bits, its first test's then the bands': no zeros first)
+            buf = np.empty((h * w + 7) // 8 * 8, np.uint8)
+            _scan(img, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, buf, spans)
+            bits = buf[:h * w].reshape(h, w)
         else:
+            bits = np.zeros((h, w), np.uint8)
             _scan_table(img, self._table, rows, cols, bits, spans)
         return rows, cols, bits, spans
 
@@ -325,15 +328,16 @@ def _pretest(s_min: int, v_min: int) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _scan(img, pre, tabs, sdiv, hdiv, rows, cols, bits, spans):
+def _scan(img, pre, tabs, sdiv, hdiv, rows, cols, cand, spans):
     """ColourTable.scan's pass: a first test on every pixel (value and spread; no branch, so the
     compiler vectorises it), then OpenCV's HSV arithmetic and the bands only where it passed.
+    ``cand`` (uint8, the pixels rounded up to 8, any content): the first test's 0 or 1 per pixel,
+    then each candidate's band bits, so that its first h * w are the bits image on return.
     ``spans`` (-1s and 0s on entry): each row's first and past-last column of each band."""
     h, w = img.shape[0], img.shape[1]
     n = h * w
     flat = img.reshape(n * 3)
     v_min, c, k256 = np.float32(pre[0]), np.float32(pre[1]), np.float32(256)
-    cand = np.empty((n + 7) // 8 * 8, np.uint8)
     cand[n:] = 0
     for p in range(n):  # (float32 lanes, exact: 256 d and c v are integers below 2^17; numba widens integers to 64 bits)
         b, g, r = np.float32(flat[3 * p]), np.float32(flat[3 * p + 1]), np.float32(flat[3 * p + 2])
@@ -350,9 +354,9 @@ def _scan(img, pre, tabs, sdiv, hdiv, rows, cols, bits, spans):
                     if cand[p]:
                         out = _hsv_bits(np.int64(flat[3 * p]), np.int64(flat[3 * p + 1]), np.int64(flat[3 * p + 2]),
                                         hue_bits, s_bits, v_bits, sdiv, hdiv)
+                        cand[p] = out  # (0 for a candidate in no band, as for the pixels that failed the test)
                         if out:
                             x = p - p0
-                            bits[y, x] = out
                             cols[x] |= out
                             acc |= out
                             _span(spans, y, x, out)
