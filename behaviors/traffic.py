@@ -29,6 +29,7 @@ from py_trees.common import Access, Status
 from behaviors.base import SCAN_IN_MAP_KEYS, Key, Param, RaceBehaviour
 from behaviors.proposals import Priority
 from behaviors.registry import register
+from skills import stoplight
 from skills.colour import ColourTable, FrameColours
 from skills.homography import Homography
 from skills.maps import MapError, load_map
@@ -136,6 +137,7 @@ class SharedColours:
         if self.table is None:
             self.table = ColourTable([*light_bands(), sign_band()])
             self.table.warm()  # its kernels loaded (or compiled) now
+            stoplight.warm()  # and read_light's judging kernels
 
     def of(self, image) -> FrameColours:
         """The FrameColours of ``image`` (a bridges.types.Image), made at its first reader."""

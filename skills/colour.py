@@ -212,13 +212,21 @@ class FrameColours:
         h = self.image.shape[0]
         y0, y1 = max(int(y0), 0), min(int(y1), h)
         if self._hsv is None:
-            self._hsv, self._done = np.empty(self.image.shape, dtype=np.uint8), np.zeros(h, dtype=bool)
-        if y0 < y1:
-            todo = np.flatnonzero(~self._done[y0:y1])
-            if todo.size:
-                lo, hi = y0 + int(todo[0]), y0 + int(todo[-1]) + 1
-                cv2.cvtColor(self.image[lo:hi], cv2.COLOR_BGR2HSV, dst=self._hsv[lo:hi])
-                self._done[lo:hi] = True
+            self._hsv, self._done = np.empty(self.image.shape, dtype=np.uint8), (0, 0)
+        lo, hi = self._done  # the converted rows are one run: no per-row flags to search and set
+        if y0 >= y1 or (lo <= y0 and y1 <= hi):
+            return self._hsv
+        if lo == hi:
+            lo, hi = y0, y1
+            cv2.cvtColor(self.image[lo:hi], cv2.COLOR_BGR2HSV, dst=self._hsv[lo:hi])
+        else:  # widen the run to take the rows asked for (those between too: a few rows of a small window)
+            if y0 < lo:
+                cv2.cvtColor(self.image[y0:lo], cv2.COLOR_BGR2HSV, dst=self._hsv[y0:lo])
+                lo = y0
+            if hi < y1:
+                cv2.cvtColor(self.image[hi:y1], cv2.COLOR_BGR2HSV, dst=self._hsv[hi:y1])
+                hi = y1
+        self._done = (lo, hi)
         return self._hsv
 
     def extent(self, band: Band, r0: int = 0, r1: int | None = None) -> tuple[int, int, int, int] | None:

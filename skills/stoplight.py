@@ -40,6 +40,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from numba import njit
 
 from skills import quantiles
 from skills.colour import Band, Box, FrameColours, check_bgr
@@ -129,6 +130,19 @@ def read_light(image_bgr: np.ndarray, params: LightParams | None = None,
     return best
 
 
+def warm() -> None:
+    """Load (or compile) the judging kernels for the arrays read_light gives them (a mask that is
+    a view of the colour pass's bits or a box of its own, the V channel of an HSV image), so that
+    the first lamp a camera leaf judges does not pay for it in a tick."""
+    hsv = np.zeros((8, 8, 3), np.uint8)
+    box = np.ones((4, 4), np.uint8)
+    for mask in (box, np.ones((8, 8), np.uint8)[2:6, 2:6]):
+        _lamp_pixels(mask, 2, 2, hsv[..., 2], 3, 3, 5, 5, 2, 2, 6, 6, 200, 120)
+    edge = _blob_pixels(box, hsv[1:5, 1:5])[0]
+    _hot_sums(hsv[..., 2][2:5, 2:6])
+    _pale_edge(edge, hsv[1:5, 1:5], 1.0, 1.0)
+
+
 def find_red_light(image_bgr: np.ndarray, params: LightParams | None = None) -> Box | None:
     """The box of a lit red lamp in the frame, or None (also when the light shows green)."""
     reading = read_light(image_bgr, params)
@@ -171,20 +185,65 @@ def _painted(contour: np.ndarray, hsv: np.ndarray, x: int, y: int, w: int, h: in
     win = hsv[Y0:Y1, X0:X1]
     blob = np.zeros(win.shape[:2], dtype=np.uint8)
     cv2.drawContours(blob, [contour - np.array([X0, Y0])], -1, 1, -1)
-    cross = np.ones((3, 3), np.uint8)
-    inner = cv2.erode(blob, cross)
-    edge = cv2.dilate(blob, cross) > inner  # one pixel either side of the contour
-    inside = blob > 0
-    s, v = win[..., 1], win[..., 2]
-    lit = quantiles.percentile(v[inside], 90)
-    sat = quantiles.median(s[inside])
-    pale = (v >= p.rim_v * lit) & (s <= p.rim_s * sat)
-    if np.count_nonzero(pale & edge) > p.rim_max * np.count_nonzero(edge):
+    # The blob's 3x3 erosion (``inner``) and the pixels its 3x3 dilation adds to it (``edge``: one
+    # pixel either side of the contour), as cv2.erode/dilate make them, and the V and S channels
+    # gathered where they are read: one kernel, not a dozen numpy and OpenCV calls.
+    edge, v_in, s_in, v_inner, v_rim = _blob_pixels(blob, win)
+    lit = quantiles.percentile(v_in, 90)
+    sat = quantiles.median(s_in)
+    n_pale, n_edge = _pale_edge(edge, win, p.rim_v * lit, p.rim_s * sat)
+    if n_pale > p.rim_max * n_edge:
         return True
-    if not inner.any():
+    if not v_inner.size:
         return False
-    core = quantiles.median(v[inner > 0])
-    return core < p.saturated_v and quantiles.median(v[inside & (inner == 0)]) >= core
+    core = quantiles.median(v_inner)
+    return core < p.saturated_v and quantiles.median(v_rim) >= core
+
+
+@njit(cache=True, nogil=True)
+def _blob_pixels(blob, win):
+    """(edge, V inside, S inside, V of the 3x3 erosion, V of the rest of the inside) of a 0/1
+    ``blob`` over the HSV window ``win``: cv2.erode/dilate with a 3x3 square, whose default border
+    neither erodes nor dilates (the in-frame neighbours only); edge is 1 where the dilation
+    exceeds the erosion. The pixels come in row order, as numpy's boolean indexing gives them."""
+    h, w = blob.shape
+    edge = np.zeros((h, w), np.uint8)
+    n = h * w
+    v_in, s_in, v_inner, v_rim = (np.empty(n, np.uint8), np.empty(n, np.uint8), np.empty(n, np.uint8),
+                                  np.empty(n, np.uint8))
+    n_in = n_inner = n_rim = 0
+    for y in range(h):
+        for x in range(w):
+            lo, hi = np.uint8(1), np.uint8(0)
+            for yy in range(max(y - 1, 0), min(y + 2, h)):
+                for xx in range(max(x - 1, 0), min(x + 2, w)):
+                    b = blob[yy, xx]
+                    lo = min(lo, b)
+                    hi = max(hi, b)
+            edge[y, x] = 1 if hi > lo else 0
+            if blob[y, x]:
+                v_in[n_in], s_in[n_in] = win[y, x, 2], win[y, x, 1]
+                n_in += 1
+                if lo:
+                    v_inner[n_inner] = win[y, x, 2]
+                    n_inner += 1
+                else:
+                    v_rim[n_rim] = win[y, x, 2]
+                    n_rim += 1
+    return edge, v_in[:n_in], s_in[:n_in], v_inner[:n_inner], v_rim[:n_rim]
+
+
+@njit(cache=True, nogil=True)
+def _pale_edge(edge, win, v_at, s_at):
+    """(edge pixels with V >= ``v_at`` and S <= ``s_at``, edge pixels)."""
+    n_pale = n_edge = 0
+    for y in range(edge.shape[0]):
+        for x in range(edge.shape[1]):
+            if edge[y, x]:
+                n_edge += 1
+                if np.float64(win[y, x, 2]) >= v_at and np.float64(win[y, x, 1]) <= s_at:
+                    n_pale += 1
+    return n_pale, n_edge
 
 
 def _lamp_square(value: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[int, int, int, int]:
@@ -195,13 +254,30 @@ def _lamp_square(value: np.ndarray, x: int, y: int, w: int, h: int) -> tuple[int
     s = min(w, h)
     if w == h:
         return x, y, x + w, y + h
-    v = value[y:y + h, x:x + w]
-    hot = v >= max(int(v.max()) - 10, 1)
-    ys, xs = np.nonzero(hot)
-    cx, cy = x + float(xs.mean()) + 0.5, y + float(ys.mean()) + 0.5
+    n, sx, sy = _hot_sums(value[y:y + h, x:x + w])
+    cx, cy = x + sx / n + 0.5, y + sy / n + 0.5  # (numpy's mean of the indices: their exact sum in float64 over n)
     x0 = int(round(min(max(cx - s / 2, x), x + w - s)))
     y0 = int(round(min(max(cy - s / 2, y), y + h - s)))
     return x0, y0, x0 + s, y0 + s
+
+
+@njit(cache=True, nogil=True)
+def _hot_sums(v):
+    """(count, sum of columns, sum of rows) of the pixels of ``v`` within 10 of its brightest
+    (and at least 1): the brightest part of a blob, whose mean place is the lamp's centre."""
+    top = 0
+    for y in range(v.shape[0]):
+        for x in range(v.shape[1]):
+            top = max(top, np.int64(v[y, x]))
+    at = max(top - 10, 1)
+    n = sx = sy = 0
+    for y in range(v.shape[0]):
+        for x in range(v.shape[1]):
+            if v[y, x] >= at:
+                n += 1
+                sx += x
+                sy += y
+    return n, float(sx), float(sy)
 
 
 def _judge_lamp(mask: np.ndarray, origin: tuple[int, int], value: np.ndarray, box: tuple[int, int, int, int],
@@ -212,33 +288,64 @@ def _judge_lamp(mask: np.ndarray, origin: tuple[int, int], value: np.ndarray, bo
     x0, y0, x1, y1 = box
     rows, cols = value.shape
     size = x1 - x0
-    v_box = value[y0:y1, x0:x1]
-    m_box = mask[y0 - origin[0]:y1 - origin[0], x0 - origin[1]:x1 - origin[1]] > 0
-    fill = float(np.count_nonzero(m_box | (v_box >= p.core_v))) / v_box.size
+    k = max(1, int(round(p.ring * size)))
+    X0, Y0, X1, Y1 = max(x0 - k, 0), max(y0 - k, 0), min(x1 + k, cols), min(y1 + k, rows)
+    # The box's lamp pixels (coloured or white-hot) and coloured values, the ring's (the window
+    # but the box) brightest value and dark pixels: one kernel over the window.
+    n_lamp, coloured, around_max, n_dark = _lamp_pixels(mask, origin[0], origin[1], value, x0, y0, x1, y1,
+                                                        X0, Y0, X1, Y1, p.core_v, p.dark_v)
+    n_box = (y1 - y0) * (x1 - x0)
+    fill = float(n_lamp) / n_box
     if fill < p.fill_min:
         return None
-    coloured = v_box[m_box]
     if coloured.size == 0:
         return None
     lit = quantiles.percentile(coloured, 90)
-    k = max(1, int(round(p.ring * size)))
-    X0, Y0, X1, Y1 = max(x0 - k, 0), max(y0 - k, 0), min(x1 + k, cols), min(y1 + k, rows)
-    outer = value[Y0:Y1, X0:X1]
-    around = outer.copy()
-    around[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = 0  # the lamp's own white-hot centre may outshine it
-    # A lamp is the brightest thing around it; a painted red (a stop sign, clothing) is darker
-    # than the white beside it, however the exposure scales both.
+    # A lamp is the brightest thing around it (its own white-hot centre may outshine the ring,
+    # so the box is left out); a painted red (a stop sign, clothing) is darker than the white
+    # beside it, however the exposure scales both.
     need = lit_v if size > p.small_px else p.small_lit_v
-    if lit < need or lit < p.brightest * float(around.max()):
+    if lit < need or lit < p.brightest * float(around_max):
         return None
-    n_ring = outer.size - v_box.size
+    n_ring = (Y1 - Y0) * (X1 - X0) - n_box
     if n_ring < 0.5 * ((size + 2 * k) ** 2 - size * size):  # mostly off the frame: no housing to see
         return None
-    dark = (np.count_nonzero(outer < p.dark_v) - np.count_nonzero(v_box < p.dark_v)) / n_ring
+    dark = n_dark / n_ring
     if dark < p.housing_min:
         return None
     score = float(dark * min(1.0, fill / 0.79))
     return score if score >= p.min_score else None
+
+
+@njit(cache=True, nogil=True)
+def _lamp_pixels(mask, oy, ox, value, x0, y0, x1, y1, X0, Y0, X1, Y1, core_v, dark_v):
+    """For the box (x0, y0)-(x1, y1) inside the window (X0, Y0)-(X1, Y1) of ``value``: the box's
+    pixels in the band (``mask`` nonzero; its box starts at row ``oy``, column ``ox``) or at
+    ``core_v`` and more, the band pixels' values in row order (as numpy's boolean indexing),
+    and, over the window but the box, the largest value (0 for none) and the count under ``dark_v``."""
+    n_lamp = 0
+    coloured = np.empty((y1 - y0) * (x1 - x0), np.uint8)
+    n_col = 0
+    for y in range(y0, y1):
+        for x in range(x0, x1):
+            v = value[y, x]
+            if mask[y - oy, x - ox]:
+                coloured[n_col] = v
+                n_col += 1
+                n_lamp += 1
+            elif v >= core_v:
+                n_lamp += 1
+    around_max = 0
+    n_dark = 0
+    for y in range(Y0, Y1):
+        for x in range(X0, X1):
+            if y0 <= y < y1 and x0 <= x < x1:
+                continue
+            v = value[y, x]
+            around_max = max(around_max, np.int64(v))
+            if v < dark_v:
+                n_dark += 1
+    return n_lamp, coloured[:n_col], around_max, n_dark
 
 
 class LightState:

@@ -155,3 +155,42 @@ def test_traffic_map_file_errors_name_the_file(tmp_path):
     good = tmp_path / "good.json"
     good.write_text(json.dumps({"traffic_lights": [{"x": 1, "y": 2, "yaw": 0.5}]}))
     assert load_traffic_map(good) == [MappedLight(1.0, 2.0, 0.5)]
+
+
+def test_the_blob_kernels_are_opencvs_erode_dilate_and_numpys_indexing():
+    from skills.stoplight import _blob_pixels, _hot_sums, _lamp_pixels, _pale_edge
+
+    rng = np.random.default_rng(7)
+    cross = np.ones((3, 3), np.uint8)
+    for _ in range(60):
+        h, w = int(rng.integers(1, 14)), int(rng.integers(1, 14))
+        blob = (rng.random((h, w)) < rng.uniform(0.2, 0.95)).astype(np.uint8)  # ragged, touching the border
+        win = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        inner = cv2.erode(blob, cross)
+        edge = cv2.dilate(blob, cross) > inner
+        inside = blob > 0
+        got_edge, v_in, s_in, v_inner, v_rim = _blob_pixels(blob, win)
+        assert np.array_equal(got_edge > 0, edge)
+        assert np.array_equal(v_in, win[..., 2][inside]) and np.array_equal(s_in, win[..., 1][inside])
+        assert np.array_equal(v_inner, win[..., 2][inner > 0])
+        assert np.array_equal(v_rim, win[..., 2][inside & (inner == 0)])
+        v_at, s_at = rng.uniform(0, 255), rng.uniform(0, 255)
+        pale = (win[..., 2] >= v_at) & (win[..., 1] <= s_at)
+        assert _pale_edge(got_edge, win, v_at, s_at) == (np.count_nonzero(pale & edge), np.count_nonzero(edge))
+        value, mask = win[..., 2], (rng.random((h + 4, w + 4)) < 0.5).astype(np.uint8) * 3
+        y0, x0 = int(rng.integers(0, h)), int(rng.integers(0, w))
+        y1, x1 = int(rng.integers(y0 + 1, h + 1)), int(rng.integers(x0 + 1, w + 1))
+        Y0, X0, Y1, X1 = max(y0 - 2, 0), max(x0 - 1, 0), min(y1 + 1, h), min(x1 + 2, w)
+        n_lamp, coloured, around_max, n_dark = _lamp_pixels(mask, -2, -1, value, x0, y0, x1, y1, X0, Y0, X1, Y1, 200, 120)
+        m_box, v_box = mask[y0 + 2:y1 + 2, x0 + 1:x1 + 1] > 0, value[y0:y1, x0:x1]
+        around = value[Y0:Y1, X0:X1].copy()
+        around[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0] = 0
+        assert n_lamp == np.count_nonzero(m_box | (v_box >= 200))
+        assert np.array_equal(coloured, v_box[m_box])
+        assert around_max == around.max()
+        assert n_dark == np.count_nonzero(value[Y0:Y1, X0:X1] < 120) - np.count_nonzero(v_box < 120)
+        v = value[y0:y1, x0:x1]
+        ys, xs = np.nonzero(v >= max(int(v.max()) - 10, 1))
+        if xs.size:
+            n, sx, sy = _hot_sums(v)
+            assert (n, sx / n, sy / n) == (xs.size, float(xs.mean()), float(ys.mean()))
