@@ -111,7 +111,7 @@ class ColourTable:
         self._pre = _pretest(min(b.s_min for b in self.bands), min(b.v_min for b in self.bands))
         table = np.zeros(1 << 24, dtype=np.uint8)
         same = arithmetic
-        rows, cols, mine = np.zeros(1024, np.uint8), np.zeros(1024, np.uint8), np.empty(1024 * 1024, np.uint8)
+        rows, cols, mine = np.zeros(1024, np.uint8), np.zeros(1024, np.uint8), np.empty((1024, 1024), np.uint8)
         spans = np.empty((2, 1024, len(self.bands)), np.int32)
         chunk = 1 << 20  # 16 slices of the colour cube: a few MB at a time, not 200
         for start in range(0, 1 << 24, chunk):
@@ -126,7 +126,7 @@ class ColourTable:
             if same:
                 spans[0], spans[1] = -1, 0
                 _scan(every, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, mine, spans)
-                same = np.array_equal(mine, part)
+                same = np.array_equal(mine.reshape(-1), part)
         self.arithmetic = same  # whether the pass computes the bits (else it looks them up)
         self._table = None if same else table
         self._index = {band: i for i, band in enumerate(self.bands)}
@@ -157,10 +157,8 @@ class ColourTable:
         spans = np.empty((2, h, len(self.bands)), np.int32)
         spans[0], spans[1] = -1, 0
         if self._table is None:
-            # (the pass writes every pixel of the bits, its first test's then the bands': no zeros first)
-            buf = np.empty((h * w + 7) // 8 * 8, np.uint8)
-            _scan(img, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, buf, spans)
-            bits = buf[:h * w].reshape(h, w)
+            bits = np.empty((h, w), np.uint8)  # (the pass writes every pixel of it: no zeros first)
+            _scan(img, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, bits, spans)
         else:
             bits = np.zeros((h, w), np.uint8)
             _scan_table(img, self._table, rows, cols, bits, spans)
@@ -336,35 +334,38 @@ def _pretest(s_min: int, v_min: int) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _scan(img, pre, tabs, sdiv, hdiv, rows, cols, cand, spans):
-    """ColourTable.scan's pass: a first test on every pixel (value and spread; no branch, so the
-    compiler vectorises it), then OpenCV's HSV arithmetic and the bands only where it passed.
-    ``cand`` (uint8, the pixels rounded up to 8, any content): the first test's 0 or 1 per pixel,
-    then each candidate's band bits, so that its first h * w are the bits image on return.
-    ``spans`` (-1s and 0s on entry): each row's first and past-last column of each band."""
+def _scan(img, pre, tabs, sdiv, hdiv, rows, cols, bits, spans):
+    """ColourTable.scan's pass, a row at a time while the row is in the cache: a first test on
+    each of its pixels (value and spread; no branch, so the compiler vectorises it), then
+    OpenCV's HSV arithmetic and the bands only where it passed. ``bits`` (any content on entry)
+    gets every pixel's band bits (0 for most); ``spans`` (-1s and 0s on entry): each row's first
+    and past-last column of each band."""
     h, w = img.shape[0], img.shape[1]
-    n = h * w
-    flat = img.reshape(n * 3)
+    flat = img.reshape(h * w * 3)
+    out_bits = bits.reshape(h * w)
     v_min, c, k256 = np.float32(pre[0]), np.float32(pre[1]), np.float32(256)
-    cand[n:] = 0
-    for p in range(n):  # (float32 lanes, exact: 256 d and c v are integers below 2^17; numba widens integers to 64 bits)
-        b, g, r = np.float32(flat[3 * p]), np.float32(flat[3 * p + 1]), np.float32(flat[3 * p + 2])
-        v = max(b, max(g, r))
-        cand[p] = np.uint8(v >= v_min) & np.uint8((v - min(b, min(g, r))) * k256 >= c * v)
+    nw = (w + 7) // 8
+    cand = np.zeros(nw * 8, np.uint8)  # the row's tests (its tail past w stays 0)
     words = cand.view(np.uint64)  # eight pixels' tests at a time: most are all zero
     hue_bits, s_bits, v_bits = tabs[0], tabs[1], tabs[2]
     for y in range(h):
         p0 = y * w
+        for x in range(w):  # (float32 lanes, exact: 256 d and c v are integers below 2^17; numba widens integers to 64 bits)
+            q = 3 * (p0 + x)
+            b, g, r = np.float32(flat[q]), np.float32(flat[q + 1]), np.float32(flat[q + 2])
+            v = max(b, max(g, r))
+            cand[x] = np.uint8(v >= v_min) & np.uint8((v - min(b, min(g, r))) * k256 >= c * v)
+            out_bits[p0 + x] = 0
         acc = np.uint8(0)
-        for k in range(p0 // 8, (p0 + w + 7) // 8):
+        for k in range(nw):
             if words[k]:
-                for p in range(max(8 * k, p0), min(8 * k + 8, p0 + w)):
-                    if cand[p]:
-                        out = _hsv_bits(np.int64(flat[3 * p]), np.int64(flat[3 * p + 1]), np.int64(flat[3 * p + 2]),
+                for x in range(8 * k, min(8 * k + 8, w)):
+                    if cand[x]:
+                        q = 3 * (p0 + x)
+                        out = _hsv_bits(np.int64(flat[q]), np.int64(flat[q + 1]), np.int64(flat[q + 2]),
                                         hue_bits, s_bits, v_bits, sdiv, hdiv)
-                        cand[p] = out  # (0 for a candidate in no band, as for the pixels that failed the test)
                         if out:
-                            x = p - p0
+                            out_bits[p0 + x] = out
                             cols[x] |= out
                             acc |= out
                             _span(spans, y, x, out)
