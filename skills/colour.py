@@ -111,7 +111,7 @@ class ColourTable:
         self._pre = _pretest(min(b.s_min for b in self.bands), min(b.v_min for b in self.bands))
         table = np.zeros(1 << 24, dtype=np.uint8)
         same = arithmetic
-        rows, cols, mine = np.zeros(1024, np.uint8), np.zeros(1024, np.uint8), np.zeros((1024, 1024), np.uint8)
+        rows, cols, mine = np.zeros(1024, np.uint8), np.zeros(1024, np.uint8), np.empty((1024, 1024), np.uint8)
         spans = np.empty((2, 1024, len(self.bands)), np.int32)
         chunk = 1 << 20  # 16 slices of the colour cube: a few MB at a time, not 200
         for start in range(0, 1 << 24, chunk):
@@ -124,7 +124,6 @@ class ColourTable:
                 bit = hue_mask(hsv, band.hue, band.s_min, band.v_min).reshape(-1)
                 part |= (bit >> 7) << i  # 255 -> 1 << i
             if same:
-                mine[:] = 0
                 spans[0], spans[1] = -1, 0
                 _scan(every, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, mine, spans)
                 same = np.array_equal(mine.reshape(-1), part)
@@ -141,6 +140,9 @@ class ColourTable:
             colours = FrameColours(frame, self)
             for band in self.bands:
                 colours.mask(band)
+                colours.box_mask(band)
+            colours = FrameColours(frame, self)
+            colours.box_mask(self.bands[0])  # (a box the band shares with others: filled)
 
     def scan(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(rows, cols, bits, spans) of a frame: per row and per column the OR of its pixels' band
@@ -151,12 +153,14 @@ class ColourTable:
         pixels of each: the yellow centre line is in the amber lamp band and in half the rows."""
         img = np.ascontiguousarray(image_bgr)
         h, w = img.shape[:2]
-        rows, cols, bits = np.zeros(h, np.uint8), np.zeros(w, np.uint8), np.zeros((h, w), np.uint8)
+        rows, cols = np.zeros(h, np.uint8), np.zeros(w, np.uint8)
         spans = np.empty((2, h, len(self.bands)), np.int32)
         spans[0], spans[1] = -1, 0
         if self._table is None:
+            bits = np.empty((h, w), np.uint8)  # (the pass writes every pixel of it: no zeros first)
             _scan(img, self._pre, self._tabs, _SDIV, _HDIV, rows, cols, bits, spans)
         else:
+            bits = np.zeros((h, w), np.uint8)
             _scan_table(img, self._table, rows, cols, bits, spans)
         return rows, cols, bits, spans
 
@@ -206,13 +210,21 @@ class FrameColours:
         h = self.image.shape[0]
         y0, y1 = max(int(y0), 0), min(int(y1), h)
         if self._hsv is None:
-            self._hsv, self._done = np.empty(self.image.shape, dtype=np.uint8), np.zeros(h, dtype=bool)
-        if y0 < y1:
-            todo = np.flatnonzero(~self._done[y0:y1])
-            if todo.size:
-                lo, hi = y0 + int(todo[0]), y0 + int(todo[-1]) + 1
-                cv2.cvtColor(self.image[lo:hi], cv2.COLOR_BGR2HSV, dst=self._hsv[lo:hi])
-                self._done[lo:hi] = True
+            self._hsv, self._done = np.empty(self.image.shape, dtype=np.uint8), (0, 0)
+        lo, hi = self._done  # the converted rows are one run: no per-row flags to search and set
+        if y0 >= y1 or (lo <= y0 and y1 <= hi):
+            return self._hsv
+        if lo == hi:
+            lo, hi = y0, y1
+            cv2.cvtColor(self.image[lo:hi], cv2.COLOR_BGR2HSV, dst=self._hsv[lo:hi])
+        else:  # widen the run to take the rows asked for (those between too: a few rows of a small window)
+            if y0 < lo:
+                cv2.cvtColor(self.image[y0:lo], cv2.COLOR_BGR2HSV, dst=self._hsv[y0:lo])
+                lo = y0
+            if hi < y1:
+                cv2.cvtColor(self.image[hi:y1], cv2.COLOR_BGR2HSV, dst=self._hsv[hi:y1])
+                hi = y1
+        self._done = (lo, hi)
         return self._hsv
 
     def extent(self, band: Band, r0: int = 0, r1: int | None = None) -> tuple[int, int, int, int] | None:
@@ -231,6 +243,30 @@ class FrameColours:
             self._rows, _, self._bits, self._spans = self._table.scan(self.image)
         y0, y1, x0, x1 = _extent(self._rows, self._spans, i, r0, r1)
         return None if y0 < 0 else (y0 - r0, y1 - r0, x0, x1)
+
+    def box_mask(self, band: Band, r0: int = 0, r1: int | None = None
+                 ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+        """(mask, (y0, y1, x0, x1)): :meth:`extent`'s box of ``band``'s pixels in rows ``r0`` to
+        ``r1`` (rows counted from ``r0``) and a uint8 array of that box, nonzero exactly where the
+        band's pixels are (not always 255); None when those rows have none. Do not write it.
+
+        A detector that reads its mask only inside the box (contours, a blob's pixels) pays for no
+        frame-sized zeros. Where no other band has a pixel in the box's rows, as in most frames'
+        amber (the yellow centre line), the mask is the pass's own bit image over the box, not
+        even filled."""
+        extent = self.extent(band, r0, r1)
+        if extent is None:
+            return None
+        y0, y1, x0, x1 = extent
+        r0 = max(int(r0), 0)
+        bit = self._table.bit(band) if self._table is not None else None
+        if bit is None:
+            return self.mask(band, r0, r1)[r0 + y0:r0 + y1, x0:x1], extent
+        if _rows_only(self._rows, bit, r0 + y0, r0 + y1):
+            return self._bits[r0 + y0:r0 + y1, x0:x1], extent
+        box = np.empty((y1 - y0, x1 - x0), np.uint8)
+        _fill_box(self._bits, bit, r0 + y0, x0, box)
+        return box, extent
 
     def mask(self, band: Band, r0: int = 0, r1: int | None = None) -> np.ndarray:
         """``hue_mask`` of the frame for ``band`` (255 set), right at least in rows ``r0`` to ``r1``
@@ -299,33 +335,37 @@ def _pretest(s_min: int, v_min: int) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def _scan(img, pre, tabs, sdiv, hdiv, rows, cols, bits, spans):
-    """ColourTable.scan's pass: a first test on every pixel (value and spread; no branch, so the
-    compiler vectorises it), then OpenCV's HSV arithmetic and the bands only where it passed.
-    ``spans`` (-1s and 0s on entry): each row's first and past-last column of each band."""
+    """ColourTable.scan's pass, a row at a time while the row is in the cache: a first test on
+    each of its pixels (value and spread; no branch, so the compiler vectorises it), then
+    OpenCV's HSV arithmetic and the bands only where it passed. ``bits`` (any content on entry)
+    gets every pixel's band bits (0 for most); ``spans`` (-1s and 0s on entry): each row's first
+    and past-last column of each band."""
     h, w = img.shape[0], img.shape[1]
-    n = h * w
-    flat = img.reshape(n * 3)
+    flat = img.reshape(h * w * 3)
+    out_bits = bits.reshape(h * w)
     v_min, c, k256 = np.float32(pre[0]), np.float32(pre[1]), np.float32(256)
-    cand = np.empty((n + 7) // 8 * 8, np.uint8)
-    cand[n:] = 0
-    for p in range(n):  # (float32 lanes, exact: 256 d and c v are integers below 2^17; numba widens integers to 64 bits)
-        b, g, r = np.float32(flat[3 * p]), np.float32(flat[3 * p + 1]), np.float32(flat[3 * p + 2])
-        v = max(b, max(g, r))
-        cand[p] = np.uint8(v >= v_min) & np.uint8((v - min(b, min(g, r))) * k256 >= c * v)
+    nw = (w + 7) // 8
+    cand = np.zeros(nw * 8, np.uint8)  # the row's tests (its tail past w stays 0)
     words = cand.view(np.uint64)  # eight pixels' tests at a time: most are all zero
     hue_bits, s_bits, v_bits = tabs[0], tabs[1], tabs[2]
     for y in range(h):
         p0 = y * w
+        for x in range(w):  # (float32 lanes, exact: 256 d and c v are integers below 2^17; numba widens integers to 64 bits)
+            q = 3 * (p0 + x)
+            b, g, r = np.float32(flat[q]), np.float32(flat[q + 1]), np.float32(flat[q + 2])
+            v = max(b, max(g, r))
+            cand[x] = np.uint8(v >= v_min) & np.uint8((v - min(b, min(g, r))) * k256 >= c * v)
+            out_bits[p0 + x] = 0
         acc = np.uint8(0)
-        for k in range(p0 // 8, (p0 + w + 7) // 8):
+        for k in range(nw):
             if words[k]:
-                for p in range(max(8 * k, p0), min(8 * k + 8, p0 + w)):
-                    if cand[p]:
-                        out = _hsv_bits(np.int64(flat[3 * p]), np.int64(flat[3 * p + 1]), np.int64(flat[3 * p + 2]),
+                for x in range(8 * k, min(8 * k + 8, w)):
+                    if cand[x]:
+                        q = 3 * (p0 + x)
+                        out = _hsv_bits(np.int64(flat[q]), np.int64(flat[q + 1]), np.int64(flat[q + 2]),
                                         hue_bits, s_bits, v_bits, sdiv, hdiv)
                         if out:
-                            x = p - p0
-                            bits[y, x] = out
+                            out_bits[p0 + x] = out
                             cols[x] |= out
                             acc |= out
                             _span(spans, y, x, out)
@@ -384,6 +424,23 @@ def _fill_mask(bits, bit, y0, y1, x0, x1, mask):
     for y in range(y0, y1):
         for x in range(x0, x1):
             mask[y, x] = 255 if bits[y, x] & bit else 0
+
+
+@njit(cache=True, nogil=True)
+def _rows_only(rows, bit, y0, y1):
+    """Whether rows y0 to y1 hold no band bit but ``bit`` (``rows``: each row's OR of the bits)."""
+    for y in range(y0, y1):  # noqa: SIM110 (numba compiles the loop, not all() of a generator)
+        if rows[y] & ~bit:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _fill_box(bits, bit, y0, x0, out):
+    """255 where ``bits`` has ``bit``, 0 elsewhere, into ``out``: the box of ``bits`` from row y0, column x0."""
+    for y in range(out.shape[0]):
+        for x in range(out.shape[1]):
+            out[y, x] = 255 if bits[y0 + y, x0 + x] & bit else 0
 
 
 @njit(cache=True, nogil=True)
