@@ -41,10 +41,11 @@ from skills.departure import Body, drivable, plan_departure
 from skills.lane_clearance import clearance_lookup, give_way_to_walls
 from skills.maps import MapError, load_centerline, load_map
 from skills.planning import Planner, PlanningError
-from skills.pure_pursuit import PurePursuit
+from skills.pure_pursuit import PurePursuit, follow_step
 from skills.safety import rear_intrusions
 from skills.three_part import is_closed, three_part_path
 from skills.trajectory import (
+    _unwrapped_range,
     arc_lengths,
     clean_polyline,
     heading_range,
@@ -603,6 +604,7 @@ class FollowPath(RaceBehaviour):
         self.pursuit.step(slice_by_arc(warm, 0.5, 2.0, arc_lengths(warm)), 0.0, 0.1, 0.0)
         heading_range(warm)
         is_degenerate(warm)
+        follow_step(warm, arc_lengths(warm), 0.0, 0.0, 0.1, 1.0, 0.5, 1.0, 1.0)
 
     def initialise(self) -> None:
         self.resumed = True  # first tick after a start or a preemption: check the car is still on the route
@@ -675,8 +677,11 @@ class FollowPath(RaceBehaviour):
         return heading_range(ahead, 1e-6)
 
     def speed_for(self, s: float, remaining: float) -> float:
+        return self._speed(self._turn_near(s, self.p.preview + self.speed_cmd * 1.0), remaining)
+
+    def _speed(self, turn: float, remaining: float) -> float:
+        """The speed for a path that turns by ``turn`` rad near the car, ``remaining`` m from its end."""
         p = self.p
-        turn = self._turn_near(s, p.preview + self.speed_cmd * 1.0)
         v = p.speed - (p.speed - min(p.corner_speed, p.speed)) * min(1.0, turn / (math.pi / 2))
         v = min(v, math.sqrt(2.0 * p.decel * max(0.0, remaining)))
         return max(v, min(p.min_speed, p.speed))
@@ -709,6 +714,9 @@ class FollowPath(RaceBehaviour):
             if status is not None:
                 return status
         path = self.forwards
+        status = self._drive(path, pose)
+        if status is not None:
+            return status
         s = self._track(path, pose.x, pose.y)
         remaining = float(self.cum[-1]) - s
         to_end = float(np.hypot(path[-1][0] - pose.x, path[-1][1] - pose.y))
@@ -725,6 +733,43 @@ class FollowPath(RaceBehaviour):
         self.feedback_message = (f"{self.speed_cmd:.1f} m/s steer {cmd.steering:+.2f} cte {cmd.cross_track_error:+.2f} m, "
                                  f"{remaining:.1f} m to go")
         self.propose(self.speed_cmd, cmd.steering, Priority.MISSION, "following route")
+        return Status.RUNNING
+
+
+    def _drive(self, path: np.ndarray, pose) -> Status | None:
+        """The rest of :meth:`update` with the route geometry of the tick in one kernel call
+        (skills.pure_pursuit.follow_step: the same kernels as :meth:`_track`, the pursuit and
+        :meth:`speed_for`, in their order, so the same command to the bit); None where that call
+        cannot stand in for them (a path that is not a float64 array, a degenerate or non-finite
+        slice), and update takes them one by one."""
+        if (type(path) is not np.ndarray or path.dtype != np.float64 or path.ndim != 2 or path.shape[1] != 2
+                or path.shape[0] < 2 or self.pursuit.bidirectional):
+            return None
+        if path is not self.path:  # what _track does for a new route
+            self.path = path
+            self.cum = arc_lengths(path)
+            self.progress = 0.0
+            self.speed_cmd = 0.0
+        p = self.p
+        x, y = float(pose.x), float(pose.y)
+        ok, s, remaining, to_end, d, cross, tx, ty, steps = follow_step(
+            path, self.cum, self.progress, x, y, p.max_lookahead, float(self.pursuit.lookahead_for(pose.speed)),
+            CORNER_BEHIND, p.preview + self.speed_cmd * 1.0)
+        if not ok:
+            return None
+        self.progress = s
+        if to_end <= p.goal_tolerance and remaining <= p.goal_tolerance:
+            self.write("reached", (self.read("leg_version"), self.read("leg", 0)))
+            self.feedback_message = f"goal reached ({to_end:.2f} m)"
+            return Status.SUCCESS
+        cte = math.copysign(d, cross) if d > 0 else 0.0
+        steering = self.pursuit._steer(tx - x, ty - y, pose.yaw)
+        # heading_range of the corner's steps: numpy's arctan2, then the kernel's unwrapped range
+        turn = float(_unwrapped_range(np.arctan2(steps[:, 1], steps[:, 0]))) if len(steps) >= 2 else 0.0
+        self.speed_cmd = self._speed(turn, remaining)
+        self.feedback_message = (f"{self.speed_cmd:.1f} m/s steer {steering:+.2f} cte {cte:+.2f} m, "
+                                 f"{remaining:.1f} m to go")
+        self.propose(self.speed_cmd, steering, Priority.MISSION, "following route")
         return Status.RUNNING
 
 

@@ -16,6 +16,7 @@ from skills.safety import (
     BeamDirections,
     arc_corridor_returns,
     arc_curvature,
+    corridor_stats,
     slow_speed,
     stopping_distance,
 )
@@ -98,7 +99,8 @@ class ObstacleAhead(RaceBehaviour):
         # Load (or compile) the corridor kernels now, not in the first tick (a lockstep simulator
         # waits for that tick's drive command only so long).
         for k in (0.0, 1.0):
-            arc_corridor_returns(np.ones(3), np.zeros(3), 0.1, k, 0.0, 0.0, BeamDirections().of(np.zeros(3)))
+            s = arc_corridor_returns(np.ones(3), np.zeros(3), 0.1, k, 0.0, 0.0, BeamDirections().of(np.zeros(3)))
+            corridor_stats(s, 1.0, 1.0, self.p.min_points)
         self.pursuit = PurePursuit(self.p.wheelbase, 1.0, max_steering=self.p.max_steering)
         self.slow_source = f"{self.name} (slow zone)"
         self.routes = RouteCache()  # the route's cleaned form, once per route rather than per tick
@@ -121,8 +123,7 @@ class ObstacleAhead(RaceBehaviour):
         if route.degenerate:
             return 0.0
         self.pursuit.lookahead = self.pursuit.max_lookahead = reach
-        steer = self.pursuit.step(route.clean, pose.x, pose.y, pose.yaw, cleaned=True).steering
-        return arc_curvature(steer, self.p.wheelbase)
+        return arc_curvature(self.pursuit.steering(route.clean, pose.x, pose.y, pose.yaw), self.p.wheelbase)
 
     def update(self) -> Status:
         now = self.now()
@@ -150,8 +151,8 @@ class ObstacleAhead(RaceBehaviour):
         angles = scan.angles
         s = arc_corridor_returns(scan.ranges, angles, self.p.half_width, k, scan.range_min, self.p.lidar_x,
                                  self.directions.of(angles))
-        hits = int(np.count_nonzero(s <= reach))
-        nearest = float(s.min()) if len(s) else math.inf
+        # the returns within reach, the nearest, and the slow zone's: one pass over s
+        hits, nearest, slow_n, slow_kth = corridor_stats(s, reach, reach + self.p.slow_zone, self.p.min_points)
         if hits >= self.p.min_points:
             if now >= self.blocked_until:
                 self.held_reach = reach
@@ -164,10 +165,8 @@ class ObstacleAhead(RaceBehaviour):
             self.feedback_message = f"clearing ({self.blocked_until - now:.1f} s)"
             return Status.SUCCESS
         if self.p.slow_zone > 0:
-            slow = np.sort(s[s <= reach + self.p.slow_zone])
-            if len(slow) >= self.p.min_points:
-                self.slow_cap = slow_speed(float(slow[self.p.min_points - 1]), reach, self.p.slow_decel,
-                                           self.p.slow_speed)
+            if slow_n >= self.p.min_points:
+                self.slow_cap = slow_speed(slow_kth, reach, self.p.slow_decel, self.p.slow_speed)
                 self.slow_until = now + self.p.clear_s
             if now < self.slow_until:  # held like the stop, so a flickering return does not flicker the limit
                 self.arbiter.limit(self.slow_source, self.slow_cap, Priority.SAFETY, SLOW_REASON)

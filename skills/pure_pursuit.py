@@ -17,7 +17,16 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from skills.trajectory import clean_polyline, nearest_point, orient_for_heading
+from skills.trajectory import (
+    _clean_kernel,
+    _degenerate_kernel,
+    _nearest_kernel,
+    _slice_kernel,
+    _steps,
+    clean_polyline,
+    nearest_point,
+    orient_for_heading,
+)
 
 
 @dataclass(frozen=True)
@@ -110,11 +119,91 @@ class PurePursuit:
         # first crossing ahead of the nearest point (on segment i only beyond its projection), the
         # leaving one; none: inside the circle near the end, or too far off: head for the end
         tx, ty = _lookahead_target(pts, i, near.t, x, y, float(radius))
-        dx, dy = tx - x, ty - y
+        return PursuitCommand(self._steer(tx - x, ty - y, yaw), np.array([tx, ty]), cte, bool(goal_reached), i)
+
+    def steering(self, path: np.ndarray, x: float, y: float, yaw: float, speed: float = 0.0) -> float:
+        """``step(path, x, y, yaw, speed, cleaned=True).steering`` alone: the same kernels and
+        arithmetic, without the command's cross-track error, goal test and arrays, for a caller
+        that needs only the steering every tick (ObstacleAhead's corridor, over the whole route).
+        ``path`` is already cleaned (skills.trajectory.clean_polyline)."""
+        if (self.bidirectional or type(path) is not np.ndarray or path.dtype != np.float64 or path.ndim != 2
+                or path.shape[1] != 2 or path.shape[0] < 2):
+            return self.step(path, x, y, yaw, speed, cleaned=True).steering
+        x, y = float(x), float(y)
+        i, t = _nearest_kernel(path, x, y)[:2]
+        tx, ty = _lookahead_target(path, i, t, x, y, float(self.lookahead_for(speed)))
+        return self._steer(tx - x, ty - y, yaw)
+
+    def _steer(self, dx: float, dy: float, yaw: float) -> float:
+        """The steering (rad, clipped) towards the target ``(dx, dy)`` from the car, map frame."""
         c, s = math.cos(yaw), math.sin(yaw)
         lx, ly = c * dx + s * dy, -s * dx + c * dy  # target in the car frame
         ld2 = lx * lx + ly * ly
         curvature = 2.0 * ly / ld2 if ld2 > 1e-12 else 0.0
         steering = math.atan(self.wheelbase * curvature)
-        steering = max(-self.max_steering, min(self.max_steering, steering))
-        return PursuitCommand(steering, np.array([tx, ty]), cte, bool(goal_reached), i)
+        return max(-self.max_steering, min(self.max_steering, steering))
+
+
+@njit(cache=True, nogil=True)
+def _follow_kernel(path: np.ndarray, cum: np.ndarray, progress: float, x: float, y: float, window_ahead: float,
+                   radius: float, corner_behind: float, corner_reach: float):
+    """behaviors.navigation.FollowPath's geometry of one tick in one call (see :func:`follow_step`)."""
+    none = np.empty((0, 2))
+    top = cum[cum.shape[0] - 1]
+    # the car's arc position, searched from 1 m behind to 3 m beyond the last one
+    a = progress - 1.0
+    lo = a if a > 0.0 else 0.0  # Python's max(0.0, a): 0.0 unless a is greater
+    b = progress + 3.0
+    hi = b if b < top else top  # Python's min(top, b): top unless b is less
+    w = _slice_kernel(path, cum, lo, hi)
+    s = progress
+    if not _degenerate_kernel(w, 1e-9):
+        cw, finite = _clean_kernel(w, 1e-9)
+        if not finite or cw.shape[0] < 2:
+            return False, s, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, none
+        s = lo + _nearest_kernel(cw, x, y)[5]
+    n = path.shape[0]
+    remaining = top - s
+    to_end = math.hypot(path[n - 1, 0] - x, path[n - 1, 1] - y)  # libm's, as numpy's hypot
+    # pure pursuit on the stretch from 0.5 m behind to the lookahead plus 2 m ahead
+    a = s - 0.5
+    lo = a if a > 0.0 else 0.0
+    b = s + window_ahead + 2.0
+    hi = b if b < top else top
+    w = _slice_kernel(path, cum, lo, hi)
+    if _degenerate_kernel(w, 1e-9):
+        return False, s, remaining, to_end, 0.0, 0.0, 0.0, 0.0, none
+    pts, finite = _clean_kernel(w, 1e-9)
+    if not finite or pts.shape[0] < 2:
+        return False, s, remaining, to_end, 0.0, 0.0, 0.0, 0.0, none
+    i, t, qx, qy, d, _ = _nearest_kernel(pts, x, y)
+    cross = (pts[i + 1, 0] - pts[i, 0]) * (y - qy) - (pts[i + 1, 1] - pts[i, 1]) * (x - qx)
+    tx, ty = _lookahead_target(pts, i, t, x, y, radius)
+    # the steps of the path near the car, whose headings' range is the corner ahead
+    a = s - corner_behind
+    lo = a if a > 0.0 else 0.0
+    b = s + corner_reach
+    hi = b if b < top else top
+    return True, s, remaining, to_end, d, cross, tx, ty, _steps(_slice_kernel(path, cum, lo, hi), 1e-6)
+
+
+def follow_step(path: np.ndarray, cum: np.ndarray, progress: float, x: float, y: float, window_ahead: float,
+                radius: float, corner_behind: float, corner_reach: float):
+    """One tick of FollowPath's route geometry, the operations of its numpy-era steps in their
+    order (the same kernels), in one call instead of a dozen wrapped ones:
+
+    * ``s``: ``progress`` moved to the car's nearest point on ``path`` from 1 m behind it to 3 m
+      beyond (``slice_by_arc``, unless that slice is degenerate ``nearest_point`` of its
+      ``clean_polyline``), ``remaining`` = ``cum[-1] - s`` and ``to_end``, the car's distance to
+      the path's end;
+    * pure pursuit (:meth:`PurePursuit.step`) on the cleaned slice from ``s - 0.5`` to
+      ``s + window_ahead + 2``: the nearest point's distance ``d`` and the cross product ``cross``
+      whose sign is the cross-track error's, and the lookahead target ``(tx, ty)`` at ``radius``;
+    * ``steps``: the (dx, dy) steps over 1e-6 m of the slice from ``s - corner_behind`` to
+      ``s + corner_reach`` (skills.trajectory.heading_range takes their headings' range).
+
+    Returns ``(ok, s, remaining, to_end, d, cross, tx, ty, steps)``; ``ok`` False when a slice was
+    degenerate or not finite, where the step-by-step functions take another branch or raise:
+    then the caller runs those. ``path`` an (N >= 2, 2) float64 array, ``cum`` its arc lengths."""
+    return _follow_kernel(path, cum, float(progress), float(x), float(y), float(window_ahead), float(radius),
+                          float(corner_behind), float(corner_reach))

@@ -146,6 +146,44 @@ def arc_corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: flo
     return _in_corridor(r, cos_a, sin_a, float(half_width), float(range_min), float(x_offset), k)
 
 
+@njit(cache=True, nogil=True)
+def _stats_kernel(s: np.ndarray, reach: float, slow_reach: float, k: int) -> tuple[int, float, int, float]:
+    n = s.shape[0]
+    hits = 0
+    nearest = math.inf
+    slow = 0
+    smallest = np.full(max(k, 1), math.inf)  # the k smallest within slow_reach, ascending
+    for i in range(n):
+        v = s[i]
+        if v <= reach:
+            hits += 1
+        if math.isnan(v):  # numpy's min: NaN if one is, else the least
+            if not math.isnan(nearest):
+                nearest = v
+        elif v < nearest:
+            nearest = v
+        if v <= slow_reach:
+            slow += 1
+            if v < smallest[k - 1]:
+                j = k - 1
+                while j > 0 and smallest[j - 1] > v:
+                    smallest[j] = smallest[j - 1]
+                    j -= 1
+                smallest[j] = v
+    return hits, nearest, slow, smallest[k - 1]
+
+
+def corridor_stats(s: np.ndarray, reach: float, slow_reach: float, k: int) -> tuple[int, float, int, float]:
+    """Of corridor distances ``s`` (:func:`arc_corridor_returns`): how many are within ``reach``,
+    the least (inf for none; NaN if one is, as ``s.min()``), how many are within ``slow_reach``,
+    and the ``k``-th smallest of those (``np.sort(s[s <= slow_reach])[k - 1]``, inf when fewer):
+    one pass for ObstacleAhead's four numpy reductions a tick. Comparisons only, so the values
+    are those very elements."""
+    if k < 1 or type(s) is not np.ndarray or s.dtype != np.float64 or s.ndim != 1:
+        raise ValueError(f"corridor_stats needs float64 distances and k >= 1, got {getattr(s, 'dtype', s)!r}, {k}")
+    return _stats_kernel(s, float(reach), float(slow_reach), int(k))
+
+
 def slow_speed(clearance: float, stop_reach: float, decel: float, floor: float) -> float:
     """The speed at which braking at ``decel`` ends ``stop_reach`` short of a return ``clearance``
     metres ahead: sqrt(2 decel (clearance - stop_reach)), and never below ``floor`` (the car still

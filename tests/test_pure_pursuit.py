@@ -149,3 +149,60 @@ def test_a_cleaned_path_gives_the_same_command_without_cleaning_it_again():
         assert (a.steering.hex(), a.cross_track_error.hex(), a.goal_reached, a.segment) == \
                (b.steering.hex(), b.cross_track_error.hex(), b.goal_reached, b.segment)
         assert a.target.tobytes() == b.target.tobytes()
+
+
+def test_steering_alone_is_the_commands_steering_bit_for_bit():
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        pts = clean_polyline(np.cumsum(rng.normal(size=(int(rng.integers(2, 60)), 2)), axis=0))
+        pp = PurePursuit(0.325, float(rng.uniform(0.3, 3.0)), float(rng.uniform(0.0, 0.5)), 3.0, 0.34)
+        x, y, yaw, speed = rng.normal() * 3, rng.normal() * 3, float(rng.uniform(-4, 4)), float(rng.uniform(0, 3))
+        assert pp.steering(pts, x, y, yaw, speed).hex() == pp.step(pts, x, y, yaw, speed, cleaned=True).steering.hex()
+    # a path it cannot hand straight to its kernels (float32) goes through step
+    f32 = np.array([[0.0, 0.0], [2.0, 1.0]], dtype=np.float32)
+    assert PurePursuit().steering(f32, 0.0, 0.0, 0.0) == PurePursuit().step(f32, 0.0, 0.0, 0.0, cleaned=True).steering
+
+
+def test_follow_step_is_the_step_by_step_geometry_bit_for_bit():
+    """FollowPath's one-call geometry against slice_by_arc, nearest_point, PurePursuit.step and
+    heading_range as FollowPath called them; a degenerate pursuit slice is left to those (ok False)."""
+    from skills.pure_pursuit import follow_step
+    from skills.trajectory import (
+        _unwrapped_range,
+        arc_lengths,
+        heading_range,
+        is_degenerate,
+        slice_by_arc,
+    )
+
+    rng = np.random.default_rng(2)
+    pp = PurePursuit(0.325, 0.4, 0.3, 1.5, 0.34, 0.3)
+    fallbacks = 0
+    for trial in range(600):
+        n = int(rng.integers(2, 70))
+        path = np.cumsum(rng.normal(size=(n, 2)) * rng.uniform(0.05, 1.0), axis=0)
+        if trial % 10 == 0:
+            path[1:] = path[0] + 1e-12 * trial  # a route of zero length
+        cum = arc_lengths(path)
+        progress = float(rng.uniform(-0.5, cum[-1] + 0.5)) if trial % 3 else 0.0
+        x, y = (path[rng.integers(0, n)] + rng.normal(size=2) * 0.3).tolist()
+        yaw, speed, reach = float(rng.uniform(-4, 4)), float(rng.uniform(-1, 3)), 1.0 + float(rng.uniform(0, 3))
+        ok, s, remaining, to_end, d, cross, tx, ty, steps = follow_step(
+            path, cum, progress, x, y, 1.5, float(pp.lookahead_for(speed)), 1.0, reach)
+        lo = max(0.0, progress - 1.0)
+        w = slice_by_arc(path, lo, min(float(cum[-1]), progress + 3.0), cum)
+        s0 = progress if is_degenerate(w) else lo + nearest_point(clean_polyline(w), (x, y)).arc_length
+        w2 = slice_by_arc(path, max(0.0, s0 - 0.5), min(float(cum[-1]), s0 + 1.5 + 2.0), cum)
+        if is_degenerate(w2):
+            assert not ok
+            fallbacks += 1
+            continue
+        assert ok and s.hex() == s0.hex() and remaining.hex() == (float(cum[-1]) - s0).hex()
+        assert to_end.hex() == float(np.hypot(path[-1][0] - x, path[-1][1] - y)).hex()
+        cmd = pp.step(clean_polyline(w2), x, y, yaw, speed, cleaned=True)
+        assert (math.copysign(d, cross) if d > 0 else 0.0).hex() == cmd.cross_track_error.hex()
+        assert pp._steer(tx - x, ty - y, yaw).hex() == cmd.steering.hex()
+        turn = float(_unwrapped_range(np.arctan2(steps[:, 1], steps[:, 0]))) if len(steps) >= 2 else 0.0
+        ahead = slice_by_arc(path, max(0.0, s0 - 1.0), min(cum[-1], s0 + reach), cum)
+        assert turn.hex() == heading_range(ahead, 1e-6).hex()
+    assert 0 < fallbacks < 100

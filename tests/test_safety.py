@@ -371,3 +371,28 @@ def test_arc_corridor_is_bit_for_bit_the_hypot_for_every_return_formulation():
         assert got.tobytes() == want.tobytes()
         hits += len(want)
     assert hits > 20000  # the edges are hit, not only missed
+
+
+def test_corridor_stats_are_the_numpy_reductions_obstacle_ahead_made():
+    """One pass gives what count_nonzero, min and sort-and-index gave, ties, empty and NaN included."""
+    from skills.safety import corridor_stats
+
+    rng = np.random.default_rng(5)
+    for trial in range(400):
+        s = rng.uniform(0.0, 3.0, int(rng.integers(0, 30)))
+        if trial % 5 == 0 and len(s):
+            s[rng.integers(0, len(s), 3)] = s[0]  # ties
+        if trial % 37 == 0 and len(s):
+            s[-1] = math.nan
+        reach = float(rng.uniform(0.5, 2.0))
+        slow_reach = reach + float(rng.choice([0.0, 1.0]))
+        k = int(rng.integers(1, 5))
+        hits, nearest, slow_n, kth = corridor_stats(s, reach, slow_reach, k)
+        assert hits == int(np.count_nonzero(s <= reach))
+        want = float(s.min()) if len(s) else math.inf
+        assert nearest == want or (math.isnan(want) and math.isnan(nearest))
+        slow = np.sort(s[s <= slow_reach])
+        assert slow_n == len(slow)
+        assert kth == (float(slow[k - 1]) if len(slow) >= k else math.inf)
+    with pytest.raises(ValueError):
+        corridor_stats(np.zeros(3, dtype=np.float32), 1.0, 1.0, 3)
