@@ -40,6 +40,13 @@ BUDGET_SHARE = 0.5
 #: py_trees' statuses, listed once: the tick checks each leaf's against them (a fresh list(Status) a
 #: leaf tick cost more than the check)
 _STATUSES = list(py_trees.common.Status)
+#: looked up once: a leaf's tick and stop compare with them a few times each, a dozen leaves a tick
+_Status = py_trees.common.Status
+_RUNNING = py_trees.common.Status.RUNNING
+_INVALID = py_trees.common.Status.INVALID
+_INFO = py_trees.logging.Level.INFO
+_pt_logging = py_trees.logging
+_perf_counter = time.perf_counter
 #: reported faults: the first, then every this many; overruns: at most one report per this many wall s
 FAULT_REPORT_EVERY = 100
 OVERRUN_REPORT_S = 5.0
@@ -239,11 +246,12 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
     def tick_now(self) -> None:
         """:meth:`tick`'s work without the generator: racetree.ticking's tick of a whole tree calls
         this (and a generator per leaf per tick is what it saves)."""
-        if self._ticked is not None:
-            self._ticked.append(self)
-        t0 = time.perf_counter()
+        ticked = self._ticked
+        if ticked is not None:
+            ticked.append(self)
+        t0 = _perf_counter()
         try:
-            if self.status != py_trees.common.Status.RUNNING:
+            if self.status != _RUNNING:
                 self.initialise()
             new_status = self.update()
         except Exception as exc:  # noqa: BLE001 - any bug in a leaf or a skill it calls
@@ -251,13 +259,14 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         else:
             if self.faults and self.arbiter is not None:
                 self.arbiter.withdraw(self._fault_source)  # it works again: its stop is lifted
-        took = time.perf_counter() - t0
-        if self.budget is not None and took > self.budget:
+        took = _perf_counter() - t0
+        budget = self.budget
+        if budget is not None and took > budget:
             self._overrun(took)
-        if new_status not in _STATUSES:
+        if type(new_status) is not _Status and new_status not in _STATUSES:
             self.logger.error(f"A behaviour returned an invalid status, setting to INVALID [{new_status}][{self.name}]")
-            new_status = py_trees.common.Status.INVALID
-        if new_status != py_trees.common.Status.RUNNING:
+            new_status = _INVALID
+        if new_status != _RUNNING:
             self.stop(new_status)
         self.status = new_status
 
@@ -265,12 +274,29 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         """py_trees' ``Behaviour.stop`` (terminate, set the status, reset the iterator) without
         formatting its debug line when py_trees does not log at debug level: the city tree stops
         a few hundred leaves a second, and the line's two enum formats were most of the cost."""
-        if py_trees.logging.level < py_trees.logging.Level.INFO:
+        if _pt_logging.level < _INFO:
             super().stop(new_status)
             return
         self.terminate(new_status)
         self.status = new_status
-        self.iterator = self.tick()
+        self._iterator = None  # self.tick(), made when read (see iterator)
+
+    @property
+    def iterator(self):
+        """py_trees' ``iterator`` (``self.tick()``, reset by every stop), made when it is read.
+
+        py_trees 2.6 sets it in ``__init__`` and each ``stop`` and never reads it; the city tree
+        stops a dozen leaves a tick, and a generator made per stop was a microsecond or more of
+        each. A generator's body runs only once it is iterated, so one made at the read is the one
+        the stop would have made; it is kept until the next stop, as the stop's was."""
+        it = self._iterator
+        if it is None:
+            it = self._iterator = self.tick()
+        return it
+
+    @iterator.setter
+    def iterator(self, value) -> None:
+        self._iterator = value
 
     def fault(self, exc: Exception) -> py_trees.common.Status:
         """FAILURE, with the error as the feedback message; the leaf's proposals and speed limit
@@ -307,7 +333,7 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
         Its last proposal would otherwise stay fresh for the arbiter's timeout and could still
         steer the car after a higher branch took over (or, at a lower priority, once it let go).
         Subclasses that override this call ``super().terminate(new_status)``."""
-        if new_status == py_trees.common.Status.INVALID and self.arbiter is not None:
+        if new_status == _INVALID and self.arbiter is not None:
             self.arbiter.withdraw(self.name)
             self.arbiter.withdraw(self._fault_source)
             limit = getattr(self, "limit_source", None)  # a leaf that slows the car names its speed limit so

@@ -95,6 +95,7 @@ class YieldToPedestrian(RaceBehaviour):
         scan_in_map(beams, beams, 0.0, 1.0, 0.0, (0.0, 0.0, 0.0), self.directions.of(beams), self.floor,
                     self.open_floor)
         self.directions = BeamDirections()
+        clusters(np.zeros((1, 2)), self.p.gap, 3, self.p.max_width)
         self.write("pedestrian", None)
 
     def lane(self, pose) -> np.ndarray:

@@ -119,9 +119,51 @@ def scan_in_map(ranges: np.ndarray, angles: np.ndarray, range_min: float, max_ra
 _NO_CELLS = np.ones((1, 1), dtype=np.bool_)
 
 
+@njit(cache=True, nogil=True)
+def _clusters_kernel(pts: np.ndarray, gap: float, min_points: int, max_width: float) -> np.ndarray:
+    """(x, y, width, n) of each kept run, as :func:`clusters_reference` computes them: libm's hypot
+    (numpy's), and each centre summed row by row then divided by n, as numpy's mean over axis 0
+    of an (n, 2) array sums it."""
+    n = pts.shape[0]
+    out = np.empty((n, 4))
+    k = 0
+    start = 0
+    for i in range(1, n + 1):
+        if i < n and not math.hypot(pts[i, 0] - pts[i - 1, 0], pts[i, 1] - pts[i - 1, 1]) > gap:
+            continue
+        m = i - start  # the run start..i-1
+        width = math.hypot(pts[i - 1, 0] - pts[start, 0], pts[i - 1, 1] - pts[start, 1])
+        if m >= min_points and width <= max_width:
+            sx = 0.0
+            sy = 0.0
+            for j in range(start, i):
+                sx += pts[j, 0]
+                sy += pts[j, 1]
+            out[k, 0] = sx / m
+            out[k, 1] = sy / m
+            out[k, 2] = width
+            out[k, 3] = m
+            k += 1
+        start = i
+    return out[:k]
+
+
 def clusters(points: np.ndarray, gap: float = 0.2, min_points: int = 3, max_width: float = 0.9) -> list[Cluster]:
     """Runs of consecutive points (beam order) closer than ``gap`` to their neighbour, no wider
-    than ``max_width`` and of at least ``min_points`` returns."""
+    than ``max_width`` and of at least ``min_points`` returns.
+
+    One pass over the points (a scan has a hundred runs or so, nearly all walls or single
+    returns), bit for bit :func:`clusters_reference` (tests/test_pedestrians.py checks it)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if len(pts) == 0:
+        return []
+    return [Cluster(x, y, w, int(m)) for x, y, w, m in _clusters_kernel(pts, float(gap), int(min_points),
+                                                                        float(max_width)).tolist()]
+
+
+def clusters_reference(points: np.ndarray, gap: float = 0.2, min_points: int = 3,
+                       max_width: float = 0.9) -> list[Cluster]:
+    """:func:`clusters` in numpy calls: what it must equal."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     if len(pts) == 0:
         return []

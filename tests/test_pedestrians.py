@@ -240,3 +240,19 @@ def test_scan_in_map_is_bit_for_bit_scan_points_to_map_and_the_floor_lookup():
         for directions in (dirs.of(angles), None):
             got = scan_in_map(ranges, angles, rmin, reach, xo, pose, directions, floor, cells)
             assert got.shape == want.shape and got.dtype == want.dtype and got.tobytes() == want.tobytes()
+
+
+def test_clusters_in_one_pass_are_the_numpy_formulation_bit_for_bit():
+    """Walls, people, single returns and NaN runs: the same clusters, centres and widths to the bit."""
+    from skills.pedestrians import clusters_reference
+
+    rng = np.random.default_rng(4)
+    for trial in range(300):
+        n = int(rng.integers(0, 300))
+        pts = np.cumsum(rng.normal(size=(n, 2)) * rng.uniform(0.01, 0.3), axis=0) + rng.normal(size=2) * 10
+        if trial % 11 == 0 and n > 3:
+            pts[rng.integers(0, n)] = np.nan
+        gap, min_points, max_width = float(rng.uniform(0.05, 0.4)), int(rng.integers(1, 5)), float(rng.uniform(0.1, 2))
+        got, want = clusters(pts, gap, min_points, max_width), clusters_reference(pts, gap, min_points, max_width)
+        assert [(c.x.hex(), c.y.hex(), c.width.hex(), c.n) for c in got] == \
+            [(c.x.hex(), c.y.hex(), c.width.hex(), c.n) for c in want]
