@@ -94,6 +94,10 @@ class YieldToPedestrian(RaceBehaviour):
         beams = np.zeros(3)  # the scan kernel, for the types a scan brings (float64 ranges and directions)
         scan_in_map(beams, beams, 0.0, 1.0, 0.0, (0.0, 0.0, 0.0), self.directions.of(beams), self.floor,
                     self.open_floor)
+        decoded = np.zeros(3, dtype=np.float32)  # and a decoded scan's read-only float32 ranges
+        decoded.flags.writeable = False
+        scan_in_map(decoded, beams, 0.0, 1.0, 0.0, (0.0, 0.0, 0.0), self.directions.of(beams), self.floor,
+                    self.open_floor)
         self.directions = BeamDirections()
         clusters(np.zeros((1, 2)), self.p.gap, 3, self.p.max_width)
         self.write("pedestrian", None)
@@ -118,17 +122,19 @@ class YieldToPedestrian(RaceBehaviour):
         odom = self.read("odom") or pose
         skew = min(max(scan.stamp - pose.stamp, -self.p.max_age), self.p.max_age)
         # the returns in the map, those next to its walls dropped: one pass over the beams
-        pts = scan_in_map(scan.ranges, scan.angles, scan.range_min, self.p.look_ahead + 3.0, self.p.lidar_x,
+        angles = scan.angles
+        pts = scan_in_map(scan.ranges, angles, scan.range_min, self.p.look_ahead + 3.0, self.p.lidar_x,
                           pose_at(pose.x, pose.y, pose.yaw, odom.speed, odom.yaw_rate, skew),
-                          self.directions.of(scan.angles), self.floor, self.open_floor)
+                          self.directions.of(angles), self.floor, self.open_floor)
         found = clusters(pts, self.p.gap, 3, self.p.max_width)
         self.tracker.update(scan.stamp, np.array([(c.x, c.y) for c in found]))
 
     def update(self) -> Status:
         now = self.now()
         scan, pose = self.read("scan"), self.read("pose")
-        fresh = all(v is not None and now - v <= self.p.max_age
-                    for v in (self.read("scan_received"), self.read("pose_received")))
+        scan_received, pose_received = self.read("scan_received"), self.read("pose_received")
+        fresh = (scan_received is not None and now - scan_received <= self.p.max_age
+                 and pose_received is not None and now - pose_received <= self.p.max_age)
         if scan is None or pose is None or not fresh:
             self.feedback_message = "no fresh scan and pose"
             return self._release()  # blind is the safety branch's business

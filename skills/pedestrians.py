@@ -98,9 +98,12 @@ def scan_in_map(ranges: np.ndarray, angles: np.ndarray, range_min: float, max_ra
     Bit for bit those functions' points (tests/test_pedestrians.py checks it), in one loop over
     the beams rather than a dozen numpy calls on 1081 of them, when ``directions`` (cos and sin of
     ``angles``, skills.safety.BeamDirections) fit the scan; otherwise it is those calls."""
-    # a float64 array of its own (the decoded scan is a read-only float32 view): the one type the
-    # kernel is compiled for at the leaves' setup
-    r = np.require(ranges, dtype=np.float64, requirements=("C", "W"))
+    # The decoded scan is a read-only float32 view: the kernel takes it as it is (float32 to
+    # float64 is exact, and the kernel's arithmetic is float64 either way), with its own
+    # compilation (YieldToPedestrian's setup loads both); anything else as a float64 array.
+    r = ranges
+    if not (type(r) is np.ndarray and r.ndim == 1 and r.dtype in _KERNEL_RANGES and r.flags.c_contiguous):
+        r = np.require(ranges, dtype=np.float64, requirements=("C", "W"))
     x, y, yaw = pose
     fits = (directions is not None and directions[0].shape == r.shape and directions[0].dtype == np.float64
             and directions[1].dtype == np.float64)
@@ -117,6 +120,7 @@ def scan_in_map(ranges: np.ndarray, angles: np.ndarray, range_min: float, max_ra
 
 
 _NO_CELLS = np.ones((1, 1), dtype=np.bool_)
+_KERNEL_RANGES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
 @njit(cache=True, nogil=True)
@@ -234,6 +238,8 @@ class Tracker:
         """Associate this scan's centres ((M, 2), map frame) with the tracks; returns the live tracks."""
         centres = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
         self.tracks = [tr for tr in self.tracks if t - tr.last_seen <= self.max_missed]
+        if len(centres) == 0:  # nothing to associate (most scans): what the steps below leave
+            return list(self.tracks)
         # greedy nearest pairs, closest first, each side used once
         pairs = []
         for i, tr in enumerate(self.tracks):

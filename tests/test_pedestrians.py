@@ -230,6 +230,8 @@ def test_scan_in_map_is_bit_for_bit_scan_points_to_map_and_the_floor_lookup():
         ranges = rng.uniform(0.0, 12.0, n).astype(np.float32 if k % 2 else np.float64)
         bad = rng.random(n) < 0.3 * rng.random()
         ranges[bad] = rng.choice([np.inf, -np.inf, np.nan, 0.01], bad.sum())
+        if k % 4 == 1:
+            ranges.flags.writeable = False  # a decoded scan: float32, read-only, taken by the kernel as it is
         pose = (float(rng.uniform(-1.0, 20.0)), float(rng.uniform(-1.0, 20.0)), float(rng.uniform(-4.0, 4.0)))
         floor = (None, city, turned)[k % 3]
         cells = None if floor is None else grids[id(floor)][k % 2]
