@@ -31,6 +31,7 @@ from py_trees.blackboard import Blackboard
 from py_trees.common import Access
 
 from behaviors.proposals import Priority, Proposal
+from racetree.arbiter import Arbiter
 
 REQUIRED = object()
 #: a leaf's fault holds the car above every tree priority (with the service's input watchdog)
@@ -364,7 +365,11 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
             Blackboard.storage[key] = value
 
     def propose(self, speed: float, steering_angle: float, priority: int, reason: str) -> None:
-        self.arbiter.propose(Proposal(float(speed), float(steering_angle), int(priority), reason, self.name))
+        arbiter = self.arbiter
+        if type(arbiter) is Arbiter:
+            arbiter.propose_values(float(speed), float(steering_angle), int(priority), reason, self.name)
+        else:  # a stand-in of a test's
+            arbiter.propose(Proposal(float(speed), float(steering_angle), int(priority), reason, self.name))
 
     def emit(self, kind: str, **fields: Any) -> None:
         if self.events is not None:

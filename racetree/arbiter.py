@@ -47,7 +47,16 @@ class Arbiter:
         self._limits: dict[str, Proposal] = {}  # by source: speed limits (their steering unused)
 
     def propose(self, proposal: Proposal) -> None:
-        self._latest[proposal.source] = replace(proposal, stamp=self.clock.now())
+        # replace(proposal, stamp=now) field by field (dataclasses.replace looks the fields up each call)
+        p = proposal
+        self._latest[p.source] = p.__class__(p.speed, p.steering_angle, p.priority, p.reason, p.source,
+                                             self.clock.now())
+
+    def propose_values(self, speed: float, steering_angle: float, priority: int, reason: str, source: str) -> None:
+        """``propose(Proposal(speed, steering_angle, priority, reason, source))`` with one
+        Proposal made, not two (a frozen dataclass's construction is a few microseconds, and
+        the leaves propose about once a tick)."""
+        self._latest[source] = Proposal(speed, steering_angle, priority, reason, source, self.clock.now())
 
     def withdraw(self, source: str) -> None:
         self._latest.pop(source, None)
