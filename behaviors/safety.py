@@ -98,8 +98,11 @@ class ObstacleAhead(RaceBehaviour):
         super().setup(**kwargs)
         # Load (or compile) the corridor kernels now, not in the first tick (a lockstep simulator
         # waits for that tick's drive command only so long).
+        decoded = np.ones(3, dtype=np.float32)  # a decoded scan's ranges: float32, read-only
+        decoded.flags.writeable = False
         for k in (0.0, 1.0):
-            s = arc_corridor_returns(np.ones(3), np.zeros(3), 0.1, k, 0.0, 0.0, BeamDirections().of(np.zeros(3)))
+            for ranges in (np.ones(3), decoded):
+                s = arc_corridor_returns(ranges, np.zeros(3), 0.1, k, 0.0, 0.0, BeamDirections().of(np.zeros(3)))
             corridor_stats(s, 1.0, 1.0, self.p.min_points)
         self.pursuit = PurePursuit(self.p.wheelbase, 1.0, max_steering=self.p.max_steering)
         self.slow_source = f"{self.name} (slow zone)"

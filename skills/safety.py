@@ -49,6 +49,19 @@ class BeamDirections:
         return self._cos_sin
 
 
+_KERNEL_RANGES = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+def _kernel_ranges(ranges) -> np.ndarray:
+    """``ranges`` as :func:`_in_corridor` takes them: a scan's float32 (decoded: read-only) or
+    float64 array as it is, since float32 to float64 is exact and the kernel's arithmetic is
+    float64 either way (no float64 copy of 1081 beams a tick); anything else as float64."""
+    if (type(ranges) is np.ndarray and ranges.ndim == 1 and ranges.dtype in _KERNEL_RANGES
+            and ranges.flags.c_contiguous):
+        return ranges
+    return np.asarray(ranges, dtype=np.float64)
+
+
 def corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: float,
                      range_min: float = 0.0, x_offset: float = 0.0,
                      directions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
@@ -59,11 +72,12 @@ def corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: float,
     rather than treated as obstacles at 0 m. ``directions``: cos and sin of ``angles``
     (:class:`BeamDirections`), for a caller that checks every scan of one LiDAR.
     """
-    r = np.asarray(ranges, dtype=np.float64)
     if directions is None:
+        r = np.asarray(ranges, dtype=np.float64)
         valid = np.isfinite(r) & (r >= range_min)
         a = np.asarray(angles)[valid]
         return _in_corridor(r[valid], np.cos(a), np.sin(a), float(half_width), -math.inf, float(x_offset))
+    r = _kernel_ranges(ranges)
     cos_a, sin_a = directions
     if cos_a.dtype != np.float64 or cos_a.shape != r.shape:  # float32 angles, or the wrong beams
         return corridor_returns(ranges, angles, half_width, range_min, x_offset)
@@ -138,7 +152,7 @@ def arc_corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: flo
     k = float(curvature)
     if abs(k) < 1e-6:
         return corridor_returns(ranges, angles, half_width, range_min, x_offset, directions)
-    r = np.asarray(ranges, dtype=np.float64)
+    r = _kernel_ranges(ranges)
     if directions is None or directions[0].dtype != np.float64 or directions[0].shape != r.shape:
         a = np.asarray(angles, dtype=np.float64)
         directions = (np.cos(a), np.sin(a))

@@ -144,6 +144,8 @@ def test_corridor_matches_the_numpy_formulation_bit_for_bit_with_and_without_cac
         ranges = rng.uniform(0.0, 12.0, n).astype(np.float32 if k % 2 else np.float64)
         bad = rng.random(n) < rng.random()
         ranges[bad] = rng.choice([np.inf, np.nan, 0.01], bad.sum())
+        if k % 4 == 1:
+            ranges.flags.writeable = False  # a decoded scan's: float32, read-only, into the kernel as it is
         hw, rmin, xo = rng.uniform(0.05, 1.0), rng.choice([0.0, 0.02]), rng.choice([0.0, 0.27])
         want = np_corridor_returns(ranges, angles, hw, rmin, xo)
         for got in (corridor_returns(ranges, angles, hw, rmin, xo),
@@ -366,6 +368,8 @@ def test_arc_corridor_is_bit_for_bit_the_hypot_for_every_return_formulation():
         ranges = ranges.astype(np.float32 if trial % 3 == 0 else np.float64)
         bad = rng.random(len(ANGLES)) < 0.1
         ranges[bad] = np.nan
+        if trial % 6 == 3:
+            ranges.flags.writeable = False  # float32 and read-only, as a decoded scan
         want = reference(np.asarray(ranges, dtype=np.float64), cos_a, sin_a, hw, rmin, xo, k)
         got = arc_corridor_returns(ranges, ANGLES, hw, k, rmin, xo, dirs.of(ANGLES))
         assert got.tobytes() == want.tobytes()
