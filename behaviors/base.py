@@ -31,7 +31,6 @@ from py_trees.blackboard import Blackboard
 from py_trees.common import Access
 
 from behaviors.proposals import Priority, Proposal
-from racetree.arbiter import Arbiter
 
 REQUIRED = object()
 #: a leaf's fault holds the car above every tree priority (with the service's input watchdog)
@@ -365,11 +364,11 @@ class RaceBehaviour(py_trees.behaviour.Behaviour):
             Blackboard.storage[key] = value
 
     def propose(self, speed: float, steering_angle: float, priority: int, reason: str) -> None:
-        arbiter = self.arbiter
-        if type(arbiter) is Arbiter:
-            arbiter.propose_values(float(speed), float(steering_angle), int(priority), reason, self.name)
-        else:  # a stand-in of a test's
-            arbiter.propose(Proposal(float(speed), float(steering_angle), int(priority), reason, self.name))
+        propose_values = getattr(self.arbiter, "propose_values", None)  # racetree.arbiter.Arbiter's
+        if propose_values is not None:
+            propose_values(float(speed), float(steering_angle), int(priority), reason, self.name)
+        else:  # an arbiter with only propose (a test's stand-in)
+            self.arbiter.propose(Proposal(float(speed), float(steering_angle), int(priority), reason, self.name))
 
     def emit(self, kind: str, **fields: Any) -> None:
         if self.events is not None:
