@@ -98,9 +98,12 @@ def scan_in_map(ranges: np.ndarray, angles: np.ndarray, range_min: float, max_ra
     Bit for bit those functions' points (tests/test_pedestrians.py checks it), in one loop over
     the beams rather than a dozen numpy calls on 1081 of them, when ``directions`` (cos and sin of
     ``angles``, skills.safety.BeamDirections) fit the scan; otherwise it is those calls."""
-    # a float64 array of its own (the decoded scan is a read-only float32 view): the one type the
-    # kernel is compiled for at the leaves' setup
-    r = np.require(ranges, dtype=np.float64, requirements=("C", "W"))
+    # The decoded scan is a read-only float32 view: the kernel takes it as it is (float32 to
+    # float64 is exact, and the kernel's arithmetic is float64 either way), with its own
+    # compilation (YieldToPedestrian's setup loads both); anything else as a float64 array.
+    r = ranges
+    if not (type(r) is np.ndarray and r.ndim == 1 and r.dtype in _KERNEL_RANGES and r.flags.c_contiguous):
+        r = np.require(ranges, dtype=np.float64, requirements=("C", "W"))
     x, y, yaw = pose
     fits = (directions is not None and directions[0].shape == r.shape and directions[0].dtype == np.float64
             and directions[1].dtype == np.float64)
@@ -117,11 +120,54 @@ def scan_in_map(ranges: np.ndarray, angles: np.ndarray, range_min: float, max_ra
 
 
 _NO_CELLS = np.ones((1, 1), dtype=np.bool_)
+_KERNEL_RANGES = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _clusters_kernel(pts: np.ndarray, gap: float, min_points: int, max_width: float) -> np.ndarray:
+    """(x, y, width, n) of each kept run, as :func:`clusters_reference` computes them: libm's hypot
+    (numpy's), and each centre summed row by row then divided by n, as numpy's mean over axis 0
+    of an (n, 2) array sums it."""
+    n = pts.shape[0]
+    out = np.empty((n, 4))
+    k = 0
+    start = 0
+    for i in range(1, n + 1):
+        if i < n and not math.hypot(pts[i, 0] - pts[i - 1, 0], pts[i, 1] - pts[i - 1, 1]) > gap:
+            continue
+        m = i - start  # the run start..i-1
+        width = math.hypot(pts[i - 1, 0] - pts[start, 0], pts[i - 1, 1] - pts[start, 1])
+        if m >= min_points and width <= max_width:
+            sx = 0.0
+            sy = 0.0
+            for j in range(start, i):
+                sx += pts[j, 0]
+                sy += pts[j, 1]
+            out[k, 0] = sx / m
+            out[k, 1] = sy / m
+            out[k, 2] = width
+            out[k, 3] = m
+            k += 1
+        start = i
+    return out[:k]
 
 
 def clusters(points: np.ndarray, gap: float = 0.2, min_points: int = 3, max_width: float = 0.9) -> list[Cluster]:
     """Runs of consecutive points (beam order) closer than ``gap`` to their neighbour, no wider
-    than ``max_width`` and of at least ``min_points`` returns."""
+    than ``max_width`` and of at least ``min_points`` returns.
+
+    One pass over the points (a scan has a hundred runs or so, nearly all walls or single
+    returns), bit for bit :func:`clusters_reference` (tests/test_pedestrians.py checks it)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if len(pts) == 0:
+        return []
+    return [Cluster(x, y, w, int(m)) for x, y, w, m in _clusters_kernel(pts, float(gap), int(min_points),
+                                                                        float(max_width)).tolist()]
+
+
+def clusters_reference(points: np.ndarray, gap: float = 0.2, min_points: int = 3,
+                       max_width: float = 0.9) -> list[Cluster]:
+    """:func:`clusters` in numpy calls: what it must equal."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     if len(pts) == 0:
         return []
@@ -192,6 +238,8 @@ class Tracker:
         """Associate this scan's centres ((M, 2), map frame) with the tracks; returns the live tracks."""
         centres = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
         self.tracks = [tr for tr in self.tracks if t - tr.last_seen <= self.max_missed]
+        if len(centres) == 0:  # nothing to associate (most scans): what the steps below leave
+            return list(self.tracks)
         # greedy nearest pairs, closest first, each side used once
         pairs = []
         for i, tr in enumerate(self.tracks):

@@ -49,6 +49,19 @@ class BeamDirections:
         return self._cos_sin
 
 
+_KERNEL_RANGES = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+def _kernel_ranges(ranges) -> np.ndarray:
+    """``ranges`` as :func:`_in_corridor` takes them: a scan's float32 (decoded: read-only) or
+    float64 array as it is, since float32 to float64 is exact and the kernel's arithmetic is
+    float64 either way (no float64 copy of 1081 beams a tick); anything else as float64."""
+    if (type(ranges) is np.ndarray and ranges.ndim == 1 and ranges.dtype in _KERNEL_RANGES
+            and ranges.flags.c_contiguous):
+        return ranges
+    return np.asarray(ranges, dtype=np.float64)
+
+
 def corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: float,
                      range_min: float = 0.0, x_offset: float = 0.0,
                      directions: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
@@ -59,11 +72,12 @@ def corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: float,
     rather than treated as obstacles at 0 m. ``directions``: cos and sin of ``angles``
     (:class:`BeamDirections`), for a caller that checks every scan of one LiDAR.
     """
-    r = np.asarray(ranges, dtype=np.float64)
     if directions is None:
+        r = np.asarray(ranges, dtype=np.float64)
         valid = np.isfinite(r) & (r >= range_min)
         a = np.asarray(angles)[valid]
         return _in_corridor(r[valid], np.cos(a), np.sin(a), float(half_width), -math.inf, float(x_offset))
+    r = _kernel_ranges(ranges)
     cos_a, sin_a = directions
     if cos_a.dtype != np.float64 or cos_a.shape != r.shape:  # float32 angles, or the wrong beams
         return corridor_returns(ranges, angles, half_width, range_min, x_offset)
@@ -138,12 +152,50 @@ def arc_corridor_returns(ranges: np.ndarray, angles: np.ndarray, half_width: flo
     k = float(curvature)
     if abs(k) < 1e-6:
         return corridor_returns(ranges, angles, half_width, range_min, x_offset, directions)
-    r = np.asarray(ranges, dtype=np.float64)
+    r = _kernel_ranges(ranges)
     if directions is None or directions[0].dtype != np.float64 or directions[0].shape != r.shape:
         a = np.asarray(angles, dtype=np.float64)
         directions = (np.cos(a), np.sin(a))
     cos_a, sin_a = directions
     return _in_corridor(r, cos_a, sin_a, float(half_width), float(range_min), float(x_offset), k)
+
+
+@njit(cache=True, nogil=True)
+def _stats_kernel(s: np.ndarray, reach: float, slow_reach: float, k: int) -> tuple[int, float, int, float]:
+    n = s.shape[0]
+    hits = 0
+    nearest = math.inf
+    slow = 0
+    smallest = np.full(max(k, 1), math.inf)  # the k smallest within slow_reach, ascending
+    for i in range(n):
+        v = s[i]
+        if v <= reach:
+            hits += 1
+        if math.isnan(v):  # numpy's min: NaN if one is, else the least
+            if not math.isnan(nearest):
+                nearest = v
+        elif v < nearest:
+            nearest = v
+        if v <= slow_reach:
+            slow += 1
+            if v < smallest[k - 1]:
+                j = k - 1
+                while j > 0 and smallest[j - 1] > v:
+                    smallest[j] = smallest[j - 1]
+                    j -= 1
+                smallest[j] = v
+    return hits, nearest, slow, smallest[k - 1]
+
+
+def corridor_stats(s: np.ndarray, reach: float, slow_reach: float, k: int) -> tuple[int, float, int, float]:
+    """Of corridor distances ``s`` (:func:`arc_corridor_returns`): how many are within ``reach``,
+    the least (inf for none; NaN if one is, as ``s.min()``), how many are within ``slow_reach``,
+    and the ``k``-th smallest of those (``np.sort(s[s <= slow_reach])[k - 1]``, inf when fewer):
+    one pass for ObstacleAhead's four numpy reductions a tick. Comparisons only, so the values
+    are those very elements."""
+    if k < 1 or type(s) is not np.ndarray or s.dtype != np.float64 or s.ndim != 1:
+        raise ValueError(f"corridor_stats needs float64 distances and k >= 1, got {getattr(s, 'dtype', s)!r}, {k}")
+    return _stats_kernel(s, float(reach), float(slow_reach), int(k))
 
 
 def slow_speed(clearance: float, stop_reach: float, decel: float, floor: float) -> float:

@@ -144,6 +144,8 @@ def test_corridor_matches_the_numpy_formulation_bit_for_bit_with_and_without_cac
         ranges = rng.uniform(0.0, 12.0, n).astype(np.float32 if k % 2 else np.float64)
         bad = rng.random(n) < rng.random()
         ranges[bad] = rng.choice([np.inf, np.nan, 0.01], bad.sum())
+        if k % 4 == 1:
+            ranges.flags.writeable = False  # a decoded scan's: float32, read-only, into the kernel as it is
         hw, rmin, xo = rng.uniform(0.05, 1.0), rng.choice([0.0, 0.02]), rng.choice([0.0, 0.27])
         want = np_corridor_returns(ranges, angles, hw, rmin, xo)
         for got in (corridor_returns(ranges, angles, hw, rmin, xo),
@@ -366,8 +368,35 @@ def test_arc_corridor_is_bit_for_bit_the_hypot_for_every_return_formulation():
         ranges = ranges.astype(np.float32 if trial % 3 == 0 else np.float64)
         bad = rng.random(len(ANGLES)) < 0.1
         ranges[bad] = np.nan
+        if trial % 6 == 3:
+            ranges.flags.writeable = False  # float32 and read-only, as a decoded scan
         want = reference(np.asarray(ranges, dtype=np.float64), cos_a, sin_a, hw, rmin, xo, k)
         got = arc_corridor_returns(ranges, ANGLES, hw, k, rmin, xo, dirs.of(ANGLES))
         assert got.tobytes() == want.tobytes()
         hits += len(want)
     assert hits > 20000  # the edges are hit, not only missed
+
+
+def test_corridor_stats_are_the_numpy_reductions_obstacle_ahead_made():
+    """One pass gives what count_nonzero, min and sort-and-index gave, ties, empty and NaN included."""
+    from skills.safety import corridor_stats
+
+    rng = np.random.default_rng(5)
+    for trial in range(400):
+        s = rng.uniform(0.0, 3.0, int(rng.integers(0, 30)))
+        if trial % 5 == 0 and len(s):
+            s[rng.integers(0, len(s), 3)] = s[0]  # ties
+        if trial % 37 == 0 and len(s):
+            s[-1] = math.nan
+        reach = float(rng.uniform(0.5, 2.0))
+        slow_reach = reach + float(rng.choice([0.0, 1.0]))
+        k = int(rng.integers(1, 5))
+        hits, nearest, slow_n, kth = corridor_stats(s, reach, slow_reach, k)
+        assert hits == int(np.count_nonzero(s <= reach))
+        want = float(s.min()) if len(s) else math.inf
+        assert nearest == want or (math.isnan(want) and math.isnan(nearest))
+        slow = np.sort(s[s <= slow_reach])
+        assert slow_n == len(slow)
+        assert kth == (float(slow[k - 1]) if len(slow) >= k else math.inf)
+    with pytest.raises(ValueError):
+        corridor_stats(np.zeros(3, dtype=np.float32), 1.0, 1.0, 3)
