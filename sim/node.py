@@ -370,8 +370,7 @@ class SimNode:
             self._fill(self.lookahead)
         n = self.stats.ticks
         t = self._t
-        with self._cond:
-            odd = self._odd_stamps.get(n)  # kept until its drive is taken: the callback looks for it
+        odd = self._odd_stamps.get(n)  # kept until its drive is taken: the callback looks for it (only this thread writes it)
         want = round(t * 1e9) if odd is None else odd
         # A tick whose clock a fault withheld, or that went out while the service was away, gets
         # no answer: the car's mux goes on without one. One whose clock a fault put off may not
@@ -448,6 +447,7 @@ class SimNode:
             for delivery, encoded in self._due.pop(k, ()):
                 self._publish(delivery, encoded, t_k)
             self._put_clock(k, t_k)
+            self.flush()  # the tick's samples and its clock, in one go
             self._clocks += 1
 
     def _put_clock(self, k: int, t_k: float) -> None:
@@ -500,12 +500,11 @@ class SimNode:
         self._put(channel, encoded if encoded is not None else self._encode(d.sample, d))
 
     def _put(self, channel: str, payload: zenoh.ZBytes | Future) -> None:
-        """Put now, or, behind a frame still encoding, as soon as it is: every put keeps its
-        place in the stream."""
+        """Queue a put: :meth:`_fill` flushes each tick's (behind a frame still encoding, the worker
+        puts them as it is done), so every put keeps its place in the stream."""
         published = self.stats.published
         published[channel] = published.get(channel, 0) + 1
         self._backlog.append((channel, payload))
-        self.flush()
 
     def flush(self, wait: bool = False) -> None:
         """Put what the frames still encoding hold back, up to the first that is not done (with
