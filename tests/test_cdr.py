@@ -320,7 +320,7 @@ def test_decode_error_names_the_type():
 
 # --- the hand-written decoders: the same value or the same DecodeError as rosbags' route ------------
 
-HAND_DECODED = [c for c in (cdr.SCAN, cdr.IMAGE, cdr.ODOMETRY, cdr.CLOCK) if c.decoder is not None]
+HAND_DECODED = [c for c in (cdr.SCAN, cdr.IMAGE, cdr.ODOMETRY, cdr.CLOCK, cdr.DRIVE) if c.decoder is not None]
 
 
 def _outcome(codec, payload):
