@@ -194,7 +194,6 @@ def breakdown_rtf(seconds: float, camera: bool = True, tree: Path | None = None)
         sim.advance = timed(phases, "ahead", sim.advance)
         node._publish = timed(phases, "put", node._publish)  # CDR encoding (but a frame's) and the put
         node._cond.wait = timed(phases, "wait", node._cond.wait)
-        node._await_drive = timed(phases, "wait", node._await_drive)  # the drive read from its channel
         cpu0, svc0 = time.process_time(), _proc_cpu_s(proc.pid)
         node.tick()  # the first tick includes start-up work on both sides
         cpu0, svc0 = time.process_time(), _proc_cpu_s(proc.pid)

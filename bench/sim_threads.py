@@ -82,8 +82,6 @@ def run(seconds: float, parts: bool) -> dict:
             sim.commit = timed("commit", sim.commit)
             node._encode = timed("encode", node._encode)
             node._cond.wait = timed("wait", node._cond.wait)
-            if hasattr(node, "_await_drive"):  # the drive read from a channel (rt5-node)
-                node._await_drive = timed("wait", node._await_drive)
 
     def tick(node):
         original_tick(node)

@@ -39,7 +39,7 @@ class KeyStyle(Protocol):
     def publisher(self, session: zenoh.Session, topic: str, typename: str) -> Publisher: ...
 
     def subscriber(self, session: zenoh.Session, topic: str, typename: str,
-                   callback: Callable[[bytes], None] | zenoh.handlers.FifoChannel) -> object: ...
+                   callback: Callable[[bytes], None]) -> object: ...
 
 
 def in_order(on_payload: Callable[[bytes], None]) -> zenoh.handlers.Callback:
@@ -56,12 +56,6 @@ def in_order(on_payload: Callable[[bytes], None]) -> zenoh.handlers.Callback:
         on_payload(sample.payload.to_bytes())
 
     return zenoh.handlers.Callback(handle, indirect=False)
-
-
-def handler(callback: Callable[[bytes], None] | zenoh.handlers.FifoChannel):
-    """What a style's subscriber hands Zenoh: a callback runs :func:`in_order`; a channel is kept as
-    it is, its samples read with the subscriber's ``recv``/``try_recv`` (no Python on Zenoh's thread)."""
-    return callback if isinstance(callback, zenoh.handlers.FifoChannel) else in_order(callback)
 
 
 _KEPT: set[int] = set()  # native ids of Zenoh threads whose Python thread state is kept
@@ -116,8 +110,8 @@ class Ros2ddsStyle:
         return _PlainPublisher(session, self.key(topic, typename))
 
     def subscriber(self, session: zenoh.Session, topic: str, typename: str,
-                   callback: Callable[[bytes], None] | zenoh.handlers.FifoChannel) -> object:
-        return session.declare_subscriber(self.key(topic, typename), handler(callback))
+                   callback: Callable[[bytes], None]) -> object:
+        return session.declare_subscriber(self.key(topic, typename), in_order(callback))
 
 
 # --- rmw_zenoh ----------------------------------------------------------------------------------
@@ -187,9 +181,6 @@ class _RmwSubscriber:
         self.token_key = token_key
         self._sub = subscriber
         self._token = token
-        # A channel subscriber's samples (see :func:`handler`)
-        self.recv = subscriber.recv
-        self.try_recv = subscriber.try_recv
 
     def undeclare(self) -> None:
         self._sub.undeclare()
@@ -266,12 +257,12 @@ class RmwZenohStyle:
         return _RmwPublisher(session, self.key(topic, typename), token_key, token)
 
     def subscriber(self, session: zenoh.Session, topic: str, typename: str,
-                   callback: Callable[[bytes], None] | zenoh.handlers.FifoChannel) -> _RmwSubscriber:
+                   callback: Callable[[bytes], None]) -> _RmwSubscriber:
         zid, eid = self._node_prefix(session)
         token_key = self._token_key(zid, eid, "MS", topic, typename, SUBSCRIBER_QOS)
         token = session.liveliness().declare_token(token_key)
         key = self.subscribe_key(topic, typename)
-        sub = session.declare_subscriber(key, handler(callback))
+        sub = session.declare_subscriber(key, in_order(callback))
         return _RmwSubscriber(sub, token, key, token_key)
 
 

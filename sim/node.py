@@ -143,62 +143,6 @@ class FrameWriter:
         return zenoh.ZBytes(buf)
 
 
-class DriveWaker:
-    """Ends the node's blocking read of its drive channel at the wait's deadline, or once the peer
-    is gone: a put of an empty payload with :data:`WAKE` attached on the drive key, local to the
-    node's session (nothing leaves the process), which the read takes for no command.
-
-    The drive comes through a channel the node's main thread reads, so Zenoh's receive thread runs
-    no Python for it (the GIL, once per drive: 2.7-4.2 ms of that thread's CPU per simulated second
-    against 0.8-1.0 in the every-frame city run). A channel's ``recv`` has no timeout, so this
-    thread keeps the wait's two ends: it looks at the armed deadline and ``peer_alive`` every
-    :attr:`POLL_S` (the old wait's poll), and nearer deadlines are set with a wake-up of its own.
-    Arming costs the main thread no wake-up of this one in a run's long waits.
-    """
-
-    POLL_S = 0.5
-    WAKE = b"racetree-sim-wake"
-
-    def __init__(self, wake: Callable[[], None], peer_alive: Callable[[], bool] | None):
-        self._wake = wake
-        self._peer_alive = peer_alive
-        self._armed: tuple[float] | None = None  # (deadline,) of the wait in progress, a new tuple each wait
-        self._event = threading.Event()
-        self._closed = False
-        self._thread = threading.Thread(target=self._run, name="sim-drive-waker", daemon=True)
-        self._thread.start()
-
-    def arm(self, deadline: float) -> None:
-        """A blocking read begins: wake it at ``deadline`` (perf_counter) or when the peer dies."""
-        self._armed = (deadline,)
-        if deadline - time.perf_counter() < self.POLL_S:
-            self._event.set()  # sooner than the next poll
-
-    def disarm(self) -> None:
-        self._armed = None
-
-    def close(self) -> None:
-        self._closed = True
-        self._event.set()
-        self._thread.join()
-
-    def _run(self) -> None:
-        fired = None  # the wait woken already: once per wait
-        while not self._closed:
-            armed = self._armed
-            timeout = self.POLL_S
-            if armed is not None and armed is not fired:
-                remaining = armed[0] - time.perf_counter()
-                if remaining <= 0 or (self._peer_alive is not None and not self._peer_alive()):
-                    fired = armed
-                    with contextlib.suppress(Exception):  # the session is closing
-                        self._wake()
-                else:
-                    timeout = min(timeout, remaining)
-            self._event.wait(timeout)
-            self._event.clear()
-
-
 @dataclass
 class NodeStats:
     ticks: int = 0
@@ -213,9 +157,6 @@ class NodeStats:
 
 class SimNode:
     COMMAND_TIMEOUT_S = 0.25  # the car's mux: a command older than this stops the car
-    # Drives the channel holds for the main thread (a few are in flight: one a clock); a full one
-    # would hold up Zenoh's receive thread, not lose a command.
-    DRIVE_QUEUE = 1024
 
     def __init__(self, sim: Simulation, session: zenoh.Session, tick_s: float = 0.02, key_style: str = "ros2dds",
                  drive_timeout_s: float = 120.0, command_timeout_s: float = COMMAND_TIMEOUT_S, safety_fresh_s: float = 0.25,
@@ -271,21 +212,8 @@ class SimNode:
         self._cond = threading.Condition()
         self._drives: dict[int, Drive] = {}  # stamp in ns -> command, for ticks not yet consumed
         self._safety: list[Drive] = []  # safety commands by stamp, the newest last
-        # The drive is read from a channel on the main thread, as it waits (DriveWaker). With a
-        # fault injector it stays a callback on the receive thread: the faults' report times each
-        # drive as it comes.
-        drive_topic = self.topics["drive"][0]
-        self._drive_sub = None
-        self._waker = None
-        if faults is None:
-            self._drive_sub = style.subscriber(session, drive_topic, DRIVE.typename,
-                                               zenoh.handlers.FifoChannel(self.DRIVE_QUEUE))
-            wake_key = style.key(drive_topic, DRIVE.typename)
-            self._waker = DriveWaker(lambda: session.put(wake_key, b"", attachment=DriveWaker.WAKE,
-                                                         allowed_destination=zenoh.Locality.SESSION_LOCAL),
-                                     peer_alive)
         self._subs = [
-            self._drive_sub or style.subscriber(session, drive_topic, DRIVE.typename, self._on_drive),
+            style.subscriber(session, self.topics["drive"][0], DRIVE.typename, self._on_drive),
             style.subscriber(session, self.topics["safety"][0], DRIVE.typename, self._on_safety),
         ]
         # The camera renders (and its frames encode) on one worker thread beside physics, the
@@ -322,28 +250,6 @@ class SimNode:
                 self.faults.drive_came(round(d.stamp / self.tick_s), time.perf_counter())
             self._cond.notify_all()
 
-    def _drive_sample(self, sample: zenoh.Sample) -> None:
-        """A sample of the drive channel, on the main thread: a command, or the waker's nudge."""
-        payload = sample.payload.to_bytes()
-        if not payload and sample.attachment is not None and sample.attachment.to_bytes() == DriveWaker.WAKE:
-            return
-        self._on_drive(payload)
-
-    def _read_drives(self) -> None:
-        """Take the drives that have come (channel mode)."""
-        sub = self._drive_sub
-        while (sample := sub.try_recv()) is not None:
-            self._drive_sample(sample)
-
-    def _await_drive(self, deadline: float) -> None:
-        """Block until a drive comes (channel mode), or the waker ends the wait."""
-        self._waker.arm(deadline)
-        try:
-            sample = self._drive_sub.recv()  # without the GIL
-        finally:
-            self._waker.disarm()
-        self._drive_sample(sample)
-
     def _on_safety(self, payload: bytes) -> None:
         d = self._decode(payload)
         if d is None:
@@ -377,10 +283,7 @@ class SimNode:
         # (a service that ignores time running back): not worth the long wait.
         wait = 0.0 if n in self._no_clock else self.drive_timeout_s if odd is None else min(self.drive_timeout_s, 2.0)
         deadline = time.perf_counter() + wait
-        channel = self._drive_sub is not None
         while True:
-            if channel:
-                self._read_drives()
             with self._cond:
                 match = next((k for k in self._drives if abs(k - want) <= 1), None)
                 remaining = deadline - time.perf_counter()
@@ -390,10 +293,7 @@ class SimNode:
                 if match is not None or remaining <= 0 or answered_later or (
                         self.peer_alive is not None and not self.peer_alive()):
                     break
-                if not channel:
-                    self._cond.wait(min(remaining, 0.5))
-                    continue
-            self._await_drive(deadline)
+                self._cond.wait(min(remaining, 0.5))
         with self._cond:
             drive = self._drives.pop(match) if match is not None else None
             self._odd_stamps.pop(n, None)
@@ -543,8 +443,6 @@ class SimNode:
         return 0.0 if self._wall0 is None else time.perf_counter() - self._wall0
 
     def close(self) -> None:
-        if self._waker is not None:
-            self._waker.close()
         self.sim.render_on(None)
         self._worker.shutdown(wait=True, cancel_futures=True)
         for entity in [*self._subs, *self._pubs.values()]:

@@ -15,7 +15,7 @@ from bridges.cdr import CLOCK, DRIVE, IMAGE, ODOMETRY, SCAN
 from bridges.types import Drive, Image
 from sim.camera import CameraParams
 from sim.engine import SimConfig, Simulation
-from sim.node import DriveWaker, SimNode, client_config, free_port, router_config
+from sim.node import SimNode, client_config, free_port, router_config
 from sim.testing import box_world
 from sim.world import load_world
 
@@ -146,36 +146,6 @@ def test_a_gone_service_ends_the_wait_at_once(setup):
     t0 = time.perf_counter()
     node.tick()
     assert time.perf_counter() - t0 < 1.0 and node.stats.missed_ticks == 1
-
-
-def _tick_within(node, seconds: float) -> float:
-    """Wall seconds one tick took; fails (instead of hanging) if it takes longer than ``seconds``."""
-    done = threading.Event()
-    t0 = time.perf_counter()
-    threading.Thread(target=lambda: (node.tick(), done.set()), daemon=True).start()
-    assert done.wait(seconds), f"the tick still waits after {seconds} s"
-    return time.perf_counter() - t0
-
-
-def test_the_drive_wait_ends_when_the_service_dies_during_it(setup):
-    """The drive is read from a channel that has no timeout (sim.node.DriveWaker): a service that
-    dies while the node waits ends the wait within the waker's poll, not after drive_timeout_s."""
-    port, make = setup
-    gone_at = time.perf_counter() + 0.3  # alive while the first clocks go out, then gone
-    sim, node = make(peer_alive=lambda: time.perf_counter() < gone_at)
-    assert node.drive_timeout_s >= 10
-    assert _tick_within(node, 5.0) < 0.3 + 2 * DriveWaker.POLL_S
-    assert node.stats.missed_ticks == 1
-
-
-def test_the_drive_wait_ends_at_its_timeout(setup):
-    """A timeout longer than the waker's poll (the poll's path) and one shorter (its own wake-up)."""
-    port, make = setup
-    sim, node = make(drive_timeout_s=DriveWaker.POLL_S + 0.2)
-    assert DriveWaker.POLL_S + 0.2 <= _tick_within(node, 5.0) < DriveWaker.POLL_S + 0.6
-    node.drive_timeout_s = 0.1
-    assert 0.1 <= _tick_within(node, 5.0) < 0.5
-    assert node.stats.missed_ticks == 2
 
 
 def test_corrupt_drive_is_dropped_and_counted(setup):
