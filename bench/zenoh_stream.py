@@ -6,7 +6,8 @@ This process opens a router session as sim.node does and puts, per 20 ms tick, w
 puts (odometry every tick, pose and a 1081-beam scan on 4 ticks of 5, a 672x376 frame on 3 of 5,
 then the express clock), with the node's lookahead of two ticks; a client process subscribes to
 all of it with bridges.keystyle.in_order (as the service does) and answers each clock with a drive
-command, which this process takes in a direct callback (as the node does). Prints this process's
+command, which this process takes in a direct callback (``--drive-channel``: from a FifoChannel
+on the main thread, as tried for sim.node in branch rt5-node: no gain). Prints this process's
 CPU per simulated second by thread (/proc) and its context switches per tick. ``--conf`` and
 ``--client-conf`` put Zenoh config keys on either session (e.g.
 ``transport/link/tx/queue/batching/time_limit=10``) to compare transport settings.
@@ -60,7 +61,7 @@ def client(port: int, settings: list[str]) -> None:
     session.close()
 
 
-def stream(ticks: int, settings: list[str], client_settings: list[str]) -> dict:
+def stream(ticks: int, settings: list[str], client_settings: list[str], drive_channel: bool = False) -> dict:
     port = free_port()
     session = zenoh.open(configured(router_config(port), settings))
     pubs = {ch: session.declare_publisher(ch, congestion_control=zenoh.CongestionControl.BLOCK, express=ch == "clock")
@@ -74,7 +75,8 @@ def stream(ticks: int, settings: list[str], client_settings: list[str]) -> dict:
             drives.add(round(d.stamp * 1e9))
             cond.notify_all()
 
-    sub = session.declare_subscriber("drive", in_order(on_drive))
+    channel = drive_channel
+    sub = session.declare_subscriber("drive", zenoh.handlers.FifoChannel(1024) if channel else in_order(on_drive))
     proc = subprocess.Popen([sys.executable, __file__, "--client", str(port), "--client-conf", *client_settings],
                             stdin=subprocess.PIPE)
     try:
@@ -99,6 +101,11 @@ def stream(ticks: int, settings: list[str], client_settings: list[str]) -> dict:
             pubs["clock"].put(zenoh.ZBytes(CLOCK.encode(t)))
             if k >= 2:  # the node's lookahead: the drive for tick k - 2 before clock k + 1
                 want = round(round((k - 2) * TICK_S, 9) * 1e9)
+                if channel:  # read on this thread, as sim.node does without faults
+                    while want not in drives:
+                        drives.add(round(DRIVE.decode(sub.recv().payload.to_bytes()).stamp * 1e9))
+                    drives.discard(want)
+                    continue
                 with cond:
                     while want not in drives:
                         cond.wait(0.5)
@@ -128,12 +135,14 @@ def main() -> int:
     ap.add_argument("--ticks", type=int, default=3000)
     ap.add_argument("--conf", nargs="*", default=[], help="KEY=JSON5 on the node's (router) session")
     ap.add_argument("--client-conf", nargs="*", default=[], help="KEY=JSON5 on the client's session")
+    ap.add_argument("--drive-channel", action="store_true",
+                    help="read the drive from a FifoChannel on the main thread (tried for sim.node, rt5-node) instead of a callback")
     ap.add_argument("--client", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.client:
         client(args.client, args.client_conf)
         return 0
-    print(json.dumps(stream(args.ticks, args.conf, args.client_conf)))
+    print(json.dumps(stream(args.ticks, args.conf, args.client_conf, args.drive_channel)))
     return 0
 
 

@@ -312,7 +312,7 @@ def decode_scan(buf: bytes | memoryview) -> Scan | None:
 
 
 def decode_drive(buf: bytes | memoryview) -> Drive | None:
-    """The simulator reads one a tick (rosbags' route: 15 us, this ~2)."""
+    """The simulator decodes one a tick on its receive thread (rosbags' route: 15 us, this 4)."""
     try:
         stamp, frame_id, pos = _header_at(buf)
         pos += -(pos - 4) % 4
