@@ -221,9 +221,18 @@ class Bus:
         sub = self.session.declare_subscriber(self.json_key(channel), in_order(on_payload))
         self._handles.append(sub)
 
-    def json_publisher(self, channel: str) -> Callable[[dict], None]:
-        pub = self.session.declare_publisher(self.json_key(channel), encoding=zenoh.Encoding.APPLICATION_JSON)
+    def _declare_json(self, channel: str) -> zenoh.Publisher:
+        # Above the sensors' DATA priority: a router's queue towards a viewer or a recorder holds
+        # the camera's 760 kB frames, and these publishers drop rather than block (a car's tick
+        # must not wait), so in the frames' queue a snapshot or an event behind them was dropped
+        # (one of ~66 tree snapshots in a 30 s recording). Zenoh keeps a queue per priority.
+        pub = self.session.declare_publisher(self.json_key(channel), encoding=zenoh.Encoding.APPLICATION_JSON,
+                                             priority=zenoh.Priority.DATA_HIGH)
         self._handles.append(pub)
+        return pub
+
+    def json_publisher(self, channel: str) -> Callable[[dict], None]:
+        pub = self._declare_json(channel)
         self._json_publishers[channel] = pub
         return lambda obj: pub.put(json.dumps(obj, separators=(",", ":")))
 
@@ -234,9 +243,7 @@ class Bus:
 
     def json_text_publisher(self, channel: str) -> Callable[[str], None]:
         """For JSON already encoded (racetree.snapshot joins its text from cached parts)."""
-        pub = self.session.declare_publisher(self.json_key(channel), encoding=zenoh.Encoding.APPLICATION_JSON)
-        self._handles.append(pub)
-        return pub.put
+        return self._declare_json(channel).put
 
     def json_queryable(self, channel: str, answer: Callable[[], dict]) -> None:
         self.json_queryable_at(self.profile.key(channel), answer)
