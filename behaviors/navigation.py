@@ -657,13 +657,17 @@ class FollowPath(RaceBehaviour):
         self.propose(-speed, -cmd.steering, Priority.MISSION, "backing out of the goal")
         return Status.RUNNING
 
-    def _track(self, path: np.ndarray, x: float, y: float) -> float:
-        """Arc position of the car on ``path``, searched near the last one."""
+    def _on_route(self, path: np.ndarray) -> None:
+        """Start over on a new route: its arc lengths, no progress and no speed along it yet."""
         if path is not self.path:
             self.path = path
             self.cum = arc_lengths(path)
             self.progress = 0.0
             self.speed_cmd = 0.0
+
+    def _track(self, path: np.ndarray, x: float, y: float) -> float:
+        """Arc position of the car on ``path``, searched near the last one."""
+        self._on_route(path)
         lo = max(0.0, self.progress - 1.0)
         window = slice_by_arc(path, lo, min(float(self.cum[-1]), self.progress + 3.0), self.cum)
         if is_degenerate(window):
@@ -720,9 +724,7 @@ class FollowPath(RaceBehaviour):
         s = self._track(path, pose.x, pose.y)
         remaining = float(self.cum[-1]) - s
         to_end = float(np.hypot(path[-1][0] - pose.x, path[-1][1] - pose.y))
-        if to_end <= self.p.goal_tolerance and remaining <= self.p.goal_tolerance:
-            self.write("reached", (self.read("leg_version"), self.read("leg", 0)))
-            self.feedback_message = f"goal reached ({to_end:.2f} m)"
+        if self._reached(to_end, remaining):
             return Status.SUCCESS
         window = slice_by_arc(path, max(0.0, s - 0.5), min(float(self.cum[-1]), s + self.p.max_lookahead + 2.0),
                               self.cum)
@@ -730,11 +732,22 @@ class FollowPath(RaceBehaviour):
             window = clean_polyline(path)[-2:]
         cmd = self.pursuit.step(clean_polyline(window), pose.x, pose.y, pose.yaw, pose.speed, cleaned=True)
         self.speed_cmd = self.speed_for(s, remaining)
-        self.feedback_message = (f"{self.speed_cmd:.1f} m/s steer {cmd.steering:+.2f} cte {cmd.cross_track_error:+.2f} m, "
-                                 f"{remaining:.1f} m to go")
-        self.propose(self.speed_cmd, cmd.steering, Priority.MISSION, "following route")
-        return Status.RUNNING
+        return self._command(cmd.steering, cmd.cross_track_error, remaining)
 
+    def _reached(self, to_end: float, remaining: float) -> bool:
+        """Whether the car is at the route's end (writes ``reached`` when it is)."""
+        if to_end <= self.p.goal_tolerance and remaining <= self.p.goal_tolerance:
+            self.write("reached", (self.read("leg_version"), self.read("leg", 0)))
+            self.feedback_message = f"goal reached ({to_end:.2f} m)"
+            return True
+        return False
+
+    def _command(self, steering: float, cte: float, remaining: float) -> Status:
+        """Propose :attr:`speed_cmd` and ``steering`` along the route; RUNNING."""
+        self.feedback_message = (f"{self.speed_cmd:.1f} m/s steer {steering:+.2f} cte {cte:+.2f} m, "
+                                 f"{remaining:.1f} m to go")
+        self.propose(self.speed_cmd, steering, Priority.MISSION, "following route")
+        return Status.RUNNING
 
     def _drive(self, path: np.ndarray, pose) -> Status | None:
         """The rest of :meth:`update` with the route geometry of the tick in one kernel call
@@ -745,11 +758,7 @@ class FollowPath(RaceBehaviour):
         if (type(path) is not np.ndarray or path.dtype != np.float64 or path.ndim != 2 or path.shape[1] != 2
                 or path.shape[0] < 2 or self.pursuit.bidirectional):
             return None
-        if path is not self.path:  # what _track does for a new route
-            self.path = path
-            self.cum = arc_lengths(path)
-            self.progress = 0.0
-            self.speed_cmd = 0.0
+        self._on_route(path)
         p = self.p
         x, y = float(pose.x), float(pose.y)
         ok, s, remaining, to_end, d, cross, tx, ty, steps = follow_step(
@@ -758,19 +767,14 @@ class FollowPath(RaceBehaviour):
         if not ok:
             return None
         self.progress = s
-        if to_end <= p.goal_tolerance and remaining <= p.goal_tolerance:
-            self.write("reached", (self.read("leg_version"), self.read("leg", 0)))
-            self.feedback_message = f"goal reached ({to_end:.2f} m)"
+        if self._reached(to_end, remaining):
             return Status.SUCCESS
         cte = math.copysign(d, cross) if d > 0 else 0.0
         steering = self.pursuit._steer(tx - x, ty - y, pose.yaw)
         # heading_range of the corner's steps: numpy's arctan2, then the kernel's unwrapped range
         turn = float(_unwrapped_range(np.arctan2(steps[:, 1], steps[:, 0]))) if len(steps) >= 2 else 0.0
         self.speed_cmd = self._speed(turn, remaining)
-        self.feedback_message = (f"{self.speed_cmd:.1f} m/s steer {steering:+.2f} cte {cte:+.2f} m, "
-                                 f"{remaining:.1f} m to go")
-        self.propose(self.speed_cmd, steering, Priority.MISSION, "following route")
-        return Status.RUNNING
+        return self._command(steering, cte, remaining)
 
 
 @register
