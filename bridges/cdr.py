@@ -328,10 +328,10 @@ def decode_odometry(buf: bytes | memoryview) -> Odometry | None:
             return None
         x, y, _, qx, qy, qz, qw, speed, _, _, _, _, yaw_rate = _POSE_TWIST.unpack_from(buf, pos)
         covariance = np.frombuffer(buf, _F8, 36, pos + 56)
-        sec, nanosec = _TIME.unpack_from(buf, 4)
+        stamp = _seconds_of(*_TIME.unpack_from(buf, 4))
     except (ValueError, struct.error, IndexError, UnicodeDecodeError):
         return None
-    return Odometry(sec + nanosec * 1e-9, x, y, _yaw_of(qx, qy, qz, qw), speed, yaw_rate, frame_id, child,
+    return Odometry(stamp, x, y, _yaw_of(qx, qy, qz, qw), speed, yaw_rate, frame_id, child,
                     covariance)
 
 
@@ -387,8 +387,7 @@ def decode_image(buf: bytes | memoryview) -> Image | None:
         if encoding == "bgr8" and step == width * 3 and n == height * step:
             # what image_from_ros makes of an unpadded bgr8 frame (a camera's and the simulator's):
             # a view on the payload, its checks passed; without the message objects it reads
-            sec, nanosec = _TIME.unpack_from(buf, 4)
-            return Image(sec + nanosec * 1e-9, data.reshape(height, width, 3), frame_id)
+            return Image(_seconds_of(*_TIME.unpack_from(buf, 4)), data.reshape(height, width, 3), frame_id)
         stamp = _StampFields(*_TIME.unpack_from(buf, 4))
         return image_from_ros(_ImageFields(_HeaderFields(stamp, frame_id), height, width, encoding, is_bigendian,
                                            step, data))
