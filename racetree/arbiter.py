@@ -47,10 +47,8 @@ class Arbiter:
         self._limits: dict[str, Proposal] = {}  # by source: speed limits (their steering unused)
 
     def propose(self, proposal: Proposal) -> None:
-        # replace(proposal, stamp=now) field by field (dataclasses.replace looks the fields up each call)
-        p = proposal
-        self._latest[p.source] = p.__class__(p.speed, p.steering_angle, p.priority, p.reason, p.source,
-                                             self.clock.now())
+        p = proposal  # stamped now (dataclasses.replace looked its fields up each call)
+        self.propose_values(p.speed, p.steering_angle, p.priority, p.reason, p.source)
 
     def propose_values(self, speed: float, steering_angle: float, priority: int, reason: str, source: str) -> None:
         """``propose(Proposal(speed, steering_angle, priority, reason, source))`` with one
